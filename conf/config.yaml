@@ -1,0 +1,10 @@
+# rmm-train: complete a face database and learn its multilinear model.
+defaults:
+  - data: synthetic
+  - trainer: default
+  - _self_
+
+# run outputs go to Hydra's run dir (outputs/<date>/<time>, or multirun/... for -m sweeps)
+metrics:
+  specificity_samples: 2000
+  seed: 0

@@ -1,0 +1,8 @@
+# Databases drawn from the Surrey Face Model (give its path); ground truth is known.
+kind: sfm
+path: ../shared/data/sfm_face_3448.npz
+identities: 50
+expressions: 7
+missing_rate: 0.1
+identity_dependence: 1.0
+seed: 0

@@ -1,0 +1,145 @@
+"""``rmm-train``: Hydra app that completes a database, learns the model and writes a run folder.
+
+Outputs in the Hydra run dir: ``model.npz``, ``shapes/`` (every slot under its input name),
+``FileCollection.txt``, ``metrics.json`` and TensorBoard events under ``tb/``. They are staged in
+a temporary folder and moved in only when everything was written.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from ..database import FaceDatabase
+from ..errors import DataError
+from ..trainer import RMMConfig, RMMTrainer
+
+log = logging.getLogger("rmm_torch.cli")
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+ConfigStore.instance().store(group="trainer", name="rmm_config", node=RMMConfig)
+
+
+def load_data(data: DictConfig):
+    """(FaceDatabase, truth or None) from the ``data`` config group."""
+    kind = data.kind
+    if kind == "reference_layout":
+        db = FaceDatabase.from_reference_layout(data.root, data.collection, data.corrupt_collection or None,
+                                                data.landmarks or None, data.texcoords or None)
+        return db, None
+    from ..synthetic import builtin_face_model, load_sfm, make_database
+
+    source = builtin_face_model() if kind == "synthetic" else load_sfm(data.path)
+    syn = make_database(source, data.identities, data.expressions, missing_rate=data.missing_rate,
+                        seed=data.seed, identity_dependence=data.identity_dependence)
+    return syn.database, syn.truth
+
+
+def evaluate(result, db, truth, samples: int, seed: int) -> dict:
+    """metrics.json content: model quality always; errors against the truth when known."""
+    from ..metrics import compactness_curve, components_for, completion_errors, generalization_curve, \
+        specificity_curve
+
+    shapes = result.shapes
+    d2, d3 = shapes.shape[:2]
+    comp = compactness_curve(shapes)
+    metrics = {"database": db.describe(), "estimator": result.estimator,
+               "compactness": comp, "components_for_90": {m: components_for(c) for m, c in comp.items()},
+               "generalization": {}, "specificity": {}}
+    for mode, d in (("identity", d2), ("expression", d3)):
+        ks = sorted({1, 2, 3, 5, 8, 12, 20, 30, 50, d - 1} & set(range(1, d)))
+        if ks:
+            metrics["generalization"][mode] = generalization_curve(shapes, mode, ks)
+        metrics["specificity"][mode] = specificity_curve(shapes, mode, ks + [d] if ks else [d], samples, seed)
+    if result.validation is not None:
+        metrics["self_validation"] = result.validation.as_dict()
+    if result.history:
+        metrics["history"] = result.history
+    if truth is not None:
+        metrics["completion_error_mm"] = completion_errors(shapes, truth, ~db.registered)
+    return metrics
+
+
+def log_metrics(writer, metrics: dict) -> None:
+    for mode, curve in metrics["compactness"].items():
+        for k, v in enumerate(curve, start=1):
+            writer.add_scalar(f"compactness/{mode}", v, k)
+    for group in ("generalization", "specificity"):
+        for mode, res in metrics[group].items():
+            for k, v in zip(res["components"], res["error"]):
+                writer.add_scalar(f"{group}/{mode}_mm", v, k)
+    if "completion_error_mm" in metrics:
+        writer.add_scalar("completion/median_error_mm", metrics["completion_error_mm"]["median"], 0)
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    db, truth = load_data(cfg.data)
+    log.info("database: %s", db.describe())
+    staging = run_dir / ".staging"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        trainer_cfg: RMMConfig = OmegaConf.to_object(cfg.trainer)
+        trainer_cfg.log_dir = str(staging / "tb")
+        result = RMMTrainer(trainer_cfg).fit(db)
+        metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed)
+        from torch.utils.tensorboard import SummaryWriter
+
+        with SummaryWriter(str(staging / "tb")) as writer:
+            log_metrics(writer, metrics)
+        from ..io.reference_layout import write_file_collection, write_shapes
+
+        result.model.save(staging / "model.npz")
+        (staging / "shapes").mkdir()
+        write_shapes(staging / "shapes", result.shapes, db.faces, db.names, result.permutation)
+        write_file_collection(staging / "FileCollection.txt", db.names, result.permutation)
+        (staging / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        for entry in staging.iterdir():
+            target = run_dir / entry.name
+            if target.exists():
+                shutil.rmtree(target) if target.is_dir() else target.unlink()
+            os.replace(entry, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    summary = [f"rmm_torch: {db.describe()}", f"  estimator: {result.estimator}"]
+    if result.validation is not None:
+        summary.append(f"  self-validated median completion error: {result.validation.estimated_median_error:.2f} mm")
+    if truth is not None:
+        summary.append(f"  true median completion error: {metrics['completion_error_mm']['median']:.2f} mm")
+    summary += [f"  model:  {run_dir / 'model.npz'}", f"  shapes: {run_dir / 'shapes'}",
+                f"  metrics: {run_dir / 'metrics.json'}", f"  TensorBoard: tensorboard --logdir {run_dir / 'tb'}"]
+    print("\n".join(summary))
+    return metrics
+
+
+@hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
+def _hydra_main(cfg: DictConfig) -> None:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        run(cfg, run_dir)
+    except DataError as exc:
+        print(f"rmm-train: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+def main() -> None:
+    if not CONF_DIR.is_dir():
+        print(f"rmm-train: error: configuration folder {CONF_DIR} not found (install with 'pip install -e .')",
+              file=sys.stderr)
+        sys.exit(2)
+    torch.set_default_dtype(torch.float64)
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,291 @@
+"""Completion beyond the paper: additive fit + low-rank multilinear interaction, self-validated.
+
+Model (per coordinate, shared by all 3n coordinates)::
+
+    x_ie = mu + a_i + b_e + T_ie,    T = Z x2 P2 P2^T x3 P3 P3^T
+
+i.e. the least-squares additive estimate plus an identity x expression interaction of mode ranks
+(r2, r3) (a Tucker model of the double-centred tensor). ``(0, 0)`` is the additive fit itself.
+
+Why this estimator (measured on Surrey-model sets, see ``scripts/bench_completion.py``): the
+additive fit already beats AVS, HaLRTC and the shape-wise E_C minimisation on full-rank data,
+because it uses every registered shape, not just the slot's row and column; what it cannot
+represent is how expressions depend on the person. The interaction term captures exactly that
+when the data support it, and self-validation decides whether they do (ranks (0, 0) stay a
+candidate, so the choice can only fall back to the additive fit, never below it in validated
+error). Minimising E_C instead is the profile likelihood of a separable Gaussian model and
+over-shrinks missing shapes on full-rank data (paper section 5.1 calls it over-compensation).
+
+Fitting is EM with an exact inner step: for fixed subspaces P2, P3 the model is a linear
+projector L on the N = d2 d3 slot index, and the EM fixed point x_u = (L x)_u solves
+(I - L_uu) x_u = L_uo x_o directly; P2, P3 are then re-estimated from the filled residual (as in
+HOOI) until they settle. Everything is linear in the registered shapes, so the whole fit runs on
+their N_obs x N_obs Gram matrix: the result is a weight matrix W [N, N_obs] with
+completed = W @ registered, and costs O(N^2 N_obs) per outer step, independent of n.
+
+Self-validation hides random registered shapes (seeded folds that keep every identity and
+expression observed), completes them from the rest, and measures the error against what it hid;
+it never reads the hidden values while completing them.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+
+from .baselines import additive_weights, avs_weights, two_way_weights
+from .database import FaceDatabase
+from .model import sorted_eigh
+
+log = logging.getLogger(__name__)
+
+Ranks = Tuple[int, int]
+
+
+def _centring(d: int, dtype=torch.float64) -> torch.Tensor:
+    return torch.eye(d, dtype=dtype) - 1.0 / d
+
+
+def interaction_weights(registered: torch.Tensor, gram: torch.Tensor, ranks, max_outer: int = 20,
+                        tol: float = 1e-7) -> torch.Tensor:
+    """Completion weights W [N, N_obs] of the additive + rank-(r2, r3) interaction model.
+
+    Args:
+        registered: bool [d2, d3]; gram: [N_obs, N_obs] inner products of the registered shapes
+            (any common offset removed), in slot order (k = i * d3 + e).
+        ranks: (r2, r3) or (r2, r3, r1) interaction ranks of the identity, expression and
+            coordinate modes; 0 in r2 or r3 gives the additive fit; r1 omitted = no coordinate truncation.
+    """
+    registered = registered.to(torch.bool)
+    d2, d3 = registered.shape
+    W = additive_weights(registered)
+    r2, r3 = int(ranks[0]), int(ranks[1])
+    r1 = int(ranks[2]) if len(ranks) > 2 else 0
+    if r2 <= 0 or r3 <= 0:
+        return W
+    r2, r3 = min(r2, d2 - 1), min(r3, d3 - 1)
+    obs = registered.reshape(-1)
+    u = (~obs).nonzero().squeeze(1)
+    H = torch.kron(_centring(d2), _centring(d3))
+    M_add = torch.eye(d2 * d3, dtype=torch.float64) - H
+    scale = torch.diagonal(gram).mean().clamp_min(1e-300)
+    prev_change = math.inf
+    for it in range(max_outer):
+        R = H @ W
+        Kf = R @ gram @ R.T
+        K = Kf.view(d2, d3, d2, d3)
+        _, P2 = sorted_eigh(torch.einsum("aebe->ab", K))
+        _, P3 = sorted_eigh(torch.einsum("iaib->ab", K))
+        P2, P3 = P2[:, :r2], P3[:, :r3]
+        proj = torch.kron(P2 @ P2.T, P3 @ P3.T)
+        if r1 > 0:  # coordinate-mode projection, expressed on the slot side through the residual Gram
+            _, V = sorted_eigh(Kf)
+            proj = proj @ (V[:, :r1] @ V[:, :r1].T)
+        L = M_add + proj @ H
+        if u.numel() == 0:
+            return W
+        A = torch.eye(u.numel(), dtype=torch.float64) - L[u][:, u]
+        rhs = L[u][:, obs]
+        try:
+            Wu = torch.linalg.solve(A, rhs)
+        except RuntimeError:  # not identifiable at these ranks: minimum-norm solution
+            Wu = torch.linalg.lstsq(A, rhs, driver="gelsd").solution
+        delta = Wu - W[u]
+        change = float(torch.einsum("ua,ab,ub->", delta, gram, delta) / (scale * u.numel()))
+        W = W.clone()
+        W[u] = Wu
+        if change < tol or (change >= prev_change and it > 10):
+            break
+        prev_change = change
+    return W
+
+
+# ---------------------------------------------------------------------------------- estimators
+@dataclass(frozen=True)
+class Estimator:
+    """A linear completion method: ``kind`` in {avs, two_way, additive, interaction}."""
+
+    kind: str
+    ranks: Ranks = (0, 0)
+
+    def weights(self, registered: torch.Tensor, gram: torch.Tensor) -> torch.Tensor:
+        if self.kind == "avs":
+            return avs_weights(registered)
+        if self.kind == "two_way":
+            return two_way_weights(registered)
+        if self.kind == "additive" or (self.kind == "interaction" and min(self.ranks) == 0):
+            return additive_weights(registered)
+        if self.kind == "interaction":
+            return interaction_weights(registered, gram, self.ranks)
+        raise ValueError(f"unknown estimator kind '{self.kind}'")
+
+    def __str__(self):
+        return f"interaction{self.ranks}" if self.kind == "interaction" and min(self.ranks) > 0 else (
+            "additive" if self.kind == "interaction" else self.kind)
+
+
+def registered_gram(db: FaceDatabase) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(registered shapes [N_obs, d1] minus their mean, their Gram matrix [N_obs, N_obs])."""
+    d2, d3 = db.registered.shape
+    flat = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)]
+    flat = flat - flat.mean(0)
+    return flat, flat @ flat.T
+
+
+def complete(db: FaceDatabase, estimator: Estimator) -> torch.Tensor:
+    """Complete every unregistered slot with a linear estimator; [d2, d3, n, 3], registered slots unchanged."""
+    d2, d3, n, _ = db.shapes.shape
+    obs_flat = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)]
+    _, gram = registered_gram(db)
+    W = estimator.weights(db.registered, gram)
+    out = (W @ obs_flat).reshape(d2, d3, n, 3)
+    out[db.registered] = db.shapes[db.registered]
+    return out
+
+
+# ---------------------------------------------------------------------------------- self-validation
+def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float = 0.05, seed: int = 0
+                     ) -> List[torch.Tensor]:
+    """Seeded folds of registered slots to hide (bool [d2, d3] each).
+
+    Each fold hides about ``fraction`` of all slots (at least one), drawn so that every identity
+    and expression keeps a registered shape; folds are disjoint while slots remain.
+    """
+    registered = registered.to(torch.bool)
+    d2, d3 = registered.shape
+    gen = torch.Generator().manual_seed(seed)
+    size = max(1, int(round(fraction * d2 * d3)))
+    pool = [tuple(x) for x in registered.nonzero().tolist()]
+    pool = [pool[k] for k in torch.randperm(len(pool), generator=gen).tolist()]
+    out = []
+    used = set()
+    for _ in range(folds):
+        hide = torch.zeros_like(registered)
+        keep = registered.clone()
+        for slot in pool:
+            if hide.sum() >= size:
+                break
+            i, e = slot
+            if slot in used or keep[i].sum() <= 1 or keep[:, e].sum() <= 1:
+                continue
+            hide[i, e], keep[i, e] = True, False
+            used.add(slot)
+        if not hide.any():
+            break
+        out.append(hide)
+    return out
+
+
+@dataclass
+class ValidationReport:
+    """What self-validation measured."""
+
+    chosen: Estimator
+    estimated_median_error: float  # mm, median per-vertex error of the chosen estimator on hidden shapes
+    estimated_mean_error: float
+    scores: Dict[str, float] = field(default_factory=dict)  # RMS per-vertex error (mm) per candidate
+    folds: int = 0
+    hidden_per_fold: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"chosen": str(self.chosen), "estimated_median_error_mm": self.estimated_median_error,
+                "estimated_mean_error_mm": self.estimated_mean_error, "candidate_rms_error_mm": self.scores,
+                "folds": self.folds, "hidden_per_fold": self.hidden_per_fold}
+
+
+class SelfValidator:
+    """k-fold hide-and-complete validation of linear estimators on one database."""
+
+    def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0):
+        self.db = db
+        d2, d3, n, _ = db.shapes.shape
+        self.n = n
+        self.obs_flat, self.gram = registered_gram(db)
+        self.obs_index = torch.full((d2, d3), -1, dtype=torch.long)
+        self.obs_index[db.registered] = torch.arange(int(db.registered.sum()))
+        self.folds = validation_folds(db.registered, folds, fraction, seed)
+        self._cache: Dict[Estimator, float] = {}
+
+    def _fold_weights(self, est: Estimator, hide: torch.Tensor):
+        keep = self.db.registered & ~hide
+        kept_idx = self.obs_index[keep]
+        W = est.weights(keep, self.gram[kept_idx][:, kept_idx])
+        d3 = hide.shape[1]
+        hidden_slots = hide.reshape(-1).nonzero().squeeze(1)
+        return W[hidden_slots], kept_idx, self.obs_index[hide]
+
+    def rms_error(self, est: Estimator) -> float:
+        """Root-mean-square per-vertex error (mm) over all hidden shapes, from the Gram matrix."""
+        if est in self._cache:
+            return self._cache[est]
+        total, count = 0.0, 0
+        for hide in self.folds:
+            Wh, kept_idx, hid_idx = self._fold_weights(est, hide)
+            # residual r = Wh @ x_kept - x_hidden, |r|^2 from Gram blocks
+            Gkk = self.gram[kept_idx][:, kept_idx]
+            Gkh = self.gram[kept_idx][:, hid_idx]
+            sq = torch.einsum("ha,ab,hb->h", Wh, Gkk, Wh) - 2 * torch.einsum("ha,ah->h", Wh, Gkh) \
+                + torch.diagonal(self.gram)[hid_idx]
+            total += float(sq.clamp_min(0).sum())
+            count += hid_idx.numel()
+        err = math.sqrt(total / max(count, 1) / self.n)
+        self._cache[est] = err
+        return err
+
+    def vertex_errors(self, est: Estimator) -> torch.Tensor:
+        """Per-vertex distances (mm) of all hidden shapes completed by ``est`` [H, n]."""
+        out = []
+        for hide in self.folds:
+            Wh, kept_idx, hid_idx = self._fold_weights(est, hide)
+            pred = Wh @ self.obs_flat[kept_idx]
+            out.append((pred - self.obs_flat[hid_idx]).view(len(hid_idx), -1, 3).norm(dim=-1))
+        return torch.cat(out) if out else torch.zeros(0, self.n)
+
+    def choose(self, candidates: Optional[Sequence[Estimator]] = None, max_rank: int = 24) -> ValidationReport:
+        """Pick the estimator with the lowest validated RMS error.
+
+        Without explicit candidates: the additive fit, then a coordinate search over interaction
+        ranks (r3 = 1..d3-1, r2 on a doubling grid up to ``max_rank``), stopping along a direction
+        once the validated error rises.
+        """
+        if not self.folds:
+            est = Estimator("additive")
+            return ValidationReport(est, float("nan"), float("nan"), {}, 0, 0.0)
+        if candidates is None:
+            best = self._search(max_rank)
+        else:
+            best = min(candidates, key=self.rms_error)
+        dist = self.vertex_errors(best)
+        scores = {str(k): v for k, v in sorted(self._cache.items(), key=lambda kv: kv[1])}
+        return ValidationReport(best, float(dist.median()), float(dist.mean()), scores, len(self.folds),
+                                sum(int(f.sum()) for f in self.folds) / len(self.folds))
+
+    def _search(self, max_rank: int) -> Estimator:
+        """Additive fit, then the two edges of the rank grid (full identity mode with r3 = 1..d3-1,
+        full expression mode with r2 on a doubling grid), then a local coordinate search around
+        the best of those."""
+        d2, d3 = self.db.registered.shape
+        grid2 = sorted({r for r in [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64] if r < d2 - 1 and r <= max_rank}
+                       | {d2 - 1})
+        grid3 = list(range(1, d3))
+        best = Estimator("interaction", (0, 0))
+        best_err = self.rms_error(best)
+        if d2 < 2 or d3 < 2:
+            return best
+        edge = [(len(grid2) - 1, b) for b in range(len(grid3))] + [(a, len(grid3) - 1) for a in range(len(grid2))]
+        scored = {(a, b): self.rms_error(Estimator("interaction", (grid2[a], grid3[b]))) for a, b in edge}
+        (a, b), err = min(scored.items(), key=lambda kv: kv[1])
+        improved = True
+        while improved:
+            improved = False
+            for da, db_ in ((-1, 0), (0, -1), (-1, -1), (1, 0), (0, 1)):
+                na, nb = a + da, b + db_
+                if 0 <= na < len(grid2) and 0 <= nb < len(grid3):
+                    e = self.rms_error(Estimator("interaction", (grid2[na], grid3[nb])))
+                    if e < err - 1e-9:
+                        a, b, err, improved = na, nb, e, True
+                        break
+        return Estimator("interaction", (grid2[a], grid3[b])) if err < best_err else best

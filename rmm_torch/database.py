@@ -1,0 +1,302 @@
+"""The face database: a (identity x expression) grid of registered shapes, scans and holes.
+
+A slot ``(i, e)`` holds identity ``i`` in expression ``e``. It is either
+
+* **registered**: ``shapes[i, e]`` is a mesh in full vertex correspondence with the template;
+* **corrupt**: only an unregistered scan (``scans[(i, e)]``) exists;
+* **missing**: nothing exists.
+
+Values of ``shapes`` in unregistered slots are never read by any algorithm.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from .errors import DataError
+
+log = logging.getLogger(__name__)
+
+Slot = Tuple[int, int]
+
+#: The 13 landmark names of the original tool's ``.tlmk`` files, in canonical order.
+LANDMARK_NAMES: Tuple[str, ...] = (
+    "Outer left eye corner",
+    "Inner left eye corner",
+    "Inner right eye corner",
+    "Outer right eye corner",
+    "Nose tip",
+    "Left nose peak",
+    "Right nose peak",
+    "Subnasal point",
+    "Left mouth corner",
+    "Right mouth corner",
+    "Upper lip outer middle",
+    "Lower lip outer middle",
+    "Chin middle",
+)
+
+
+def _as_tensor(value, dtype, what: str) -> torch.Tensor:
+    try:
+        return torch.as_tensor(np.asarray(value), dtype=dtype)
+    except Exception as exc:  # numpy/torch conversion errors are opaque
+        raise DataError(f"{what}: cannot be read as a {dtype} array ({exc})") from None
+
+
+@dataclass
+class Scan:
+    """An unregistered scan of a corrupt slot.
+
+    Args:
+        vertices: [m, 3] scan points (mm).
+        faces: [k, 3] triangles or ``None`` (a point cloud; normals then come from neighbours).
+        landmarks: [L, 3] landmark positions matching ``FaceDatabase.landmark_indices``;
+            NaN rows mark absent landmarks.
+        name: file name, used in messages.
+    """
+
+    vertices: torch.Tensor
+    faces: Optional[torch.Tensor] = None
+    landmarks: Optional[torch.Tensor] = None
+    name: str = "scan"
+
+    def __post_init__(self):
+        self.vertices = _as_tensor(self.vertices, torch.float64, f"scan {self.name}: vertices")
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
+            raise DataError(f"scan {self.name}: vertices must be [m, 3], got {tuple(self.vertices.shape)}")
+        if self.vertices.shape[0] == 0:
+            raise DataError(f"scan {self.name}: the scan has no vertices")
+        if not torch.isfinite(self.vertices).all():
+            raise DataError(f"scan {self.name}: vertices contain NaN or inf")
+        if self.faces is not None:
+            self.faces = _as_tensor(self.faces, torch.long, f"scan {self.name}: faces")
+            if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+                raise DataError(f"scan {self.name}: faces must be triangles [k, 3], got {tuple(self.faces.shape)}")
+            if self.faces.numel() and (self.faces.min() < 0 or self.faces.max() >= self.vertices.shape[0]):
+                raise DataError(f"scan {self.name}: a face index is outside 0..{self.vertices.shape[0] - 1}")
+        if self.landmarks is not None:
+            self.landmarks = _as_tensor(self.landmarks, torch.float64, f"scan {self.name}: landmarks")
+            if self.landmarks.ndim != 2 or self.landmarks.shape[1] != 3:
+                raise DataError(f"scan {self.name}: landmarks must be [L, 3], got {tuple(self.landmarks.shape)}")
+
+    @property
+    def present_landmarks(self) -> torch.Tensor:
+        """bool [L]: landmarks given (not NaN)."""
+        if self.landmarks is None:
+            return torch.zeros(0, dtype=torch.bool)
+        return torch.isfinite(self.landmarks).all(dim=1)
+
+
+@dataclass
+class FaceDatabase:
+    """Shapes of d2 identities in d3 expressions, n vertices each (mm).
+
+    Args:
+        shapes: [d2, d3, n, 3] float64; only registered slots are meaningful.
+        registered: bool [d2, d3].
+        faces: long [F, 3] template triangles.
+        scans: {(i, e): Scan} for corrupt slots.
+        landmark_indices: long [L] template vertex ids (optional).
+        texcoords: [n, 2] texture coordinates of the template (optional).
+        names: d2 x d3 nested list of file names (default ``Id_{i+1}_Exp{e+1}.off``).
+        source: where the database came from, used in messages.
+    """
+
+    shapes: torch.Tensor
+    registered: torch.Tensor
+    faces: torch.Tensor
+    scans: Dict[Slot, Scan] = field(default_factory=dict)
+    landmark_indices: Optional[torch.Tensor] = None
+    texcoords: Optional[torch.Tensor] = None
+    names: Optional[List[List[str]]] = None
+    source: str = "database"
+
+    def __post_init__(self):
+        src = self.source
+        self.shapes = _as_tensor(self.shapes, torch.float64, f"{src}: shapes")
+        if self.shapes.ndim != 4 or self.shapes.shape[3] != 3:
+            raise DataError(f"{src}: shapes must be [identities, expressions, vertices, 3], got {tuple(self.shapes.shape)}")
+        d2, d3, n, _ = self.shapes.shape
+        if d2 < 1 or d3 < 1 or n < 3:
+            raise DataError(f"{src}: empty database (shape {tuple(self.shapes.shape)})")
+        self.registered = _as_tensor(self.registered, torch.bool, f"{src}: registered")
+        if tuple(self.registered.shape) != (d2, d3):
+            raise DataError(f"{src}: registered mask must be [{d2}, {d3}], got {tuple(self.registered.shape)}")
+        if self.names is None:
+            self.names = [[f"Id_{i + 1}_Exp{e + 1}.off" for e in range(d3)] for i in range(d2)]
+        if len(self.names) != d2 or any(len(row) != d3 for row in self.names):
+            raise DataError(f"{src}: names must be a {d2} x {d3} nested list")
+        flat = [nm for row in self.names for nm in row]
+        dup = sorted({nm for nm in flat if flat.count(nm) > 1})
+        if dup:
+            raise DataError(f"{src}: duplicate slot names {dup}")
+        self.faces = _as_tensor(self.faces, torch.long, f"{src}: faces")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise DataError(f"{src}: template faces must be triangles [F, 3], got {tuple(self.faces.shape)}")
+        if self.faces.numel() and (self.faces.min() < 0 or self.faces.max() >= n):
+            raise DataError(f"{src}: a template face index is outside 0..{n - 1}")
+        for i, e in self.registered.nonzero().tolist():
+            if not torch.isfinite(self.shapes[i, e]).all():
+                raise DataError(f"{self.names[i][e]}: registered shape contains NaN or inf coordinates")
+        for slot, scan in self.scans.items():
+            i, e = slot
+            if not (0 <= i < d2 and 0 <= e < d3):
+                raise DataError(f"{src}: scan slot {slot} is outside the {d2} x {d3} grid")
+            if not isinstance(scan, Scan):
+                raise DataError(f"{self.names[i][e]}: scan must be a rmm_torch.Scan")
+            if self.registered[i, e]:
+                raise DataError(f"{self.names[i][e]}: slot is registered and also has a corrupt scan")
+        if self.landmark_indices is not None:
+            self.landmark_indices = _as_tensor(self.landmark_indices, torch.long, f"{src}: landmark_indices").reshape(-1)
+            bad = (self.landmark_indices < 0) | (self.landmark_indices >= n)
+            if bad.any():
+                raise DataError(f"{src}: landmark indices {self.landmark_indices[bad].tolist()} are outside 0..{n - 1}")
+            for (i, e), scan in self.scans.items():
+                if scan.landmarks is not None and scan.landmarks.shape[0] != self.landmark_indices.numel():
+                    raise DataError(
+                        f"{scan.name}: {scan.landmarks.shape[0]} landmark slots but the template has "
+                        f"{self.landmark_indices.numel()} landmark indices")
+        if self.texcoords is not None:
+            self.texcoords = _as_tensor(self.texcoords, torch.float64, f"{src}: texcoords")
+            if tuple(self.texcoords.shape) != (n, 2):
+                raise DataError(f"{src}: texcoords must be [{n}, 2], got {tuple(self.texcoords.shape)}")
+            if not torch.isfinite(self.texcoords).all():
+                raise DataError(f"{src}: texcoords contain NaN or inf")
+        self._check_coverage()
+        self._check_units()
+
+    # ------------------------------------------------------------------ derived masks
+    @property
+    def num_identities(self) -> int:
+        return self.shapes.shape[0]
+
+    @property
+    def num_expressions(self) -> int:
+        return self.shapes.shape[1]
+
+    @property
+    def num_vertices(self) -> int:
+        return self.shapes.shape[2]
+
+    @property
+    def corrupt(self) -> torch.Tensor:
+        """bool [d2, d3]: slots with a scan."""
+        mask = torch.zeros_like(self.registered)
+        for i, e in self.scans:
+            mask[i, e] = True
+        return mask
+
+    @property
+    def missing(self) -> torch.Tensor:
+        """bool [d2, d3]: slots with neither a registered shape nor a scan."""
+        return ~self.registered & ~self.corrupt
+
+    @property
+    def unknown(self) -> torch.Tensor:
+        """bool [d2, d3]: slots whose shape is to be estimated (missing or corrupt)."""
+        return ~self.registered
+
+    def slot_name(self, i: int, e: int) -> str:
+        return self.names[i][e]
+
+    def describe(self) -> str:
+        d2, d3, n, _ = self.shapes.shape
+        return (f"{d2} identities x {d3} expressions, {n} vertices: {int(self.registered.sum())} registered, "
+                f"{int(self.corrupt.sum())} corrupt, {int(self.missing.sum())} missing")
+
+    # ------------------------------------------------------------------ validation helpers
+    def _check_coverage(self):
+        """Every identity and expression needs at least one registered or corrupt shape.
+
+        An identity with none could only be filled with other people's averages, which would be
+        silently wrong; we refuse instead.
+        """
+        d2, d3 = self.registered.shape
+        known = self.registered | self.corrupt
+        if d2 < 2:
+            raise DataError(f"{self.source}: a multilinear model needs at least 2 identities, got {d2}")
+        for i in range(d2):
+            if not known[i].any():
+                raise DataError(f"{self.source}: identity {i + 1} ({_pattern(self.names[i])}) has no registered "
+                                "or corrupt shape")
+        for e in range(d3):
+            if not known[:, e].any():
+                col = [self.names[i][e] for i in range(d2)]
+                raise DataError(f"{self.source}: expression {e + 1} ({_pattern(col)}) has no registered "
+                                "or corrupt shape")
+
+    def _check_units(self):
+        reg = self.shapes[self.registered]
+        extent = (reg.amax(dim=1) - reg.amin(dim=1)).norm(dim=-1).median().item()
+        if not (20.0 <= extent <= 2000.0):
+            log.warning("%s: faces are %.3g units across; rmm_torch expects millimetres (a face is about "
+                        "150-300 mm across). Constants such as the 5 mm truncation assume mm.", self.source, extent)
+
+    # ------------------------------------------------------------------ readers / writers (rmm_torch.io)
+    @classmethod
+    def from_reference_layout(cls, folder, collection="FileCollection.txt", corrupt_collection="CorrFileCollection.txt",
+                              landmarks="LmksAll_Indices.txt", texcoords="TextureCoordinates.txt") -> "FaceDatabase":
+        """Read the original tool's folder layout (see :mod:`rmm_torch.io.reference_layout`)."""
+        from .io.reference_layout import load_reference_layout
+
+        return load_reference_layout(folder, collection, corrupt_collection, landmarks, texcoords)
+
+    @classmethod
+    def from_manifest(cls, path, landmark_indices=None, texcoords=None) -> "FaceDatabase":
+        """Read a CSV manifest (see :mod:`rmm_torch.io.manifest`)."""
+        from .io.manifest import load_manifest
+
+        return load_manifest(path, landmark_indices, texcoords)
+
+    @classmethod
+    def from_npz(cls, path) -> "FaceDatabase":
+        """Load a database saved with :meth:`save_npz`."""
+        from .io.manifest import load_npz
+
+        return load_npz(path)
+
+    def save_npz(self, path) -> None:
+        """Save the whole database (shapes, masks, scans, names) as ``.npz``."""
+        from .io.manifest import save_npz
+
+        save_npz(self, path)
+
+    # ------------------------------------------------------------------ conversions
+    def to(self, dtype=torch.float64) -> "FaceDatabase":
+        return FaceDatabase(self.shapes.to(dtype), self.registered, self.faces, dict(self.scans),
+                            self.landmark_indices, self.texcoords, self.names, self.source)
+
+    def with_registered(self, registered: torch.Tensor, source: Optional[str] = None) -> "FaceDatabase":
+        """A copy in which only ``registered`` (a subset of the current registered slots) stay registered;
+        the others become missing (their values are replaced by NaN, so nothing can read them)."""
+        registered = registered.to(torch.bool)
+        if (registered & ~self.registered).any():
+            raise DataError(f"{self.source}: with_registered can only hide registered slots")
+        shapes = self.shapes.clone()
+        shapes[~registered] = float("nan")
+        return FaceDatabase(shapes, registered, self.faces, dict(self.scans), self.landmark_indices,
+                            self.texcoords, self.names, source or self.source)
+
+
+def _pattern(names: Sequence[str]) -> str:
+    """A short label for a row/column of names, e.g. ``Id_3_Exp*``."""
+    stems = [nm.rsplit(".", 1)[0] for nm in names]
+    if len(stems) == 1:
+        return stems[0]
+    prefix = stems[0]
+    for s in stems[1:]:
+        while not s.startswith(prefix):
+            prefix = prefix[:-1]
+    suffix = stems[0]
+    for s in stems[1:]:
+        while not s.endswith(suffix):
+            suffix = suffix[1:]
+    if len(prefix) + len(suffix) >= min(len(s) for s in stems):
+        suffix = ""
+    return f"{prefix}*{suffix}" if prefix or suffix else ", ".join(stems)
+

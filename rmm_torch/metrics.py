@@ -1,0 +1,178 @@
+"""Model-quality and completion metrics (paper sections 5.1-5.3), vectorised.
+
+* :func:`completion_errors`: per-vertex distances of estimated slots to the truth.
+* :func:`compactness_curve`: cumulative share of variance per mode (paper's C(k)).
+* :func:`generalization_curve`: leave-one-identity-out / leave-one-expression-out reconstruction
+  error against the number of components.
+* :func:`specificity_curve`: distance of random model samples to the closest training shape.
+
+Generalization and specificity work on the N x N Gram matrix of the centred shapes, so no
+per-sample or per-fold geometry is built (the cost is O(d1 N^2) once plus small matrix algebra).
+"""
+from __future__ import annotations
+
+from typing import Dict, Optional, Sequence
+
+import torch
+
+from .model import mode_covariances, sorted_eigh
+
+
+def vertex_distances(estimate: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """Per-vertex Euclidean distances [..., n] of two [..., n, 3] tensors (mm)."""
+    return (estimate - truth).norm(dim=-1)
+
+
+def completion_errors(estimate: torch.Tensor, truth: torch.Tensor, slots: torch.Tensor,
+                      vertex_mask: Optional[torch.Tensor] = None) -> Dict[str, float]:
+    """Errors of the estimated ``slots`` (bool [d2, d3]).
+
+    Returns ``median`` (median over all vertices of all those slots, the paper's measure),
+    ``mean`` (mean per-vertex distance) and ``per_shape_mean`` (list, slot order). ``vertex_mask``
+    [d2, d3, n] restricts the vertices (e.g. valid regions of corrupt scans).
+    """
+    if not slots.any():
+        return {"median": float("nan"), "mean": float("nan"), "per_shape_mean": [], "count": 0}
+    dist = vertex_distances(estimate[slots], truth[slots])
+    if vertex_mask is not None:
+        m = vertex_mask[slots]
+        per_shape = [float(d[mm].mean()) for d, mm in zip(dist, m)]
+        flat = dist[m]
+    else:
+        per_shape = dist.mean(1).tolist()
+        flat = dist.reshape(-1)
+    return {"median": float(flat.median()), "mean": float(flat.mean()), "per_shape_mean": per_shape,
+            "count": int(slots.sum())}
+
+
+def compactness_curve(shapes: torch.Tensor) -> Dict[str, list]:
+    """Cumulative explained variance C(k) per mode of a complete tensor [d2, d3, n, 3]."""
+    d2, d3 = shapes.shape[:2]
+    flat = shapes.reshape(d2, d3, -1)
+    D2, D3 = mode_covariances(flat - flat.mean((0, 1)))
+    out = {}
+    for name, D in (("identity", D2), ("expression", D3)):
+        ev = torch.linalg.eigvalsh(D).flip(0).clamp_min(0)
+        out[name] = (torch.cumsum(ev, 0) / ev.sum().clamp_min(1e-300)).tolist()
+    return out
+
+
+def components_for(curve: Sequence[float], share: float = 0.9) -> int:
+    """Fewest components whose cumulative variance reaches ``share`` (paper Fig. 11 uses 0.9)."""
+    for k, c in enumerate(curve, start=1):
+        if c >= share - 1e-12:
+            return k
+    return len(curve)
+
+
+def _centred_gram(shapes: torch.Tensor):
+    d2, d3 = shapes.shape[:2]
+    flat = shapes.reshape(d2 * d3, -1)
+    centred = flat - flat.mean(0)
+    return centred @ centred.T, centred
+
+
+def _mode_basis(K4: torch.Tensor, mode: int, keep_i: torch.Tensor, keep_e: torch.Tensor):
+    """Eigenvectors of the mode covariance of the sub-tensor (keep_i x keep_e) from its Gram."""
+    sub = K4[keep_i][:, keep_e][:, :, keep_i][:, :, :, keep_e]
+    if mode == 2:
+        D = torch.einsum("aebe->ab", sub) / sub.shape[1]
+    else:
+        D = torch.einsum("iaib->ab", sub) / sub.shape[0]
+    return sorted_eigh(D)
+
+
+def generalization_curve(shapes: torch.Tensor, mode: str = "identity", components: Optional[Sequence[int]] = None,
+                         ) -> Dict[str, list]:
+    """Leave-one-out generalization error (mm) against the number of components of ``mode``.
+
+    For ``mode='identity'`` each identity is left out in turn, a model is learned from the others
+    (HOSVD of the rest, re-centred, all expression components kept), and each left-out shape
+    (i, e) is reconstructed with the known expression coefficients of e and identity
+    coefficients fitted by least squares. The error is the root-mean-square per-vertex distance
+    averaged over all left-out shapes. ``'expression'`` is symmetric. Everything is computed from
+    the centred Gram matrix, so no geometry per fold is built.
+    """
+    d2, d3, n, _ = shapes.shape
+    G, _ = _centred_gram(shapes)
+    d_mode, d_other = (d2, d3) if mode == "identity" else (d3, d2)
+    ks = list(components) if components is not None else list(range(1, d_mode))
+    kmax = max(ks)
+    errs = torch.zeros(len(ks), dtype=G.dtype)
+    count = 0
+    for out in range(d_mode):
+        keep = torch.ones(d_mode, dtype=torch.bool)
+        keep[out] = False
+        full = torch.ones(d_other, dtype=torch.bool)
+        keep_i, keep_e = (keep, full) if mode == "identity" else (full, keep)
+        train = (keep_i[:, None] & keep_e[None, :]).reshape(-1)
+        # Gram of all shapes re-centred at the training mean
+        c = train.to(G.dtype) / train.sum()
+        Gc = G @ c
+        Gt = G - Gc[:, None] - Gc[None, :] + c @ Gc
+        K4 = Gt.view(d2, d3, d2, d3)
+        _, U2 = _mode_basis(K4, 2, keep_i, keep_e)
+        _, U3 = _mode_basis(K4, 3, keep_i, keep_e)
+        Um, Uo = (U2, U3) if mode == "identity" else (U3, U2)
+        km = min(kmax, Um.shape[1])
+        for other in range(d_other):
+            test = out * d3 + other if mode == "identity" else other * d3 + out
+            proj_other = Uo @ Uo[other]  # known coefficient of the other mode, as weights over it
+            grid = torch.zeros(d2, d3, km, dtype=G.dtype)
+            if mode == "identity":
+                grid[keep] = torch.einsum("ap,f->afp", Um[:, :km], proj_other)
+            else:
+                grid[:, keep] = torch.einsum("ep,a->aep", Um[:, :km], proj_other)
+            Wb = grid.reshape(d2 * d3, km)  # model basis vectors as shape-space weights
+            GW = Gt @ Wb
+            BtB, Bty = Wb.T @ GW, GW[test]
+            for kk, k in enumerate(ks):
+                k = min(k, km)
+                coef = torch.linalg.lstsq(BtB[:k, :k], Bty[:k, None]).solution.squeeze(1)
+                resid = Gt[test, test] - 2 * coef @ Bty[:k] + coef @ BtB[:k, :k] @ coef
+                errs[kk] += (resid.clamp_min(0) / n).sqrt()
+            count += 1
+    return {"components": ks, "error": (errs / count).tolist()}
+
+
+def specificity_curve(shapes: torch.Tensor, mode: str = "identity", components: Optional[Sequence[int]] = None,
+                      samples: int = 10000, seed: int = 0) -> Dict[str, list]:
+    """Specificity error (mm) against the number of components of ``mode`` (other mode full rank).
+
+    ``samples`` random coefficient vectors are drawn from independent Gaussians fitted to the
+    training coefficients (seeded), decoded (paper eq. 2) and compared with every training shape;
+    the error is the root-mean-square per-vertex distance to the closest training shape,
+    averaged over samples. Distances are exact and computed in coefficient space.
+    """
+    d2, d3, n, _ = shapes.shape
+    G, centred = _centred_gram(shapes)
+    K4 = G.view(d2, d3, d2, d3)
+    full2, full3 = torch.ones(d2, dtype=torch.bool), torch.ones(d3, dtype=torch.bool)
+    _, U2 = _mode_basis(K4, 2, full2, full3)
+    _, U3 = _mode_basis(K4, 3, full2, full3)
+    d_mode = d2 if mode == "identity" else d3
+    ks = list(components) if components is not None else list(range(1, d_mode + 1))
+    gen = torch.Generator().manual_seed(seed)
+    errs = []
+    for k in ks:
+        A = U2[:, :k] if mode == "identity" else U2
+        B = U3 if mode == "identity" else U3[:, :k]
+        # sample s = sum_{a,e} (A w_id)_a (B w_exp)_e x_ae  (the core's definition), as shape-space weights
+        wa = A.mean(0) + A.std(0, unbiased=False) * torch.randn(samples, A.shape[1], generator=gen, dtype=G.dtype)
+        wb = B.mean(0) + B.std(0, unbiased=False) * torch.randn(samples, B.shape[1], generator=gen, dtype=G.dtype)
+        coef = torch.einsum("sa,sb->sab", wa @ A.T, wb @ B.T).reshape(samples, -1)  # [S, N]
+        ss = torch.einsum("sn,nm,sm->s", coef, G, coef)
+        st = coef @ G  # [S, N]
+        d2_all = ss[:, None] - 2 * st + torch.diagonal(G)[None, :]
+        errs.append(float((d2_all.min(1).values.clamp_min(0) / n).sqrt().mean()))
+    return {"components": ks, "error": errs}
+
+
+def model_quality(shapes: torch.Tensor, samples: int = 10000, seed: int = 0) -> Dict[str, dict]:
+    """Compactness, generalization and specificity curves for both modes."""
+    out = {"compactness": compactness_curve(shapes)}
+    out["components_for_90"] = {m: components_for(c) for m, c in out["compactness"].items()}
+    out["generalization"] = {m: generalization_curve(shapes, m) for m in ("identity", "expression")}
+    out["specificity"] = {m: specificity_curve(shapes, m, samples=samples, seed=seed)
+                          for m in ("identity", "expression")}
+    return out

@@ -1,0 +1,174 @@
+"""Multilinear (identity x expression) face model: HOSVD of the centred data tensor (paper eq. 1-2)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import DataError
+
+FORMAT_VERSION = 1
+
+
+def mode_covariances(centred: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Mode-2 and mode-3 covariances of a centred tensor.
+
+    Args:
+        centred: [d2, d3, d1] (d1 = 3n coordinates).
+    Returns:
+        D2 [d2, d2] = X(2) X(2)^T / d3 and D3 [d3, d3] = X(3) X(3)^T / d2.
+    """
+    d2, d3, _ = centred.shape
+    D2 = torch.einsum("ied,jed->ij", centred, centred) / d3
+    D3 = torch.einsum("ied,ifd->ef", centred, centred) / d2
+    return D2, D3
+
+
+def sorted_eigh(sym: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Eigen-decomposition with eigenvalues descending and a deterministic sign per eigenvector
+    (largest-magnitude entry positive), so that models are reproducible."""
+    vals, vecs = torch.linalg.eigh(sym)
+    vals, vecs = vals.flip(0), vecs.flip(1)
+    idx = vecs.abs().argmax(dim=0)
+    signs = torch.sign(vecs[idx, torch.arange(vecs.shape[1])])
+    signs[signs == 0] = 1
+    return vals.clamp_min(0), vecs * signs
+
+
+def rank_for_variance(eigenvalues: torch.Tensor, variance: float) -> int:
+    """Smallest number of components whose cumulative share of variance reaches ``variance``."""
+    total = eigenvalues.sum()
+    if total <= 0:
+        return 1
+    cum = torch.cumsum(eigenvalues, 0) / total
+    return int(torch.searchsorted(cum, torch.tensor(variance - 1e-12, dtype=cum.dtype)).item()) + 1
+
+
+class MultilinearModel(nn.Module):
+    """f(w_id, w_exp) = mean + core x2 w_id x3 w_exp.
+
+    Buffers:
+        mean [n, 3]; core [m2, m3, n, 3]; U_id [d2, m2]; U_exp [d3, m3] (training coefficients:
+        decoding (U_id[i], U_exp[e]) gives training shape (i, e) at full rank);
+        var_id [d2], var_exp [d3]: eigenvalues of the mode covariances D2, D3 (all of them, mm^2);
+        faces [F, 3].
+    """
+
+    def __init__(self, mean, core, U_id, U_exp, var_id, var_exp, faces):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(mean))
+        self.register_buffer("core", torch.as_tensor(core))
+        self.register_buffer("U_id", torch.as_tensor(U_id))
+        self.register_buffer("U_exp", torch.as_tensor(U_exp))
+        self.register_buffer("var_id", torch.as_tensor(var_id))
+        self.register_buffer("var_exp", torch.as_tensor(var_exp))
+        self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.long))
+
+    @property
+    def ranks(self) -> Tuple[int, int]:
+        return self.core.shape[0], self.core.shape[1]
+
+    @property
+    def num_vertices(self) -> int:
+        return self.mean.shape[0]
+
+    @classmethod
+    def from_tensor(cls, shapes: torch.Tensor, faces: torch.Tensor, ranks: Optional[Tuple[int, int]] = None,
+                    variance: Optional[float] = None) -> "MultilinearModel":
+        """HOSVD of the centred tensor.
+
+        Args:
+            shapes: [d2, d3, n, 3] complete data tensor.
+            faces: [F, 3] template triangles.
+            ranks: (m2, m3) components kept; or
+            variance: keep, per mode, the fewest components explaining this share (e.g. 0.95).
+            With neither, full rank (exact reproduction of the training shapes).
+        """
+        if ranks is not None and variance is not None:
+            raise ValueError("give ranks or variance, not both")
+        shapes = torch.as_tensor(shapes)
+        if shapes.ndim != 4 or shapes.shape[-1] != 3:
+            raise DataError(f"model: shapes must be [d2, d3, n, 3], got {tuple(shapes.shape)}")
+        if not torch.isfinite(shapes).all():
+            raise DataError("model: the data tensor has NaN/inf entries (complete it first)")
+        d2, d3, n, _ = shapes.shape
+        flat = shapes.reshape(d2, d3, 3 * n)
+        mean = flat.mean(dim=(0, 1))
+        centred = flat - mean
+        D2, D3 = mode_covariances(centred)
+        var_id, U2 = sorted_eigh(D2)
+        var_exp, U3 = sorted_eigh(D3)
+        if ranks is not None:
+            m2, m3 = int(ranks[0]), int(ranks[1])
+            if not (1 <= m2 <= d2 and 1 <= m3 <= d3):
+                raise ValueError(f"ranks {ranks} outside 1..{d2} x 1..{d3}")
+        elif variance is not None:
+            if not 0 < variance <= 1:
+                raise ValueError(f"variance must be in (0, 1], got {variance}")
+            m2, m3 = rank_for_variance(var_id, variance), rank_for_variance(var_exp, variance)
+        else:
+            m2, m3 = d2, d3
+        U2, U3 = U2[:, :m2], U3[:, :m3]
+        core = torch.einsum("ied,ip,eq->pqd", centred, U2, U3).reshape(m2, m3, n, 3)
+        return cls(mean.reshape(n, 3), core, U2, U3, var_id, var_exp, faces)
+
+    def forward(self, w_id: torch.Tensor, w_exp: torch.Tensor) -> torch.Tensor:
+        """Decode coefficients (paper eq. 2).
+
+        Args:
+            w_id: [B, m2] (or [m2]); w_exp: [B, m3] (or [m3]).
+        Returns:
+            [B, n, 3] shapes (or [n, 3] for unbatched input).
+        """
+        single = w_id.ndim == 1
+        w_id, w_exp = w_id.reshape(-1, self.core.shape[0]), w_exp.reshape(-1, self.core.shape[1])
+        out = self.mean + torch.einsum("pqvc,bp,bq->bvc", self.core, w_id.to(self.core.dtype),
+                                       w_exp.to(self.core.dtype))
+        return out[0] if single else out
+
+    def coefficient_distribution(self) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Mean and standard deviation of the training coefficients per component, per mode."""
+        return (self.U_id.mean(0), self.U_id.std(0, unbiased=False), self.U_exp.mean(0),
+                self.U_exp.std(0, unbiased=False))
+
+    def sample_coefficients(self, k: int, generator: Optional[torch.Generator] = None):
+        """k random coefficient pairs from independent Gaussians fitted to the training coefficients."""
+        mi, si, me, se = self.coefficient_distribution()
+        zi = torch.randn(k, mi.numel(), generator=generator, dtype=self.core.dtype)
+        ze = torch.randn(k, me.numel(), generator=generator, dtype=self.core.dtype)
+        return mi + si * zi, me + se * ze
+
+    def sample(self, k: int, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+        """[k, n, 3] random faces of the model."""
+        return self(*self.sample_coefficients(k, generator))
+
+    def save(self, path) -> None:
+        """Save as ``.npz`` with keys mean, core, U_id, U_exp, var_id, var_exp, faces, format_version."""
+        import io
+
+        from .io.atomic import atomic_write_bytes
+
+        buf = io.BytesIO()
+        np.savez(buf, format_version=FORMAT_VERSION,
+                 **{k: getattr(self, k).detach().cpu().numpy()
+                    for k in ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces")})
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path) -> "MultilinearModel":
+        path = Path(path)
+        if not path.is_file():
+            raise DataError(f"{path}: model file does not exist")
+        try:
+            z = np.load(path, allow_pickle=False)
+            arr = {k: z[k] for k in z.files}
+        except Exception as exc:
+            raise DataError(f"{path}: not a readable model .npz ({exc})") from None
+        keys = ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces")
+        absent = [k for k in keys if k not in arr]
+        if absent:
+            raise DataError(f"{path}: not a rmm_torch model (keys {absent} absent)")
+        return cls(*(torch.from_numpy(arr[k]) for k in keys))

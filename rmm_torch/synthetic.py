@@ -1,0 +1,202 @@
+"""Synthetic face databases with known ground truth.
+
+* :func:`builtin_face_model`: a small face-like surface (grid mesh) with smooth identity modes and
+  localised expression blendshapes, shipped in code so tests and the demo need no data files.
+* :func:`load_sfm`: the Surrey Face Model (``sfm_face_3448.npz``, path given by the user).
+* :func:`make_database`: draws d2 identities x d3 expressions from either model, with
+  identity-dependent expressions, then removes / permutes slots at given rates.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .database import LANDMARK_NAMES, FaceDatabase
+from .errors import DataError
+
+
+@dataclass
+class FaceModelSource:
+    """A linear shape model to draw databases from.
+
+    mean [n, 3]; identity_basis [K, n, 3] (one standard deviation per mode);
+    blendshapes [B, n, 3] additive expression offsets; faces [F, 3]; texcoords [n, 2];
+    landmark_indices [13] (canonical order of LANDMARK_NAMES).
+    """
+
+    mean: np.ndarray
+    identity_basis: np.ndarray
+    blendshapes: np.ndarray
+    faces: np.ndarray
+    texcoords: np.ndarray
+    landmark_indices: np.ndarray
+    name: str
+
+
+@dataclass
+class SyntheticDatabase:
+    """A database plus what generated it."""
+
+    database: FaceDatabase
+    truth: torch.Tensor  # [d2, d3, n, 3] true shapes in the database's (possibly permuted) labelling
+    true_permutation: torch.Tensor  # [d2, d3]: database slot (i, e) holds true expression true_permutation[i, e]
+    source: str
+
+
+def builtin_face_model(grid: int = 24, identity_modes: int = 12) -> FaceModelSource:
+    """A face-like height field on a grid x grid mesh (about 150 x 200 mm), deterministic."""
+    rng = np.random.default_rng(1234)
+    u, v = np.meshgrid(np.linspace(0, 1, grid), np.linspace(0, 1, grid), indexing="xy")
+    u, v = u.ravel(), v.ravel()
+    x, y = 150 * (u - 0.5), 200 * (v - 0.5)
+    r2 = (x / 80) ** 2 + (y / 110) ** 2
+    z = 60 * np.sqrt(np.clip(1 - r2, 0, None)) + 25 * np.exp(-(x ** 2 + (y + 5) ** 2) / (2 * 12 ** 2))
+    mean = np.stack([x, y, z], 1)
+
+    def bump(cx, cy, sx, sy):
+        return np.exp(-((x - cx) ** 2 / (2 * sx ** 2) + (y - cy) ** 2 / (2 * sy ** 2)))
+
+    basis = []
+    for k in range(identity_modes):
+        sd = 12.0 / (1 + k) ** 0.8  # decaying mode sizes (mm)
+        field = np.zeros((x.size, 3))
+        for _ in range(3):
+            cx, cy = rng.uniform(-60, 60), rng.uniform(-80, 80)
+            s = rng.uniform(20, 50)
+            field += bump(cx, cy, s, s)[:, None] * rng.normal(size=3)
+        field /= np.sqrt((field ** 2).sum(1).mean())
+        basis.append(sd * field)
+    basis[0] = 12.0 * np.stack([x / 75, np.zeros_like(x), np.zeros_like(x)], 1)  # face width
+    basis = np.stack(basis)
+
+    mouth = bump(0, -55, 30, 14)
+    jaw = np.clip((-40 - y) / 60, 0, 1) * (r2 < 1)
+    brows = bump(-25, 35, 18, 8) + bump(25, 35, 18, 8)
+    corners = bump(-28, -55, 10, 10) - bump(28, -55, 10, 10)
+    cheeks = bump(-40, -20, 18, 18) + bump(40, -20, 18, 18)
+    zeros = np.zeros_like(x)
+    blend = np.stack([
+        np.stack([zeros, -18 * jaw, -4 * jaw], 1),                          # open mouth
+        np.stack([-6 * corners, 6 * (mouth > 0.3) * np.abs(corners), 2 * cheeks], 1),  # smile
+        np.stack([zeros, 7 * brows, 2 * brows], 1),                          # brow raise
+        np.stack([8 * corners * 0.5, -3 * mouth, -3 * mouth], 1),            # mouth stretch
+        np.stack([zeros, -5 * brows, -1 * brows], 1),                        # frown
+        np.stack([zeros, zeros, 9 * mouth], 1),                              # pucker
+    ])
+    faces = []
+    for r in range(grid - 1):
+        for c in range(grid - 1):
+            a = r * grid + c
+            faces += [[a, a + 1, a + grid], [a + 1, a + grid + 1, a + grid]]
+    canonical = [(-45, 30), (-12, 30), (12, 30), (45, 30), (0, 5), (-15, -10), (15, -10), (0, -22),
+                 (-28, -55), (28, -55), (0, -48), (0, -62), (0, -92)]
+    lmk = np.array([int(np.argmin((x - cx) ** 2 + (y - cy) ** 2)) for cx, cy in canonical])
+    return FaceModelSource(mean, basis, blend, np.array(faces), np.stack([u, v], 1), lmk, "builtin")
+
+
+# canonical landmark -> (side, ibug-68 candidates); 'left' is the smaller x, as in the original example
+_IBUG_CANONICAL = [("L", (37, 46)), ("L", (40, 43)), ("R", (40, 43)), ("R", (37, 46)), (None, (31,)),
+                   ("L", (32, 36)), ("R", (32, 36)), (None, (34,)), ("L", (49, 55)), ("R", (49, 55)),
+                   (None, (52,)), (None, (58,)), (None, (9,))]
+
+
+def load_sfm(path, identity_modes: int = 63) -> FaceModelSource:
+    """The Surrey Face Model (3448 vertices) from ``sfm_face_3448.npz``."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: Surrey Face Model file does not exist")
+    try:
+        z = np.load(path)
+        mean = z["mean"].astype(np.float64)
+        n = mean.shape[0]
+        basis = z["pca_basis"].astype(np.float64).T.reshape(-1, n, 3)
+        sd = np.sqrt(z["pca_eigenvalues"].astype(np.float64))
+        blend = z["expression_blendshapes"].astype(np.float64)
+        faces = z["triangles"].astype(np.int64)
+        tex = z["texcoords"].astype(np.float64)
+        ids = dict(zip(z["ibug_landmark_ids"].tolist(), z["ibug_landmark_vertices"].tolist()))
+    except (KeyError, ValueError, OSError) as exc:
+        raise DataError(f"{path}: not a Surrey Face Model npz ({exc})") from None
+    lmk = []
+    for side, cands in _IBUG_CANONICAL:
+        verts = [ids[c] for c in cands]
+        lmk.append(verts[0] if side is None else sorted(verts, key=lambda t: mean[t, 0])[0 if side == "L" else -1])
+    k_ids = min(identity_modes, basis.shape[0])
+    return FaceModelSource(mean, basis[:k_ids] * sd[:k_ids, None, None], blend, faces, tex, np.array(lmk),
+                           f"sfm:{path.name}")
+
+
+def _removable_mask(registered: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Pick ``count`` registered slots to hide so every identity and expression keeps one."""
+    reg = registered.copy()
+    hidden = np.zeros_like(reg)
+    order = rng.permutation(reg.size)
+    for flat in order:
+        if hidden.sum() >= count:
+            break
+        i, e = divmod(int(flat), reg.shape[1])
+        if reg[i, e] and reg[i].sum() > 1 and reg[:, e].sum() > 1:
+            reg[i, e] = False
+            hidden[i, e] = True
+    return hidden
+
+
+def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed: int = 0,
+                identity_dependence: float = 1.0) -> np.ndarray:
+    """[d2, d3, n, 3] faces: identity i = mean + basis . z_i; expression 0 is neutral, expression e > 0
+    adds s_i * sum_b (T_i w_e)_b blendshape_b with per-identity scale s_i ~ 1 + 0.25 N(0,1) and
+    mixing T_i = I + 0.15 N(0,1) (both scaled by ``identity_dependence``; 0 gives purely additive
+    expressions). With expressions - 1 <= B each expression is mostly one blendshape (full rank);
+    with more, random non-negative mixtures (low-rank expression mode)."""
+    rng = np.random.default_rng(seed)
+    K, n, _ = source.identity_basis.shape
+    B = source.blendshapes.shape[0]
+    z = rng.normal(size=(identities, K))
+    ids = source.mean + np.einsum("ik,kvc->ivc", z, source.identity_basis)
+    W = np.zeros((expressions, B))
+    for e in range(1, expressions):
+        if expressions - 1 <= B:
+            W[e, (e - 1) % B] = 1.0
+            W[e] += 0.15 * np.abs(rng.normal(size=B))
+        else:
+            W[e] = rng.dirichlet(np.full(B, 0.5)) * rng.uniform(1.0, 2.0)
+    scale = 1 + identity_dependence * 0.25 * rng.normal(size=identities)
+    mix = np.eye(B) + identity_dependence * 0.15 * rng.normal(size=(identities, B, B))
+    weights = scale[:, None, None] * np.einsum("ibc,ec->ieb", mix, W)
+    return ids[:, None] + np.einsum("ieb,bvc->ievc", weights, source.blendshapes)
+
+
+def make_database(source: Optional[FaceModelSource] = None, identities: int = 10, expressions: int = 5,
+                  missing_rate: float = 0.0, permuted_rate: float = 0.0, seed: int = 0,
+                  identity_dependence: float = 1.0) -> SyntheticDatabase:
+    """A database with known truth: ``missing_rate`` of the slots hidden (every identity and
+    expression keeps a registered shape), ``permuted_rate`` of the identities with randomly
+    permuted expression labels."""
+    source = source or builtin_face_model()
+    rng = np.random.default_rng(seed + 7919)
+    truth = draw_tensor(source, identities, expressions, seed, identity_dependence)
+    perm = np.tile(np.arange(expressions), (identities, 1))
+    n_perm = int(round(permuted_rate * identities))
+    for i in rng.choice(identities, size=n_perm, replace=False):
+        p = rng.permutation(expressions)
+        while expressions > 1 and (p == np.arange(expressions)).all():
+            p = rng.permutation(expressions)
+        perm[i] = p
+    labelled = np.take_along_axis(truth, perm[:, :, None, None], axis=1)
+    hidden = _removable_mask(np.ones((identities, expressions), bool),
+                             int(round(missing_rate * identities * expressions)), rng)
+    shapes = labelled.copy()
+    shapes[hidden] = np.nan
+    names = [[f"Id_{i + 1}_Exp{e + 1}.off" for e in range(expressions)] for i in range(identities)]
+    db = FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(~hidden), torch.from_numpy(source.faces),
+                      landmark_indices=torch.from_numpy(source.landmark_indices),
+                      texcoords=torch.from_numpy(source.texcoords), names=names,
+                      source=f"synthetic[{source.name}, {identities}x{expressions}, seed {seed}]")
+    return SyntheticDatabase(db, torch.from_numpy(labelled), torch.from_numpy(perm), source.name)
+
+
+assert len(_IBUG_CANONICAL) == len(LANDMARK_NAMES)
