@@ -199,8 +199,9 @@ class ValidationReport:
 class SelfValidator:
     """k-fold hide-and-complete validation of linear estimators on one database."""
 
-    def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0):
+    def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0, margin: float = 0.05):
         self.db = db
+        self.margin = margin
         d2, d3, n, _ = db.shapes.shape
         self.n = n
         self.obs_flat, self.gram = registered_gram(db)
@@ -288,4 +289,6 @@ class SelfValidator:
                     if e < err - 1e-9:
                         a, b, err, improved = na, nb, e, True
                         break
-        return Estimator("interaction", (grid2[a], grid3[b])) if err < best_err else best
+        # The interaction must clear a margin over the additive fit: with few folds the validated
+        # errors are noisy, and the simpler model is the safer choice on a near tie.
+        return Estimator("interaction", (grid2[a], grid3[b])) if err < (1 - self.margin) * best_err else best

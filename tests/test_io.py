@@ -1,0 +1,70 @@
+import numpy as np
+import pytest
+import torch
+
+from rmm_torch import DataError, FaceDatabase
+from rmm_torch.io import atomic_directory, read_mesh, write_reference_layout
+
+from conftest import EXAMPLE, needs_example
+
+
+@needs_example
+def test_reference_example_reads_exactly():
+    db = FaceDatabase.from_reference_layout(EXAMPLE)
+    assert tuple(db.shapes.shape) == (4, 3, 5996, 3)
+    unregistered = {db.names[i][e] for i, e in (~db.registered).nonzero().tolist()}
+    assert unregistered == {"Id_1_Exp2.off", "Id_2_Exp3.off", "Id_4_Exp2.off"}
+    assert db.missing.sum() == 2 and db.corrupt.sum() == 1
+    scan = db.scans[(3, 1)]
+    assert scan.vertices.shape == (4704, 3)
+    assert scan.landmarks.shape == (13, 3) and int(scan.present_landmarks.sum()) == 12
+    assert not scan.present_landmarks[0]  # "Outer left eye corner" lies in the hole
+    raw = np.loadtxt(EXAMPLE / "Id_3_Exp2.off", skiprows=2, max_rows=5996)
+    assert np.array_equal(db.shapes[2, 1].numpy(), raw)
+    assert db.landmark_indices.tolist()[:3] == [3973, 2319, 4889]
+    assert db.texcoords.shape == (5996, 2)
+
+
+def _layout(tmp_path, small_db, crlf=False):
+    db = small_db.database
+    write_reference_layout(tmp_path / "db", small_db.truth, db.faces, db.names)
+    coll = tmp_path / "db" / "FileCollection.txt"
+    if crlf:
+        coll.write_bytes(coll.read_text().replace("\n", " # comment\r\n").encode())
+    return tmp_path / "db"
+
+
+def test_layout_round_trip_with_crlf_and_missing(tmp_path, small_db):
+    root = _layout(tmp_path, small_db, crlf=True)
+    (root / small_db.database.names[1][2]).unlink()
+    db = FaceDatabase.from_reference_layout(root)
+    assert not db.registered[1, 2] and int(db.registered.sum()) == 23
+    assert torch.allclose(db.shapes[db.registered], small_db.truth[db.registered], atol=1e-6)
+
+
+def test_atomic_directory_leaves_nothing_on_error(tmp_path):
+    target = tmp_path / "out"
+    with pytest.raises(RuntimeError):
+        with atomic_directory(target) as tmp:
+            (tmp / "a.txt").write_text("x")
+            raise RuntimeError("boom")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_manifest_and_npz_round_trip(tmp_path, small_db):
+    from rmm_torch.io import write_mesh
+
+    db = small_db.database
+    rows = ["identity,expression,shape,scan,landmarks"]
+    for i in range(db.num_identities):
+        for e in range(db.num_expressions):
+            if db.registered[i, e]:
+                write_mesh(tmp_path / f"s{i}_{e}.obj", db.shapes[i, e].numpy(), db.faces.numpy())
+                rows.append(f"p{i},x{e},s{i}_{e}.obj,,")
+    (tmp_path / "m.csv").write_text("\n".join(rows) + "\n")
+    got = FaceDatabase.from_manifest(tmp_path / "m.csv")
+    assert torch.equal(got.registered, db.registered)
+    assert torch.allclose(got.shapes[got.registered], db.shapes[db.registered])
+    got.save_npz(tmp_path / "db.npz")
+    again = FaceDatabase.from_npz(tmp_path / "db.npz")
+    assert torch.equal(again.shapes[again.registered], got.shapes[got.registered]) and again.names == got.names

@@ -1,0 +1,81 @@
+import torch
+
+from rmm_torch import baselines
+from rmm_torch.completion import Estimator, SelfValidator, complete
+from rmm_torch.metrics import completion_errors
+from rmm_torch.synthetic import make_database
+from rmm_torch.trainer import RMMConfig, RMMTrainer
+
+
+def low_rank_db(d2=8, d3=6, n=30, missing=0.2, seed=0):
+    """Synthetic tensor of known multilinear rank (2, 2) around a mean, with missing slots."""
+    g = torch.Generator().manual_seed(seed)
+    U2, U3 = torch.randn(d2, 2, generator=g), torch.randn(d3, 2, generator=g)
+    core = torch.randn(2, 2, n * 3, generator=g) * 15
+    mean = torch.randn(n * 3, generator=g) * 60
+    X = (mean + torch.einsum("pqd,ip,eq->ied", core, U2, U3)).reshape(d2, d3, n, 3)
+    syn = make_database(None, d2, d3, missing_rate=missing, seed=seed)  # only for its mask
+    reg = syn.database.registered
+    from rmm_torch import FaceDatabase
+    faces = torch.tensor([[k, k + 1, k + 2] for k in range(n - 2)])
+    db = FaceDatabase(torch.where(reg[:, :, None, None], X, torch.nan), reg, faces)
+    return db, X
+
+
+def test_paper_rmm_beats_avs_on_low_rank_and_keeps_registered():
+    db, X = low_rank_db()
+    res = RMMTrainer(RMMConfig.paper(outer_iterations=3, energy_scale="gradient")).fit(db)
+    e_rmm = completion_errors(res.shapes, X, db.missing)["median"]
+    e_avs = completion_errors(baselines.avs(db), X, db.missing)["median"]
+    assert e_rmm < 0.7 * e_avs
+    assert torch.equal(res.shapes[db.registered], db.shapes[db.registered])
+    assert len(res.history) == 3 and res.history[-1]["E_C"] <= res.history[0]["E_C"] + 1e-9
+
+
+def test_fixed_seed_reproduces_exactly():
+    db, _ = low_rank_db(seed=4)
+    cfg = RMMConfig.paper(outer_iterations=2, energy_scale="gradient", seed=7)
+    a = RMMTrainer(cfg).fit(db).shapes
+    b = RMMTrainer(cfg).fit(db).shapes
+    assert torch.equal(a, b)
+
+
+def test_default_estimator_beats_baselines_on_multilinear_data():
+    db, X = low_rank_db(d2=12, d3=8, missing=0.2, seed=2)
+    res = RMMTrainer(RMMConfig()).fit(db)
+    e_def = completion_errors(res.shapes, X, db.missing)["median"]
+    for base in (baselines.avs, baselines.additive):
+        assert e_def < 0.5 * completion_errors(base(db), X, db.missing)["median"]
+    assert res.validation is not None and res.validation.estimated_median_error > 0
+    assert torch.equal(res.shapes[db.registered], db.shapes[db.registered])
+
+
+def test_additive_estimator_exact_on_additive_data():
+    syn = make_database(None, 8, 5, missing_rate=0.25, seed=1, identity_dependence=0.0)
+    # builtin expressions are additive when identity_dependence=0: x_ie = id_i + expr_e
+    est = complete(syn.database, Estimator("additive"))
+    assert completion_errors(est, syn.truth, syn.database.missing)["median"] < 1e-8
+
+
+def test_self_validation_never_reads_hidden_shapes():
+    db, _ = low_rank_db(seed=5)
+    sv = SelfValidator(db, folds=3, seed=1)
+    est = Estimator("interaction", (2, 2))
+    errs = sv.vertex_errors(est)
+    for k, hide in enumerate(sv.folds):
+        blind = db.with_registered(db.registered & ~hide)  # hidden values replaced by NaN
+        pred = complete(blind, est)
+        assert torch.isfinite(pred[hide]).all()
+        truth = db.shapes[hide]
+        direct = (pred[hide] - truth).norm(dim=-1)
+        start = sum(int(f.sum()) for f in sv.folds[:k])
+        assert torch.allclose(errs[start:start + int(hide.sum())], direct, atol=1e-8)
+
+
+def test_config_rejects_unavailable_features():
+    import pytest
+
+    with pytest.raises(NotImplementedError):
+        RMMTrainer(RMMConfig(relabel=True))
+    with pytest.raises(ValueError):
+        RMMTrainer(RMMConfig(completion="magic"))
