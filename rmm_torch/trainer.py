@@ -260,8 +260,7 @@ class RMMTrainer:
 
         Why the scaling: E_C's gradient per coordinate is ~1e-5 (eigenvalues ~1e4-1e5 mm^2), so with
         torch's defaults (tolerance_grad=1e-7, tolerance_change=1e-9, first step lr * |g|) L-BFGS
-        stops or crawls near the start, and the paper's 50 evaluations move the shape by far less
-        than a millimetre. With ``energy_scale="gradient"`` the objective is divided by the max-norm
+        stops or crawls near the start. With ``energy_scale="gradient"`` the objective is divided by the max-norm
         of its initial gradient (a constant per shape, so the minimiser is unchanged) and the
         tolerances are zero, so the first step is ~1 mm and the evaluation budget is what stops it.
         The best evaluated point is kept (as VNL's L-BFGS-B does).
