@@ -135,11 +135,15 @@ def registered_gram(db: FaceDatabase) -> Tuple[torch.Tensor, torch.Tensor]:
     return flat, flat @ flat.T
 
 
-def complete(db: FaceDatabase, estimator: Estimator) -> torch.Tensor:
-    """Complete every unregistered slot with a linear estimator; [d2, d3, n, 3], registered slots unchanged."""
+def complete(db: FaceDatabase, estimator: Estimator, gram: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Complete every unregistered slot with a linear estimator; [d2, d3, n, 3], registered slots unchanged.
+
+    ``gram``: the registered shapes' Gram matrix from :func:`registered_gram`, if already computed.
+    """
     d2, d3, n, _ = db.shapes.shape
     obs_flat = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)]
-    _, gram = registered_gram(db)
+    if gram is None:
+        _, gram = registered_gram(db)
     W = estimator.weights(db.registered, gram)
     out = (W @ obs_flat).reshape(d2, d3, n, 3)
     out[db.registered] = db.shapes[db.registered]
@@ -214,7 +218,6 @@ class SelfValidator:
         keep = self.db.registered & ~hide
         kept_idx = self.obs_index[keep]
         W = est.weights(keep, self.gram[kept_idx][:, kept_idx])
-        d3 = hide.shape[1]
         hidden_slots = hide.reshape(-1).nonzero().squeeze(1)
         return W[hidden_slots], kept_idx, self.obs_index[hide]
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import List, Optional, Tuple
 
 import torch
@@ -28,7 +28,6 @@ from . import baselines
 from .completion import Estimator, SelfValidator, ValidationReport, complete
 from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
-from .errors import DataError
 from .model import MultilinearModel
 
 log = logging.getLogger(__name__)
@@ -153,9 +152,6 @@ class DataTensor(nn.Module):
         out[~self.registered] = self.unknown
         return out
 
-    def index_of(self, i: int, e: int) -> int:
-        return int(((self.unknown_slots[:, 0] == i) & (self.unknown_slots[:, 1] == e)).nonzero()[0, 0])
-
 
 class RMMTrainer:
     """Complete a :class:`FaceDatabase` and learn its multilinear model. Stateless between fits."""
@@ -203,15 +199,16 @@ class RMMTrainer:
             return baselines.additive(db), "additive", None
         if cfg.completion == "halrtc":
             return baselines.halrtc(db), "halrtc", None
+        gram = None
         if cfg.completion == "interaction":
             est = Estimator("interaction", tuple(cfg.ranks))
         else:
             validator = SelfValidator(db, cfg.validation_folds, cfg.validation_fraction, cfg.seed)
             report = validator.choose()
-            est = report.chosen
+            est, gram = report.chosen, validator.gram
             log.info("self-validation: chose %s, estimated median completion error %.2f mm (%d folds)",
                      est, report.estimated_median_error, report.folds)
-        return complete(db, est), str(est), report
+        return complete(db, est, gram), str(est), report
 
     def _writer(self):
         if not self.config.log_dir:

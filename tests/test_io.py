@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from rmm_torch import DataError, FaceDatabase
-from rmm_torch.io import atomic_directory, read_mesh, write_reference_layout
+from rmm_torch import FaceDatabase
+from rmm_torch.io import atomic_directory, write_reference_layout
 
 from conftest import EXAMPLE, needs_example
 

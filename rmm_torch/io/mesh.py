@@ -103,8 +103,6 @@ def read_mesh(path) -> Tuple[np.ndarray, np.ndarray]:
             _check_polygons_off(path, declared)
         raise DataError(f"{path}: file declares {declared} faces but {faces.shape[0]} triangles were read "
                         "(polygon faces or a truncated file; only triangle meshes are supported)")
-    if ext == ".off" and faces.shape[0]:
-        _check_polygons_off(path, faces.shape[0])
     if not np.isfinite(vertices).all():
         bad = int(np.flatnonzero(~np.isfinite(vertices).all(axis=1))[0])
         raise DataError(f"{path}: vertex {bad} has a NaN or inf coordinate")
