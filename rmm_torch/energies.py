@@ -97,11 +97,13 @@ class GramCache:
 class ShapeCompactness:
     """E_C as a function of one shape y = x_(i, j), all other shapes fixed.
 
-    With the shape's slot zeroed out, the mode covariances are the fixed part plus terms that
-    depend on y only through 2(d2 + d3) + 1 inner products <v, y> and |y|^2 (one row/column of
-    each Gram block and the rank-one mean shift). Construction costs O(d1 (d2 + d3) + N^2);
-    each evaluation O(d1 (d2 + d3)) plus two small log-dets, independent of N. Differentiable
-    in y (autograd gives the exact gradient of paper eq. 4 including the mean's dependence).
+    With the shape's slot zeroed out, D2 and D3 are *affine* in q = (V y, |y|^2): V [m, d1] holds
+    the 2 (d2 + d3) - 4 independent vectors whose inner products with y move one row/column of
+    each Gram block and the rank-one mean shift. The affine maps D_m = C_m + T_m q are built once
+    (O(d1 (d2 + d3) + N^2)); an evaluation is then two [m, d1] mat-vecs plus two small Cholesky
+    factorisations, O(d1 (d2 + d3)) independent of N. ``__call__`` is differentiable in y (autograd
+    gives the exact gradient of paper eq. 4, including the mean's dependence on y);
+    :meth:`value_and_grad` is the same gradient in closed form.
     """
 
     def __init__(self, cache: GramCache, i: int, j: int, delta2: float = DELTA, delta3: float = DELTA):
@@ -115,12 +117,9 @@ class ShapeCompactness:
         G0[k, :] = 0
         G0[:, k] = 0
         G4 = G0.view(d2, d3, d2, d3)
-        self.D2_raw0 = torch.einsum("aebe->ab", G4) / d3
-        self.D3_raw0 = torch.einsum("iaib->ab", G4) / d2
+        D2_raw0 = torch.einsum("aebe->ab", G4) / d3
+        D3_raw0 = torch.einsum("iaib->ab", G4) / d2
         row_sums = G0.sum(1).view(d2, d3)
-        self.aS = row_sums.sum(1)  # <A0_a, S0>
-        self.bS = row_sums.sum(0)  # <B0_e, S0>
-        self.SS = G0.sum()
         grid = cache.X.view(d2, d3, -1)
         col = grid[:, j].clone()
         col[i] = 0
@@ -131,29 +130,70 @@ class ShapeCompactness:
         B0 = cache.B.clone()
         B0[j] -= xk
         S0 = cache.S - xk
-        self.V = torch.cat([col, row, A0, B0, S0[None]], dim=0)  # [2 d2 + 2 d3 + 1, d1]
-        self.onehot_i = torch.zeros(d2, dtype=xk.dtype, device=xk.device)
-        self.onehot_i[i] = 1
-        self.onehot_j = torch.zeros(d3, dtype=xk.dtype, device=xk.device)
-        self.onehot_j[j] = 1
+        # A0_i = sum(row), B0_j = sum(col) and S0 = sum(A0) are redundant: only the 2 (d2 + d3) - 3
+        # independent vectors are stored, and the mat-vecs (memory-bound) shrink accordingly
+        A0 = torch.cat([A0[:i], A0[i + 1:]])
+        B0 = torch.cat([B0[:j], B0[j + 1:]])
+        col = torch.cat([col[:i], col[i + 1:]])
+        row = torch.cat([row[:j], row[j + 1:]])
+        self.V = torch.cat([col, row, A0, B0], dim=0).contiguous()  # [2 (d2 + d3) - 4, d1]
+        self.VT = self.V.T.contiguous()
+        m = 2 * (d2 + d3) + 2  # full q = (p [2 (d2 + d3) + 1], |y|^2)
+        # constant part (q = 0) and linear part (constants zeroed, evaluated on the unit vectors)
+        zero = torch.zeros(m, dtype=xk.dtype, device=xk.device)
+        self.C2, self.C3 = self._affine(zero, D2_raw0, D3_raw0, row_sums.sum(1), row_sums.sum(0), G0.sum())
+        eye = torch.eye(m, dtype=xk.dtype, device=xk.device)
+        T2, T3 = self._affine(eye, torch.zeros_like(D2_raw0), torch.zeros_like(D3_raw0),
+                              torch.zeros(d2, dtype=xk.dtype, device=xk.device),
+                              torch.zeros(d3, dtype=xk.dtype, device=xk.device), 0.0)
+        # fold the expansion p -> q into the maps: D2.flatten() = C2.flatten() + p @ T2
+        expand = self._expand(torch.eye(m - 5, dtype=xk.dtype, device=xk.device))  # [m - 5, m]
+        self.T2 = (expand @ T2.reshape(m, d2 * d2)).contiguous()
+        self.T3 = (expand @ T3.reshape(m, d3 * d3)).contiguous()
+        self.C2_reg = self.C2 + delta2 * torch.eye(d2, dtype=xk.dtype, device=xk.device)
+        self.C3_reg = self.C3 + delta3 * torch.eye(d3, dtype=xk.dtype, device=xk.device)
+
+    def _affine(self, q, D2_raw0, D3_raw0, aS, bS, SS):
+        """D2 [..., d2, d2], D3 [..., d3, d3] from q [..., m] = (p, |y|^2) and the fixed sums."""
+        d2, d3, N, i, j = self.d2, self.d3, self.N, self.i, self.j
+        c_col, c_row = q[..., :d2], q[..., d2:d2 + d3]
+        pa, pb = q[..., d2 + d3:2 * d2 + d3], q[..., 2 * d2 + d3:2 * d2 + 2 * d3]
+        ps, yy = q[..., -2:-1], q[..., -1:]
+        ui = torch.zeros(d2, dtype=q.dtype, device=q.device)
+        ui[i] = 1
+        uj = torch.zeros(d3, dtype=q.dtype, device=q.device)
+        uj[j] = 1
+        r2 = (aS + pa + ui * (ps + yy)) / N
+        r3 = (bS + pb + uj * (ps + yy)) / N
+        mm = ((SS + 2 * ps + yy) / N ** 2)[..., None]
+
+        def block(raw, u, c, r, d_other):
+            uc = u[:, None] * c[..., None, :]
+            return (raw + (uc + uc.transpose(-1, -2) + yy[..., None] * torch.outer(u, u)) / d_other
+                    - (r[..., :, None] + r[..., None, :]) / d_other + mm)
+
+        return block(D2_raw0, ui, c_col, r2, d3), block(D3_raw0, uj, c_row, r3, d2)
+
+    def _expand(self, p: torch.Tensor) -> torch.Tensor:
+        """Full q [..., m] from p [..., m - 5] = (stored inner products, |y|^2): the redundant ones
+        re-summed, the slot's own zero. Linear; used once to fold itself into the affine maps."""
+        d2, d3, i, j = self.d2, self.d3, self.i, self.j
+        col, row = p[..., :d2 - 1], p[..., d2 - 1:d2 + d3 - 2]
+        a0, b0, yy = p[..., d2 + d3 - 2:2 * d2 + d3 - 3], p[..., 2 * d2 + d3 - 3:-1], p[..., -1:]
+        zero = torch.zeros_like(yy)
+        pa = torch.cat([a0[..., :i], row.sum(-1, keepdim=True), a0[..., i:]], -1)
+        return torch.cat([col[..., :i], zero, col[..., i:], row[..., :j], zero, row[..., j:], pa,
+                          b0[..., :j], col.sum(-1, keepdim=True), b0[..., j:], pa.sum(-1, keepdim=True), yy], -1)
+
+    def _inner(self, y: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(p [m - 5] = (V yc, |yc|^2), yc [d1]) with yc = y - reference."""
+        yc = y.reshape(-1) - self.reference
+        return torch.cat([self.V @ yc, (yc @ yc).reshape(1)]), yc
 
     def covariances(self, y: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """(D2 [d2, d2], D3 [d3, d3]) with shape (i, j) = y ([d1] or [n, 3])."""
-        d2, d3, N = self.d2, self.d3, self.N
-        yc = y.reshape(-1) - self.reference
-        p = self.V @ yc
-        c_col, c_row = p[:d2], p[d2:d2 + d3]
-        pa, pb, ps = p[d2 + d3:2 * d2 + d3], p[2 * d2 + d3:2 * d2 + 2 * d3], p[-1]
-        yy = yc @ yc
-        ui, uj = self.onehot_i, self.onehot_j
-        D2 = self.D2_raw0 + (torch.outer(ui, c_col) + torch.outer(c_col, ui) + yy * torch.outer(ui, ui)) / d3
-        D3 = self.D3_raw0 + (torch.outer(uj, c_row) + torch.outer(c_row, uj) + yy * torch.outer(uj, uj)) / d2
-        r2 = (self.aS + pa + ui * (ps + yy)) / N
-        r3 = (self.bS + pb + uj * (ps + yy)) / N
-        mm = (self.SS + 2 * ps + yy) / N ** 2
-        D2 = D2 - (r2[:, None] + r2[None, :]) / d3 + mm
-        D3 = D3 - (r3[:, None] + r3[None, :]) / d2 + mm
-        return D2, D3
+        q, _ = self._inner(y)
+        return self.C2 + (q @ self.T2).view(self.d2, self.d2), self.C3 + (q @ self.T3).view(self.d3, self.d3)
 
     def __call__(self, y: torch.Tensor) -> torch.Tensor:
         return compactness_from_covariances(*self.covariances(y), self.delta2, self.delta3)
@@ -162,30 +202,16 @@ class ShapeCompactness:
     def value_and_grad(self, y: torch.Tensor) -> Tuple[float, torch.Tensor]:
         """E_C and its analytic gradient (same shape as y), without autograd (the L-BFGS hot path).
 
-        dE/dD_m = (D_m + delta I)^-1 / d_m, chained through the inner products p = V y and |y|^2:
-        two [2 d2 + 2 d3 + 1, d1] mat-vecs per evaluation.
+        dE/dD_m = (D_m + delta I)^-1 / d_m, pulled back through the affine maps to p and then
+        through p = (V y, |y|^2): two [m - 6, d1] mat-vecs per evaluation.
         """
-        d2, d3, N = self.d2, self.d3, self.N
-        i, j = self.i, self.j
-        D2, D3 = self.covariances(y)
-        I2 = torch.eye(d2, dtype=D2.dtype, device=D2.device)
-        I3 = torch.eye(d3, dtype=D3.dtype, device=D3.device)
-        L2 = torch.linalg.cholesky(D2 + self.delta2 * I2)
-        L3 = torch.linalg.cholesky(D3 + self.delta3 * I3)
+        d2, d3 = self.d2, self.d3
+        q, yc = self._inner(y)
+        L2 = torch.linalg.cholesky(self.C2_reg + (q @ self.T2).view(d2, d2))
+        L3 = torch.linalg.cholesky(self.C3_reg + (q @ self.T3).view(d3, d3))
         value = 2 * torch.log(torch.diagonal(L2)).sum() / d2 + 2 * torch.log(torch.diagonal(L3)).sum() / d3
-        S2 = torch.cholesky_inverse(L2) / d2
-        S3 = torch.cholesky_inverse(L3) / d3
-        g_col = 2 * S2[i] / d3
-        g_row = 2 * S3[j] / d2
-        g_r2 = -2 * S2.sum(1) / d3
-        g_r3 = -2 * S3.sum(1) / d2
-        g_mm = S2.sum() + S3.sum()
-        g_pa, g_pb = g_r2 / N, g_r3 / N
-        g_ps = (g_r2[i] + g_r3[j]) / N + 2 * g_mm / N ** 2
-        g_yy = S2[i, i] / d3 + S3[j, j] / d2 + (g_r2[i] + g_r3[j]) / N + g_mm / N ** 2
-        g_p = torch.cat([g_col, g_row, g_pa, g_pb, g_ps[None]])
-        yc = y.reshape(-1) - self.reference
-        grad = self.V.T @ g_p + 2 * g_yy * yc
+        g_q = self.T2 @ (torch.cholesky_inverse(L2).reshape(-1) / d2) + self.T3 @ (torch.cholesky_inverse(L3).reshape(-1) / d3)
+        grad = torch.addmv(2 * g_q[-1] * yc, self.VT, g_q[:-1])
         return float(value), grad.reshape(y.shape)
 
 

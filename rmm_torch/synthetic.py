@@ -146,12 +146,26 @@ def _removable_mask(registered: np.ndarray, count: int, rng: np.random.Generator
 
 
 def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed: int = 0,
-                identity_dependence: float = 1.0) -> np.ndarray:
-    """[d2, d3, n, 3] faces: identity i = mean + basis . z_i; expression 0 is neutral, expression e > 0
-    adds s_i * sum_b (T_i w_e)_b blendshape_b with per-identity scale s_i ~ 1 + 0.25 N(0,1) and
-    mixing T_i = I + 0.15 N(0,1) (both scaled by ``identity_dependence``; 0 gives purely additive
-    expressions). With expressions - 1 <= B each expression is mostly one blendshape (full rank);
-    with more, random non-negative mixtures (low-rank expression mode)."""
+                identity_dependence: float = 1.0, performance_noise: float = 0.0,
+                modulating_modes: int = 4) -> np.ndarray:
+    """[d2, d3, n, 3] faces with identity-dependent expressions.
+
+    Identity i = mean + basis . z_i (z_i ~ N(0, I)). Expression 0 is neutral; expression e > 0 adds
+    sum_b (M_i w_e)_b blendshape_b, where w_e [B] is the expression's blendshape mix and M_i [B, B]
+    is identity i's way of performing expressions:
+
+    - **identity-driven** (``identity_dependence``): M_i = (1 + 0.25 a z_i0)(I + 0.15 a sum_k z_ik A_k)
+      over the first ``modulating_modes`` identity coefficients, A_k fixed random [B, B] matrices,
+      a = identity_dependence. This is the multilinear assumption (expression deformation a
+      function of the identity's shape): the identity x expression interaction has low rank.
+    - **performance** (``performance_noise`` p): M_i += 0.15 p R_ie with R_ie ~ N(0, 1) drawn per
+      shape (how one person happened to pose one expression): unpredictable from any other shape,
+      it is a floor no completion method can go below.
+
+    ``identity_dependence=0, performance_noise=0`` gives purely additive expressions. With
+    expressions - 1 <= B each expression is mostly one blendshape (full-rank expression mode);
+    with more, random non-negative mixtures (low-rank expression mode).
+    """
     rng = np.random.default_rng(seed)
     K, n, _ = source.identity_basis.shape
     B = source.blendshapes.shape[0]
@@ -164,21 +178,26 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
             W[e] += 0.15 * np.abs(rng.normal(size=B))
         else:
             W[e] = rng.dirichlet(np.full(B, 0.5)) * rng.uniform(1.0, 2.0)
-    scale = 1 + identity_dependence * 0.25 * rng.normal(size=identities)
-    mix = np.eye(B) + identity_dependence * 0.15 * rng.normal(size=(identities, B, B))
-    weights = scale[:, None, None] * np.einsum("ibc,ec->ieb", mix, W)
+    k_mod = min(modulating_modes, K)
+    A = rng.normal(size=(k_mod, B, B))
+    a = identity_dependence
+    scale = 1 + a * 0.25 * np.tanh(z[:, 0])
+    mix = np.eye(B) + a * 0.15 * np.einsum("ik,kbc->ibc", np.tanh(z[:, :k_mod]), A) / np.sqrt(k_mod)
+    M = scale[:, None, None, None] * np.broadcast_to(mix[:, None], (identities, expressions, B, B))
+    M = M + performance_noise * 0.15 * rng.normal(size=(identities, expressions, B, B))
+    weights = np.einsum("iebc,ec->ieb", M, W)
     return ids[:, None] + np.einsum("ieb,bvc->ievc", weights, source.blendshapes)
 
 
 def make_database(source: Optional[FaceModelSource] = None, identities: int = 10, expressions: int = 5,
                   missing_rate: float = 0.0, permuted_rate: float = 0.0, seed: int = 0,
-                  identity_dependence: float = 1.0) -> SyntheticDatabase:
+                  identity_dependence: float = 1.0, performance_noise: float = 0.0) -> SyntheticDatabase:
     """A database with known truth: ``missing_rate`` of the slots hidden (every identity and
     expression keeps a registered shape), ``permuted_rate`` of the identities with randomly
     permuted expression labels."""
     source = source or builtin_face_model()
     rng = np.random.default_rng(seed + 7919)
-    truth = draw_tensor(source, identities, expressions, seed, identity_dependence)
+    truth = draw_tensor(source, identities, expressions, seed, identity_dependence, performance_noise)
     perm = np.tile(np.arange(expressions), (identities, 1))
     n_perm = int(round(permuted_rate * identities))
     for i in rng.choice(identities, size=n_perm, replace=False):

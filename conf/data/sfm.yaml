@@ -5,4 +5,5 @@ identities: 50
 expressions: 7
 missing_rate: 0.1
 identity_dependence: 1.0
+performance_noise: 0.25
 seed: 0

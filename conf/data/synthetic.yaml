@@ -4,4 +4,5 @@ identities: 12
 expressions: 6
 missing_rate: 0.2
 identity_dependence: 1.0
+performance_noise: 0.25
 seed: 0

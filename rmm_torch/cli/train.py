@@ -41,7 +41,8 @@ def load_data(data: DictConfig):
 
     source = builtin_face_model() if kind == "synthetic" else load_sfm(data.path)
     syn = make_database(source, data.identities, data.expressions, missing_rate=data.missing_rate,
-                        seed=data.seed, identity_dependence=data.identity_dependence)
+                        seed=data.seed, identity_dependence=data.identity_dependence,
+                        performance_noise=data.performance_noise)
     return syn.database, syn.truth
 
 
