@@ -11,7 +11,7 @@ per-sample or per-fold geometry is built (the cost is O(d1 N^2) once plus small 
 """
 from __future__ import annotations
 
-from typing import Dict, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -176,3 +176,22 @@ def model_quality(shapes: torch.Tensor, samples: int = 10000, seed: int = 0) -> 
     out["specificity"] = {m: specificity_curve(shapes, m, samples=samples, seed=seed)
                           for m in ("identity", "expression")}
     return out
+
+
+def valid_region_mask(valid: Dict[Tuple[int, int], torch.Tensor], d2: int, d3: int, n: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(slots bool [d2, d3], vertex mask bool [d2, d3, n]) from per-slot valid regions {(i, e): bool [n]}
+    (paper Fig. 4: where the scan of a corrupt slot can be trusted)."""
+    slots = torch.zeros(d2, d3, dtype=torch.bool)
+    mask = torch.zeros(d2, d3, n, dtype=torch.bool)
+    for (i, e), m in valid.items():
+        slots[i, e] = True
+        mask[i, e] = m
+    return slots, mask
+
+
+def valid_region_errors(estimate: torch.Tensor, truth: torch.Tensor,
+                        valid: Dict[Tuple[int, int], torch.Tensor]) -> Dict[str, float]:
+    """:func:`completion_errors` of the corrupt slots in ``valid``, restricted to their valid regions."""
+    d2, d3, n, _ = truth.shape
+    slots, mask = valid_region_mask(valid, d2, d3, n)
+    return completion_errors(estimate, truth, slots, mask)

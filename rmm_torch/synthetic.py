@@ -4,18 +4,19 @@
   localised expression blendshapes, shipped in code so tests and the demo need no data files.
 * :func:`load_sfm`: the Surrey Face Model (``sfm_face_3448.npz``, path given by the user).
 * :func:`make_database`: draws d2 identities x d3 expressions from either model, with
-  identity-dependent expressions, then removes / permutes slots at given rates.
+  identity-dependent expressions, then removes / corrupts / permutes slots at given rates.
+* :func:`simulate_scan`: a corrupt scan of a known shape (resampled, occluded, noisy, misaligned).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 import torch
 
-from .database import LANDMARK_NAMES, FaceDatabase
+from .database import LANDMARK_NAMES, FaceDatabase, Scan
 from .errors import DataError
 
 
@@ -45,6 +46,7 @@ class SyntheticDatabase:
     truth: torch.Tensor  # [d2, d3, n, 3] true shapes in the database's (possibly permuted) labelling
     true_permutation: torch.Tensor  # [d2, d3]: database slot (i, e) holds true expression true_permutation[i, e]
     source: str
+    valid: Dict[Tuple[int, int], torch.Tensor] = field(default_factory=dict)  # corrupt slot -> bool [n] valid region
 
 
 def builtin_face_model(grid: int = 24, identity_modes: int = 12) -> FaceModelSource:
@@ -191,10 +193,12 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
 
 def make_database(source: Optional[FaceModelSource] = None, identities: int = 10, expressions: int = 5,
                   missing_rate: float = 0.0, permuted_rate: float = 0.0, seed: int = 0,
-                  identity_dependence: float = 1.0, performance_noise: float = 0.0) -> SyntheticDatabase:
-    """A database with known truth: ``missing_rate`` of the slots hidden (every identity and
-    expression keeps a registered shape), ``permuted_rate`` of the identities with randomly
-    permuted expression labels."""
+                  identity_dependence: float = 1.0, performance_noise: float = 0.0,
+                  corrupt_rate: float = 0.0) -> SyntheticDatabase:
+    """A database with known truth: ``missing_rate`` of the slots hidden, ``corrupt_rate`` of them
+    replaced by simulated scans (:func:`simulate_scan`; every identity and expression keeps a
+    registered shape), ``permuted_rate`` of the identities with randomly permuted expression labels.
+    ``valid`` holds each corrupt slot's valid region."""
     source = source or builtin_face_model()
     rng = np.random.default_rng(seed + 7919)
     truth = draw_tensor(source, identities, expressions, seed, identity_dependence, performance_noise)
@@ -206,16 +210,101 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
             p = rng.permutation(expressions)
         perm[i] = p
     labelled = np.take_along_axis(truth, perm[:, :, None, None], axis=1)
-    hidden = _removable_mask(np.ones((identities, expressions), bool),
-                             int(round(missing_rate * identities * expressions)), rng)
+    n_missing = int(round(missing_rate * identities * expressions))
+    n_corrupt = int(round(corrupt_rate * identities * expressions))
+    unknown = _removable_mask(np.ones((identities, expressions), bool), n_missing + n_corrupt, rng)
+    flat = np.flatnonzero(unknown)
+    corrupt = np.zeros_like(unknown)
+    corrupt.flat[rng.permutation(flat)[:n_corrupt]] = True
     shapes = labelled.copy()
-    shapes[hidden] = np.nan
+    shapes[unknown] = np.nan
     names = [[f"Id_{i + 1}_Exp{e + 1}.off" for e in range(expressions)] for i in range(identities)]
-    db = FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(~hidden), torch.from_numpy(source.faces),
-                      landmark_indices=torch.from_numpy(source.landmark_indices),
+    scans, valid = {}, {}
+    for i, e in zip(*np.nonzero(corrupt)):
+        scan, mask = simulate_scan(labelled[i, e], source.faces, source.landmark_indices, rng,
+                                   name=f"Id_{i + 1}_Exp{e + 1}_scan.off")
+        scans[(int(i), int(e))], valid[(int(i), int(e))] = scan, torch.from_numpy(mask)
+    db = FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(~unknown), torch.from_numpy(source.faces),
+                      scans=scans, landmark_indices=torch.from_numpy(source.landmark_indices),
                       texcoords=torch.from_numpy(source.texcoords), names=names,
                       source=f"synthetic[{source.name}, {identities}x{expressions}, seed {seed}]")
-    return SyntheticDatabase(db, torch.from_numpy(labelled), torch.from_numpy(perm), source.name)
+    return SyntheticDatabase(db, torch.from_numpy(labelled), torch.from_numpy(perm), source.name, valid)
+
+
+def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    a = np.deg2rad(degrees)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.ndarray, rng: np.random.Generator,
+                  name: str = "scan", occluder: Optional[str] = None, density: float = 2.0,
+                  noise: float = 0.3, outlier_rate: float = 0.01, rotation_deg: float = 3.0,
+                  translation: float = 3.0, landmark_noise: float = 1.0) -> Tuple[Scan, np.ndarray]:
+    """A corrupt scan of ``shape`` [n, 3] (y up, z towards the viewer) and its valid region.
+
+    The surface is resampled (area-weighted random points, ``density`` x n of them, so there is
+    no vertex correspondence), an occluder (``hand``: a disc over the mouth/cheek, ``hair``: a band
+    over the forehead, ``glasses``: a band over the eyes, ``none``; random among the first three if None) removes the face behind
+    it and puts a sheet 10-20 mm in front of it, points get Gaussian noise (``noise`` mm) and
+    ``outlier_rate`` of them spikes of 5-20 mm, and the whole scan is moved by a small rigid
+    motion. Landmarks: the template landmarks, moved, with ``landmark_noise`` mm noise, NaN where
+    occluded. Returns (Scan, valid [n] bool: template vertices not occluded and within
+    max(2 mm, median template edge) of clean scan data, where the scan can be trusted).
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(shape, np.float64)
+    f = np.asarray(faces, np.int64)
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    m = max(int(density * len(v)), 16)
+    pick = rng.choice(len(f), size=m, p=area / area.sum())
+    r1, r2 = rng.random(m), rng.random(m)
+    s1 = np.sqrt(r1)
+    pts = (1 - s1)[:, None] * tri[pick, 0] + (s1 * (1 - r2))[:, None] * tri[pick, 1] + (s1 * r2)[:, None] * tri[pick, 2]
+    lmk = v[landmark_indices]
+    lo, hi = v.min(0), v.max(0)
+    kind = occluder or rng.choice(["hand", "hair", "glasses"])
+    eyes_y = lmk[:4, 1].mean()
+    if kind == "hand":
+        centre = lmk[rng.choice([8, 9, 10])] + rng.normal(scale=5.0, size=3)
+        radius = rng.uniform(22.0, 32.0)
+        inside = lambda p: np.linalg.norm((p - centre)[:, :2], axis=1) < radius  # noqa: E731
+    elif kind == "hair":
+        top = hi[1] - rng.uniform(0.15, 0.25) * (hi[1] - lo[1])
+        inside = lambda p: p[:, 1] > top  # noqa: E731
+    elif kind == "none":
+        inside = lambda p: np.zeros(len(p), dtype=bool)  # noqa: E731
+    elif kind == "glasses":
+        half = rng.uniform(8.0, 12.0)
+        inside = lambda p: np.abs(p[:, 1] - eyes_y) < half  # noqa: E731
+    else:
+        raise ValueError(f"unknown occluder '{kind}'")
+    hidden_pts = inside(pts)
+    face_pts = pts[~hidden_pts] + rng.normal(scale=noise, size=(int((~hidden_pts).sum()), 3))
+    clean = face_pts.copy()
+    sheet = pts[hidden_pts].copy()
+    if len(sheet):  # the occluder: a flat sheet in front of the hidden part of the face
+        sheet[:, 2] = sheet[:, 2].max() + rng.uniform(10.0, 20.0)
+    sheet += rng.normal(scale=noise, size=sheet.shape)
+    out = np.concatenate([face_pts, sheet])
+    spikes = rng.random(len(out)) < outlier_rate
+    out[spikes] += rng.choice([-1.0, 1.0], size=(int(spikes.sum()), 1)) * rng.uniform(5, 20, size=(int(spikes.sum()), 1)) \
+        * np.array([0.0, 0.0, 1.0])
+    R = _random_rotation(rng, rotation_deg)
+    t = rng.normal(scale=translation / np.sqrt(3), size=3)
+    centre_v = v.mean(0)
+    move = lambda p: (p - centre_v) @ R.T + centre_v + t  # noqa: E731
+    landmarks = move(lmk) + rng.normal(scale=landmark_noise, size=lmk.shape)
+    landmarks[inside(lmk)] = np.nan
+    d, _ = cKDTree(clean).query(v) if len(clean) else (np.full(len(v), np.inf), None)
+    edges = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)
+    valid = (~inside(v)) & (d < max(2.0, float(np.median(edges))))
+    scan = Scan(torch.from_numpy(move(out)), None, torch.from_numpy(landmarks), name)
+    return scan, valid
 
 
 assert len(_IBUG_CANONICAL) == len(LANDMARK_NAMES)

@@ -5,21 +5,25 @@ Pipeline of :meth:`RMMTrainer.fit`:
 1. **Initial estimate** of every unregistered slot. Default (``completion="auto"``): the
    self-validated additive + multilinear-interaction estimator (:mod:`rmm_torch.completion`);
    ``"rmm"`` reproduces the paper: AVS (eq. 8) followed by the shape-wise pass below.
-2. **Shape-wise pass** (paper Algorithm 1) when ``refine_missing`` (or ``completion="rmm"``):
-   ``outer_iterations`` times, in a fresh seeded random order, each missing shape minimises
-   E_C + w_R E_R^1 over its 3n coordinates with ``torch.optim.LBFGS``, written back at once.
-3. **Model**: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
+2. **Scans** of corrupt slots: normals and kd-tree once, a landmark similarity transform from the
+   initial estimate's template landmarks to the scan's (:mod:`rmm_torch.scans`).
+3. **Shape-wise pass** (paper Algorithm 1), ``outer_iterations`` times in a fresh seeded random
+   order, each shape written back at once:
+   - corrupt slots (always, when ``use_scans``): ICP refinement of the slot's transform, then
+     min E_C + w_D E_D + w_R E_R^1 over its 3n coordinates with ``torch.optim.LBFGS``;
+   - missing slots when ``refine_missing`` (or ``completion="rmm"``): min E_C + w_R E_R^1.
+   E_R's reference is the initial estimate.
+4. **Model**: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
 
-Corrupt scans (E_D), relabelling and vertex-correspondence optimisation are not implemented in
-this version: corrupt slots are completed like missing ones (a warning says so), and asking for
-``relabel`` or ``vertex_correspondence`` raises ``NotImplementedError``.
+Relabelling and vertex-correspondence optimisation are not implemented in this version: asking
+for ``relabel`` or ``vertex_correspondence`` raises ``NotImplementedError``.
 """
 from __future__ import annotations
 
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import nn
@@ -28,7 +32,9 @@ from . import baselines
 from .completion import Estimator, SelfValidator, ValidationReport, complete
 from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
+from .errors import DataError
 from .model import MultilinearModel
+from .scans import DataTerm, PreparedScan, Similarity, icp, landmark_alignment, overlap
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +54,14 @@ class RMMConfig:
         refine_missing: run the shape-wise E_C + w_R E_R pass on missing shapes after the initial
             estimate (always on for ``completion="rmm"``).
         outer_iterations: M of Algorithm 1 (original code 10, paper 15).
-        w_reg: w_R of E_R^1 for missing shapes (paper and code: 20).
-        w_data: w_D of E_D for corrupt scans (code 0.002; unused until corrupt scans are supported).
+        w_reg: w_R of E_R^1 (paper and code: 20).
+        w_compactness: weight of E_C in the shape-wise pass (paper: 1).
+        w_data: w_D of E_D for corrupt scans (original code: 0.002).
+        use_scans: use the corrupt slots' scans (E_D); False completes those slots like missing ones.
+        rho: E_D truncation radius and ICP rejection distance (mm).
+        icp_iterations: fixed ICP count before each corrupt-shape optimisation (original: 20).
+        min_overlap: a scan whose share of template vertices within ``rho`` (after alignment) is
+            below this is not used (warning; the slot is completed as missing).
         delta: delta_2 = delta_3 of E_C.
         lbfgs_max_eval: function evaluations per shape (original: 50).
         lbfgs_history: L-BFGS memory (original: 5).
@@ -68,7 +80,12 @@ class RMMConfig:
     refine_missing: bool = False
     outer_iterations: int = 10
     w_reg: float = 20.0
+    w_compactness: float = 1.0
     w_data: float = 0.002
+    use_scans: bool = True
+    rho: float = 5.0
+    icp_iterations: int = 20
+    min_overlap: float = 0.2
     delta: float = 0.01
     lbfgs_max_eval: int = 50
     lbfgs_history: int = 5
@@ -119,6 +136,8 @@ class RMMResult:
     history: per outer iteration, energies and timings.
     validation: self-validation report (estimated completion error) when it ran.
     estimator: name of the initial estimator used.
+    transforms: per used corrupt slot (i, e), the final model -> scan similarity.
+    data_energy: per used corrupt slot, E_D (without w_D, mm^2) of the final shape.
     """
 
     shapes: torch.Tensor
@@ -127,6 +146,8 @@ class RMMResult:
     history: List[dict] = field(default_factory=list)
     validation: Optional[ValidationReport] = None
     estimator: str = ""
+    transforms: Dict[Tuple[int, int], Similarity] = field(default_factory=dict)  # model -> scan, per corrupt slot
+    data_energy: Dict[Tuple[int, int], float] = field(default_factory=dict)
 
 
 class DataTensor(nn.Module):
@@ -164,17 +185,21 @@ class RMMTrainer:
     def fit(self, db: FaceDatabase) -> RMMResult:
         cfg = self.config
         t0 = time.perf_counter()
-        if db.corrupt.any():
-            log.warning("%s: %d corrupt scans are not used in this version; their slots are completed like "
-                        "missing shapes", db.source, int(db.corrupt.sum()))
         db = db.to(torch.float64)
+        if db.corrupt.any() and not cfg.use_scans:
+            log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
+                     int(db.corrupt.sum()))
         initial, estimator, report = self._initial_estimate(db)
         history: List[dict] = []
         writer = self._writer()
-        shapes = initial
+        scans = self._prepare_scans(db, initial) if cfg.use_scans and db.corrupt.any() else {}
         refine = cfg.completion == "rmm" or cfg.refine_missing
-        if refine and cfg.outer_iterations > 0 and db.unknown.any():
-            shapes = self._shape_wise(db, initial, history, writer)
+        slots = [tuple(s) for s in (~db.registered).nonzero().tolist()
+                 if (refine and not db.corrupt[s[0], s[1]]) or tuple(s) in scans]
+        shapes = initial
+        data_energy: Dict[Tuple[int, int], float] = {}
+        if cfg.outer_iterations > 0 and slots:
+            shapes = self._shape_wise(db, initial, slots, scans, history, writer, data_energy)
         shapes = shapes.to(cfg.device)
         shapes[db.registered.to(cfg.device)] = db.shapes.to(cfg.device)[db.registered.to(cfg.device)]
         model = MultilinearModel.from_tensor(shapes.to(torch.float64).cpu(), db.faces)
@@ -185,7 +210,8 @@ class RMMTrainer:
             writer.flush()
             writer.close()
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimator)
-        return RMMResult(shapes.cpu(), perm, model, history, report, estimator)
+        return RMMResult(shapes.cpu(), perm, model, history, report, estimator,
+                         {k: v[1] for k, v in scans.items()}, data_energy)
 
     # ------------------------------------------------------------------ steps
     def _initial_estimate(self, db: FaceDatabase) -> Tuple[torch.Tensor, str, Optional[ValidationReport]]:
@@ -217,43 +243,85 @@ class RMMTrainer:
 
         return SummaryWriter(self.config.log_dir)
 
-    def _shape_wise(self, db: FaceDatabase, initial: torch.Tensor, history: List[dict], writer) -> torch.Tensor:
-        """Algorithm 1 on the unregistered slots (E_C + w_R E_R^1, AVS/initial estimate as reference)."""
+    def _prepare_scans(self, db: FaceDatabase, initial: torch.Tensor) -> Dict[Tuple[int, int], list]:
+        """Per corrupt slot [PreparedScan, Similarity]: landmark alignment of the initial estimate,
+        one ICP, and the overlap check (a scan that does not overlap the face is not used)."""
+        cfg = self.config
+        if db.landmark_indices is None:
+            raise DataError(f"{db.source}: corrupt scans need template landmark indices to be aligned")
+        out = {}
+        for (i, e), scan in sorted(db.scans.items()):
+            slot = db.slot_name(i, e)
+            prepared = PreparedScan(scan)
+            v = initial[i, e].reshape(-1, 3)
+            transform = landmark_alignment(prepared, v[db.landmark_indices], slot)
+            transform, _ = icp(prepared, v, transform, cfg.icp_iterations, cfg.rho)
+            share = overlap(prepared, v, transform, cfg.rho)
+            if share < cfg.min_overlap:
+                log.warning("%s (%s): only %.0f%% of the template lies within %.1f mm of the scan after alignment; "
+                            "the scan is not used and the slot is completed as missing", slot, scan.name,
+                            100 * share, cfg.rho)
+                continue
+            out[(i, e)] = [prepared, transform]
+        return out
+
+    def _shape_wise(self, db: FaceDatabase, initial: torch.Tensor, slots: List[Tuple[int, int]], scans: dict,
+                    history: List[dict], writer, data_energy: Dict[Tuple[int, int], float]) -> torch.Tensor:
+        """Algorithm 1 on ``slots``: E_C + w_R E_R^1 (+ w_D E_D for corrupt slots with a scan),
+        the initial estimate as E_R's reference."""
         cfg = self.config
         dev, dt = torch.device(cfg.device), cfg.torch_dtype
         d2, d3, n, _ = db.shapes.shape
         data = DataTensor(initial.to(dev, dt), db.registered.to(dev), db.corrupt.to(dev))
         operator = bilaplacian_operator(db.faces, n, dtype=dt, device=dev)
         reference = initial.to(dev, dt).reshape(d2, d3, n, 3)
-        ref_lap = {tuple(s): torch.sparse.mm(operator, reference[s[0], s[1]]) for s in data.unknown_slots.tolist()}
+        ref_lap = {s: torch.sparse.mm(operator, reference[s[0], s[1]]) for s in slots}
+        unknown_index = {tuple(s): k for k, s in enumerate(data.unknown_slots.tolist())}
         cache = GramCache(data.tensor().detach())
         smooth = Smoothness(operator)
         gen = torch.Generator().manual_seed(cfg.seed)
-        slots = data.unknown_slots.tolist()
         for it in range(cfg.outer_iterations):
             t_it = time.perf_counter()
             order = torch.randperm(len(slots), generator=gen).tolist()
-            e_r_total = 0.0
+            e_r_total, e_d = 0.0, {}
             for k in order:
                 i, e = slots[k]
-                y, e_r = self._optimise_shape(cache, i, e, smooth, ref_lap[(i, e)])
+                term = None
+                if (i, e) in scans:
+                    prepared, transform = scans[(i, e)]
+                    current = cache.shape(i, e).reshape(-1, 3)
+                    transform, ok = icp(prepared, current, transform, cfg.icp_iterations, cfg.rho)
+                    if not ok:
+                        log.warning("%s: ICP failed in iteration %d; keeping the previous transform",
+                                    db.slot_name(i, e), it + 1)
+                    scans[(i, e)][1] = transform
+                    term = DataTerm(prepared, transform, cfg.rho)
+                y, e_r = self._optimise_shape(cache, i, e, smooth, ref_lap[(i, e)], term)
                 cache.update(i, e, y)
                 with torch.no_grad():
-                    data.unknown[k] = y.reshape(-1)
+                    data.unknown[unknown_index[(i, e)]] = y.reshape(-1)
                 e_r_total += e_r
+                if term is not None:
+                    e_d[(i, e)] = term.value_and_grad(y.reshape(-1, 3))[0]
+            data_energy.update(e_d)
             e_c = float(compactness(cache.data(), cfg.delta, cfg.delta))
             rec = {"iteration": it + 1, "E_C": e_c, "E_R_mean": e_r_total / max(len(slots), 1),
                    "seconds": time.perf_counter() - t_it}
+            if e_d:
+                rec["E_D_mean"] = sum(e_d.values()) / len(e_d)
             history.append(rec)
-            log.info("outer iteration %d/%d: E_C %.5f, mean E_R %.4g (%.1f s)", it + 1, cfg.outer_iterations,
-                     e_c, rec["E_R_mean"], rec["seconds"])
+            log.info("outer iteration %d/%d: E_C %.5f, mean E_R %.4g%s (%.1f s)", it + 1, cfg.outer_iterations,
+                     e_c, rec["E_R_mean"], f", mean E_D {rec['E_D_mean']:.4g}" if e_d else "", rec["seconds"])
             if writer is not None:
-                writer.add_scalar("energy/E_C", e_c, it + 1)
-                writer.add_scalar("energy/E_R_mean", rec["E_R_mean"], it + 1)
+                for key in ("E_C", "E_R_mean", "E_D_mean"):
+                    if key in rec:
+                        writer.add_scalar(f"energy/{key}", rec[key], it + 1)
         return data.tensor().detach().reshape(d2, d3, n, 3)
 
-    def _optimise_shape(self, cache: GramCache, i: int, e: int, smooth: Smoothness, ref_lap) -> Tuple[torch.Tensor, float]:
-        """One missing shape: min E_C + w_R E_R^1 with torch.optim.LBFGS, warm-started at its estimate.
+    def _optimise_shape(self, cache: GramCache, i: int, e: int, smooth: Smoothness, ref_lap,
+                        data_term: Optional[DataTerm] = None) -> Tuple[torch.Tensor, float]:
+        """One shape: min E_C + w_R E_R^1 (+ w_D E_D with ``data_term``) with torch.optim.LBFGS,
+        warm-started at its current estimate.
 
         Why the scaling: E_C's gradient per coordinate is ~1e-5 (eigenvalues ~1e4-1e5 mm^2), so with
         torch's defaults (tolerance_grad=1e-7, tolerance_change=1e-9, first step lr * |g|) L-BFGS
@@ -270,7 +338,11 @@ class RMMTrainer:
         def energy(v):
             ec, gc = fc.value_and_grad(v)
             er, gr = smooth.value_and_grad(v, ref_lap)
-            return ec + cfg.w_reg * er, gc + cfg.w_reg * gr
+            value, grad = cfg.w_compactness * ec + cfg.w_reg * er, cfg.w_compactness * gc + cfg.w_reg * gr
+            if data_term is not None:
+                ed, gd = data_term.value_and_grad(v)
+                value, grad = value + cfg.w_data * ed, grad + cfg.w_data * gd
+            return value, grad
 
         scale = 1.0
         if cfg.energy_scale == "gradient":

@@ -66,6 +66,10 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
         metrics["self_validation"] = result.validation.as_dict()
     if result.history:
         metrics["history"] = result.history
+    if result.transforms:
+        metrics["corrupt_scans"] = {db.slot_name(i, e): {"E_D_mm2": result.data_energy.get((i, e)),
+                                                         "model_to_scan": result.transforms[(i, e)].as_dict()}
+                                    for (i, e) in sorted(result.transforms)}
     if truth is not None:
         metrics["completion_error_mm"] = completion_errors(shapes, truth, ~db.registered)
     return metrics

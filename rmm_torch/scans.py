@@ -1,0 +1,230 @@
+"""Corrupt scans: preparation, landmark similarity alignment, ICP and the data term E_D (paper eq. 5).
+
+All transforms map *model* coordinates to *scan* coordinates, y = s R v + t; the scan itself is
+never moved. Distances and the truncation radius are in scan units (mm).
+
+Cost per E_D evaluation: one exact kd-tree query of the n model vertices into the scan
+(``scipy.spatial.cKDTree``, O(n log m)) plus O(n) arithmetic.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .database import Scan
+from .errors import DataError
+
+log = logging.getLogger(__name__)
+
+RHO = 5.0  #: truncation radius of E_D and ICP rejection distance (mm), rmm-spec section 3
+ICP_ITERATIONS = 20  #: fixed ICP count (rmm-spec section 3.3)
+
+
+# ---------------------------------------------------------------------------------- transforms
+@dataclass
+class Similarity:
+    """y = s R x + t (model -> scan). ``R`` [3, 3] float64, ``t`` [3]."""
+
+    s: float
+    R: torch.Tensor
+    t: torch.Tensor
+
+    @classmethod
+    def identity(cls, dtype=torch.float64) -> "Similarity":
+        return cls(1.0, torch.eye(3, dtype=dtype), torch.zeros(3, dtype=dtype))
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., 3] model -> scan coordinates."""
+        return self.s * x @ self.R.T + self.t
+
+    def inverse_apply(self, y: torch.Tensor) -> torch.Tensor:
+        """[..., 3] scan -> model coordinates."""
+        return (y - self.t) @ self.R / self.s
+
+    def then(self, other: "Similarity") -> "Similarity":
+        """The transform x -> other(self(x))."""
+        return Similarity(other.s * self.s, other.R @ self.R, other.s * self.t @ other.R.T + other.t)
+
+    def as_dict(self) -> dict:
+        return {"scale": self.s, "rotation": self.R.tolist(), "translation": self.t.tolist()}
+
+
+def fit_similarity(source: torch.Tensor, target: torch.Tensor, scale: bool = True) -> Similarity:
+    """Least-squares s, R, t with target ~ s R source + t (Umeyama 1991; reflections excluded).
+
+    The original tool uses s = RMS(target) / RMS(source), which is biased when the point sets do
+    not match exactly; the Umeyama scale is the least-squares optimum. Raises ``ValueError`` on
+    fewer than 3 points or a degenerate (collinear) source.
+    """
+    source = source.to(torch.float64)
+    target = target.to(torch.float64)
+    if source.shape[0] < 3:
+        raise ValueError(f"{source.shape[0]} point pairs, at least 3 are needed")
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    a, b = source - mu_s, target - mu_t
+    var_s = float((a * a).sum()) / a.shape[0]
+    sv = torch.linalg.svdvals(a)
+    if var_s <= 0 or float(sv[1]) <= 1e-9 * float(sv[0]):
+        raise ValueError("the points are collinear or coincide")
+    cov = b.T @ a / a.shape[0]
+    U, S, Vh = torch.linalg.svd(cov)
+    D = torch.ones(3, dtype=torch.float64)
+    if float(torch.linalg.det(U) * torch.linalg.det(Vh)) < 0:
+        D[2] = -1
+    R = U @ torch.diag(D) @ Vh
+    s = float((S * D).sum()) / var_s if scale else 1.0
+    t = mu_t - s * mu_s @ R.T
+    return Similarity(s, R, t)
+
+
+# ---------------------------------------------------------------------------------- scans
+def vertex_normals(vertices: np.ndarray, faces: Optional[np.ndarray] = None, k: int = 12) -> np.ndarray:
+    """Unit normals [m, 3] of a scan (sign arbitrary: E_D and ICP only use the normal's line).
+
+    With faces: per incident face (e1 x e2) / (|e1|^2 |e2|^2), e1, e2 the edges leaving the vertex
+    (Max 1999, as the original). Without faces, or at vertices no face touches: the normal of the
+    least-squares plane through the k nearest neighbours.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    normals = np.zeros_like(v)
+    if faces is not None and len(faces):
+        f = np.asarray(faces, dtype=np.int64)
+        for c in range(3):
+            p, q, r = f[:, c], f[:, (c + 1) % 3], f[:, (c + 2) % 3]
+            e1, e2 = v[q] - v[p], v[r] - v[p]
+            w = np.cross(e1, e2) / np.maximum((e1 * e1).sum(1) * (e2 * e2).sum(1), 1e-300)[:, None]
+            np.add.at(normals, p, w)
+    length = np.linalg.norm(normals, axis=1)
+    bad = length <= 1e-12
+    if bad.any():
+        kk = min(k, len(v))
+        _, idx = cKDTree(v).query(v[bad], k=kk)
+        nb = v[np.atleast_2d(idx)] - v[np.atleast_2d(idx)].mean(1, keepdims=True)
+        _, _, vt = np.linalg.svd(nb, full_matrices=False)
+        normals[bad] = vt[:, -1]
+        length = np.linalg.norm(normals, axis=1)
+    return normals / np.maximum(length, 1e-300)[:, None]
+
+
+class PreparedScan:
+    """A scan with its normals and kd-tree, built once (rmm-spec section 3.1)."""
+
+    def __init__(self, scan: Scan):
+        self.name = scan.name
+        self.vertices = scan.vertices.to(torch.float64)
+        v = self.vertices.numpy()
+        faces = scan.faces.numpy() if scan.faces is not None else None
+        self.normals = torch.from_numpy(vertex_normals(v, faces))
+        self.tree = cKDTree(v)
+        self.landmarks = scan.landmarks
+
+    def nearest(self, points: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(distance [k], index [k]) of the nearest scan vertex of each point [k, 3] (exact)."""
+        d, idx = self.tree.query(points.detach().cpu().numpy(), k=1)
+        return torch.from_numpy(d), torch.from_numpy(idx.astype(np.int64))
+
+
+def landmark_alignment(scan: PreparedScan, model_landmarks: torch.Tensor, slot: str) -> Similarity:
+    """Similarity from the template landmarks of the current estimate [L, 3] to the scan's
+    present landmarks (absent ones skipped). Fewer than 3 usable landmarks -> ``DataError``."""
+    if scan.landmarks is None:
+        raise DataError(f"{slot} ({scan.name}): the scan has no landmarks; at least 3 are needed to align it")
+    present = torch.isfinite(scan.landmarks).all(1)
+    if int(present.sum()) < 3:
+        raise DataError(f"{slot} ({scan.name}): {int(present.sum())} usable landmarks, at least 3 are needed")
+    try:
+        return fit_similarity(model_landmarks[present], scan.landmarks[present], scale=True)
+    except ValueError as exc:
+        raise DataError(f"{slot} ({scan.name}): cannot align the landmarks ({exc})") from None
+
+
+def overlap(scan: PreparedScan, vertices: torch.Tensor, transform: Similarity, rho: float = RHO) -> float:
+    """Share of the model vertices [n, 3] within ``rho`` of the scan after ``transform``."""
+    d, _ = scan.nearest(transform.apply(vertices))
+    return float((d <= rho).double().mean())
+
+
+def icp(scan: PreparedScan, vertices: torch.Tensor, transform: Similarity, iterations: int = ICP_ITERATIONS,
+        reject: float = RHO) -> Tuple[Similarity, bool]:
+    """Rigid point-to-plane ICP refinement of ``transform`` (rmm-spec section 3.3).
+
+    Each of the fixed ``iterations``: nearest scan vertex of every mapped model vertex, pairs
+    farther than ``reject`` dropped, targets = projections onto the neighbours' tangent planes, a
+    rigid (no scale) Procrustes increment composed into the transform. Returns (transform, ok);
+    on failure (fewer than 3 pairs, degenerate) the input transform comes back with ok False.
+    """
+    current = transform
+    for _ in range(iterations):
+        y = current.apply(vertices)
+        d, idx = scan.nearest(y)
+        # index with explicit long tensors: boolean-mask indexing costs milliseconds here
+        keep = torch.from_numpy(np.flatnonzero(d.numpy() <= reject))
+        if keep.numel() < 3:
+            return transform, False
+        near = idx.index_select(0, keep)
+        q, m = scan.vertices.index_select(0, near), scan.normals.index_select(0, near)
+        yk = y.index_select(0, keep)
+        targets = yk - ((yk - q) * m).sum(1, keepdim=True) * m
+        try:
+            step = fit_similarity(yk, targets, scale=False)
+        except ValueError:
+            return transform, False
+        current = current.then(step)
+    return current, True
+
+
+# ---------------------------------------------------------------------------------- E_D
+def point_to_plane_energy(vertices: torch.Tensor, closest: torch.Tensor, normals: torch.Tensor,
+                          factors: torch.Tensor, transform: Similarity) -> torch.Tensor:
+    """E_D / w_D = (1/n) sum_k |c_k r_k|^2 with frozen correspondences (differentiable in vertices).
+
+    r_k = (1/s) R^T ((y_k - q_k) . m_k) m_k, y_k = s R v_k + t: the point-to-plane residual mapped
+    back to model units; c_k the frozen truncation factors.
+    """
+    y = transform.apply(vertices.reshape(-1, 3))
+    rho = ((y - closest) * normals).sum(1, keepdim=True) * normals
+    r = factors[:, None] * (rho @ transform.R) / transform.s
+    return (r * r).sum() / y.shape[0]
+
+
+class DataTerm:
+    """E_D of one corrupt slot (paper eq. 5, rmm-spec section 3.4), without the weight w_D.
+
+    At each evaluation the nearest scan vertex of every mapped model vertex is found on detached
+    coordinates; the residual is point-to-plane. Truncation: where the point-to-point distance
+    d_k exceeds s rho, the residual is scaled by c_k = s rho / d_k, so each vertex costs at most
+    rho^2. Unlike the original (which pulls truncated vertices with the force of the scaled
+    residual, 2 r_k), c_k is treated as a constant of the energy and the gradient is exact for
+    it, 2 c_k r_k: a far outlier pulls ever less (robust), and value and gradient agree (a
+    gradient check with frozen correspondences passes).
+    """
+
+    def __init__(self, scan: PreparedScan, transform: Similarity, rho: float = RHO):
+        self.scan, self.transform, self.rho = scan, transform, rho
+
+    def correspondences(self, vertices: torch.Tensor):
+        """(closest [n, 3], normals [n, 3], factors [n]) for the current vertices [n, 3]."""
+        y = self.transform.apply(vertices.detach().reshape(-1, 3))
+        d, idx = self.scan.nearest(y)
+        cap = self.transform.s * self.rho
+        factors = torch.where(d > cap, cap / d.clamp_min(1e-300), torch.ones_like(d))
+        return self.scan.vertices.index_select(0, idx), self.scan.normals.index_select(0, idx), factors
+
+    @torch.no_grad()
+    def value_and_grad(self, vertices: torch.Tensor) -> Tuple[float, torch.Tensor]:
+        v = vertices.reshape(-1, 3)
+        q, m, c = self.correspondences(v)
+        T = self.transform
+        y = T.apply(v)
+        r = c[:, None] * ((((y - q) * m).sum(1, keepdim=True) * m) @ T.R) / T.s
+        n = v.shape[0]
+        return float((r * r).sum()) / n, (2.0 / n * c[:, None] * r).reshape(vertices.shape)
+
+    def inlier_share(self, vertices: torch.Tensor) -> float:
+        d, _ = self.scan.nearest(self.transform.apply(vertices.detach().reshape(-1, 3)))
+        return float((d <= self.transform.s * self.rho).double().mean())

@@ -1,0 +1,127 @@
+"""Corrupt-scan benchmark (paper section 5.2 protocol, partial) on Surrey-model databases.
+
+    python scripts/bench_corrupt.py --sfm ../shared/data/sfm_face_3448.npz --out bench_out
+
+Per set and corrupt rate, slots are replaced by simulated scans (rmm_torch.synthetic.simulate_scan:
+resampled, occluded by a hand/hair/glasses sheet, 0.3 mm noise, 1 % spikes, 3 deg / 3 mm
+misalignment, noisy landmarks absent where occluded). Methods, each scored by the median
+per-vertex error in the scans' valid regions (mm):
+
+    avs        AVS (scans ignored)
+    ignored    rmm_torch's default completion with the scans ignored (RMMConfig(use_scans=False))
+    default    rmm_torch's default: that completion, then the shape-wise corrupt pass
+               (ICP + E_C + w_D E_D + w_R E_R per corrupt slot)
+    rmm        the paper: AVS, then the shape-wise pass (RMMConfig.paper())
+
+HaLRTC+MM (issue #4) is not implemented yet. Writes corrupt.csv, corrupt.png (median vs rate) and
+corrupt_cumulative.png (cumulative per-vertex error at the first rate, paper Fig. 7).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import time
+from pathlib import Path
+
+import torch
+
+from rmm_torch import RMMConfig, RMMTrainer, baselines
+from rmm_torch.metrics import valid_region_mask, vertex_distances
+from rmm_torch.synthetic import load_sfm, make_database
+
+METHODS = ("avs", "ignored", "default", "rmm")
+
+
+def run(name, db, seed, iterations):
+    t = time.perf_counter()
+    if name == "avs":
+        shapes = baselines.avs(db)
+    elif name == "ignored":
+        shapes = RMMTrainer(RMMConfig(use_scans=False, seed=seed)).fit(db).shapes
+    elif name == "default":
+        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations)).fit(db).shapes
+    elif name == "rmm":
+        shapes = RMMTrainer(RMMConfig.paper(seed=seed, outer_iterations=iterations)).fit(db).shapes
+    else:
+        raise ValueError(name)
+    return shapes.reshape(db.shapes.shape), time.perf_counter() - t
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sfm", required=True)
+    ap.add_argument("--out", default="bench_out")
+    ap.add_argument("--sets", default="50x7,30x17")
+    ap.add_argument("--rates", default="0.01,0.05,0.1,0.25,0.5")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--iterations", type=int, default=10, help="outer iterations of the shape-wise pass")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--performance-noise", type=float, default=0.25)
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    source = load_sfm(args.sfm)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    methods = args.methods.split(",")
+    rows, curves = [], {}
+    print(f"{'set':>6} {'corr%':>5} " + " ".join(f"{m:>15}" for m in methods), flush=True)
+    for spec in args.sets.split(","):
+        d2, d3 = (int(v) for v in spec.split("x"))
+        for rate in (float(r) for r in args.rates.split(",")):
+            syn = make_database(source, d2, d3, corrupt_rate=rate, seed=args.seed,
+                                performance_noise=args.performance_noise)
+            slots, mask = valid_region_mask(syn.valid, d2, d3, syn.truth.shape[2])
+            cells = []
+            for m in methods:
+                shapes, seconds = run(m, syn.database, args.seed, args.iterations)
+                dist = vertex_distances(shapes, syn.truth)[mask]
+                rows.append(dict(set=spec, rate=rate, corrupt=int(slots.sum()), method=m,
+                                 median_mm=float(dist.median()), seconds=seconds))
+                curves.setdefault((spec, rate), {})[m] = dist.sort().values
+                cells.append(f"{float(dist.median()):7.3f} ({seconds:5.1f}s)")
+            print(f"{spec:>6} {100 * rate:5.0f} " + " ".join(f"{c:>15}" for c in cells), flush=True)
+    with open(out / "corrupt.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    plot(rows, curves, methods, out)
+    print(f"wrote {out / 'corrupt.csv'}, {out / 'corrupt.png'}, {out / 'corrupt_cumulative.png'}")
+
+
+def plot(rows, curves, methods, out):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = list(dict.fromkeys(r["set"] for r in rows))
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.2), squeeze=False)
+    for ax, s in zip(axes[0], sets):
+        for m in methods:
+            sel = [r for r in rows if r["set"] == s and r["method"] == m]
+            ax.plot([100 * r["rate"] for r in sel], [r["median_mm"] for r in sel], marker="o", label=m)
+        ax.set_xlabel("corrupt shapes (%)")
+        ax.set_ylabel("median valid-region error (mm)")
+        ax.set_title(f"Surrey-model {s}")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "corrupt.png", dpi=120)
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.2), squeeze=False)
+    for ax, s in zip(axes[0], sets):
+        key = next(k for k in curves if k[0] == s)
+        for m, d in curves[key].items():
+            ax.plot(d.numpy(), torch.linspace(0, 100, len(d)).numpy(), label=m)
+        ax.set_xlim(0, 10)
+        ax.set_xlabel("per-vertex error (mm)")
+        ax.set_ylabel("% of valid-region vertices")
+        ax.set_title(f"{s}, {100 * key[1]:.0f}% corrupt")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "corrupt_cumulative.png", dpi=120)
+
+
+if __name__ == "__main__":
+    main()
