@@ -116,28 +116,15 @@ def write_markdown(rows, methods, path):
 
 
 def plot(rows, methods, path):
-    import matplotlib
+    from _bench_plot import plot_vs_rate
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    sets = list(dict.fromkeys(r["set"] for r in rows))
-    fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.2), squeeze=False)
-    for ax, s in zip(axes[0], sets):
-        for m in methods:
-            sel = [r for r in rows if r["set"] == s and r["method"] == m]
-            ax.plot([100 * r["rate"] for r in sel], [r["median_mm"] for r in sel], marker="o", label=m)
+    def estimate(ax, s):
         sel = [r for r in rows if r["set"] == s and r["estimated_mm"] is not None]
         if sel:
             ax.plot([100 * r["rate"] for r in sel], [r["estimated_mm"] for r in sel], "k--", marker="x",
                     label="default, self-validated estimate")
-        ax.set_xlabel("missing shapes (%)")
-        ax.set_ylabel("median completion error (mm)")
-        ax.set_title(f"Surrey-model {s}")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+
+    plot_vs_rate(rows, methods, path, "missing shapes (%)", "median completion error (mm)", estimate)
 
 
 if __name__ == "__main__":

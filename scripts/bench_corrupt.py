@@ -90,35 +90,20 @@ def main():
 
 
 def plot(rows, curves, methods, out):
-    import matplotlib
+    from _bench_plot import figure_per_set, plot_vs_rate
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    sets = list(dict.fromkeys(r["set"] for r in rows))
-    fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.2), squeeze=False)
-    for ax, s in zip(axes[0], sets):
-        for m in methods:
-            sel = [r for r in rows if r["set"] == s and r["method"] == m]
-            ax.plot([100 * r["rate"] for r in sel], [r["median_mm"] for r in sel], marker="o", label=m)
-        ax.set_xlabel("corrupt shapes (%)")
-        ax.set_ylabel("median valid-region error (mm)")
-        ax.set_title(f"Surrey-model {s}")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "corrupt.png", dpi=120)
-    fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.2), squeeze=False)
-    for ax, s in zip(axes[0], sets):
-        key = next(k for k in curves if k[0] == s)
+    plot_vs_rate(rows, methods, out / "corrupt.png", "corrupt shapes (%)", "median valid-region error (mm)")
+    first = {}
+    for key in curves:
+        first.setdefault(key[0], key)
+    fig, axes = figure_per_set(list(first), lambda s: f"{s}, {100 * first[s][1]:.0f}% corrupt")
+    for ax, key in zip(axes, first.values()):
         for m, d in curves[key].items():
             ax.plot(d.numpy(), torch.linspace(0, 100, len(d)).numpy(), label=m)
         ax.set_xlim(0, 10)
         ax.set_xlabel("per-vertex error (mm)")
         ax.set_ylabel("% of valid-region vertices")
-        ax.set_title(f"{s}, {100 * key[1]:.0f}% corrupt")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "corrupt_cumulative.png", dpi=120)
 
