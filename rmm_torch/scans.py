@@ -224,7 +224,3 @@ class DataTerm:
         r = c[:, None] * ((((y - q) * m).sum(1, keepdim=True) * m) @ T.R) / T.s
         n = v.shape[0]
         return float((r * r).sum()) / n, (2.0 / n * c[:, None] * r).reshape(vertices.shape)
-
-    def inlier_share(self, vertices: torch.Tensor) -> float:
-        d, _ = self.scan.nearest(self.transform.apply(vertices.detach().reshape(-1, 3)))
-        return float((d <= self.transform.s * self.rho).double().mean())

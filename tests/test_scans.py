@@ -58,11 +58,6 @@ def test_icp_recovers_small_rigid_motion_of_known_surface():
     assert float(d.median()) < 1.05 * float(d_true.median())
 
 
-def _frozen(term, v):
-    q, m, c = term.correspondences(v)
-    return q, m, c
-
-
 def test_data_term_gradient_matches_autograd_and_gradcheck():
     src = builtin_face_model()
     v = torch.from_numpy(src.mean)
@@ -70,7 +65,7 @@ def test_data_term_gradient_matches_autograd_and_gradcheck():
     T = Similarity(1.1, R, torch.tensor([2.0, 1.0, -3.0], dtype=torch.float64))
     scan = PreparedScan(dense_scan_of(src.mean + 3 * np.sin(src.mean / 20), src.faces, motion=T))
     term = DataTerm(scan, T, rho=5.0)
-    q, m, c = _frozen(term, v)
+    q, m, c = term.correspondences(v)
     assert (c < 1).any() and (c == 1).any()  # both truncated and untruncated vertices present
     value, grad = term.value_and_grad(v)
     vv = v.clone().requires_grad_(True)
