@@ -52,10 +52,10 @@ class GramCache:
     """Inner products of the current shapes, kept up to date shape by shape.
 
     Holds X [N, d1] (shapes minus a fixed reference, slot k = i*d3 + e), the Gram matrix
-    G = X X^T [N, N], identity sums A [d2, d1], expression sums B [d3, d1] and the total S [d1].
-    Subtracting a fixed reference (the initial mean) changes no covariance but avoids the
-    cancellation of raw inner products (|x|^2 ~ 1e8 mm^2 against covariances ~ 1e4).
-    Updating one shape costs O(d1 N).
+    G = X X^T [N, N], identity sums A [d2, d1], expression sums B [d3, d1], the total S [d1] and
+    R = X S [N] (the Gram row sums). Subtracting a fixed reference (the initial mean) changes no
+    covariance but avoids the cancellation of raw inner products (|x|^2 ~ 1e8 mm^2 against
+    covariances ~ 1e4). Updating one shape costs one pass over X, O(d1 N).
     """
 
     def __init__(self, data: torch.Tensor):
@@ -68,6 +68,7 @@ class GramCache:
         self.A = grid.sum(1)
         self.B = grid.sum(0)
         self.S = self.A.sum(0)
+        self.R = self.X @ self.S
 
     def slot(self, i: int, e: int) -> int:
         return i * self.d3 + e
@@ -82,12 +83,13 @@ class GramCache:
         new = y.detach().reshape(-1) - self.reference
         diff = new - self.X[k]
         self.X[k] = new
-        row = self.X @ new
-        self.G[k, :] = row
-        self.G[:, k] = row
         self.A[i] += diff
         self.B[e] += diff
         self.S += diff
+        both = self.X @ torch.stack([new, self.S], 1)  # one pass over X for the Gram row and R
+        self.G[k, :] = both[:, 0]
+        self.G[:, k] = both[:, 0]
+        self.R = both[:, 1].contiguous()
 
     def data(self) -> torch.Tensor:
         """[d2, d3, d1] current tensor (original coordinates)."""
@@ -97,121 +99,142 @@ class GramCache:
 class ShapeCompactness:
     """E_C as a function of one shape y = x_(i, j), all other shapes fixed.
 
-    With the shape's slot zeroed out, D2 and D3 are *affine* in q = (V y, |y|^2): V [m, d1] holds
-    the 2 (d2 + d3) - 4 independent vectors whose inner products with y move one row/column of
-    each Gram block and the rank-one mean shift. The affine maps D_m = C_m + T_m q are built once
-    (O(d1 (d2 + d3) + N^2)); an evaluation is then two [m, d1] mat-vecs plus two small Cholesky
-    factorisations, O(d1 (d2 + d3)) independent of N. ``__call__`` is differentiable in y (autograd
-    gives the exact gradient of paper eq. 4, including the mean's dependence on y);
-    :meth:`value_and_grad` is the same gradient in closed form.
+    With the slot's own shape taken out, D2 and D3 depend on y only through p = (V yc, |yc|^2),
+    yc = y - reference: V [m, d1] holds the m = 2 (d2 + d3) - 4 independent vectors (the other
+    shapes of expression j and of identity i, the other identities' and expressions' sums) whose
+    inner products with y move row/column i of D2, row/column j of D3 and the rank-one mean shift.
+    Both covariances sit in one block-diagonal D = blockdiag(D2, D3) [s, s], s = d2 + d3, and
+
+        D = C + U^T W + W^T U,   W = (p @ M).view(4, s),
+
+    with C constant (fixed shapes, delta I included), U [4, s] the indicator rows (e_i, e_(d2+j),
+    block-2 ones, block-3 ones) and M [m + 1, 4 s] linear: a rank-4 symmetric update. One
+    evaluation is two [m, d1] mat-vecs, one [s, s] Cholesky factorisation and O(m s + s^2) small
+    products: O(d1 (d2 + d3)), independent of N. Building costs one O(d1 m) copy plus O(N (d2 + d3)).
+    ``__call__`` is differentiable in y (autograd gives the exact gradient of paper eq. 4, including
+    the mean's dependence on y); :meth:`value_and_grad` is the same gradient in closed form.
     """
 
     def __init__(self, cache: GramCache, i: int, j: int, delta2: float = DELTA, delta3: float = DELTA):
-        d2, d3 = cache.d2, cache.d3
-        self.i, self.j, self.d2, self.d3, self.N = i, j, d2, d3, d2 * d3
+        d2, d3, N = cache.d2, cache.d3, cache.d2 * cache.d3
+        self.i, self.j, self.d2, self.d3, self.N = i, j, d2, d3, N
         self.delta2, self.delta3 = delta2, delta3
         self.reference = cache.reference
+        opts = dict(dtype=cache.X.dtype, device=cache.X.device)
         k = cache.slot(i, j)
-        xk = cache.X[k]
-        G0 = cache.G.clone()
-        G0[k, :] = 0
-        G0[:, k] = 0
-        G4 = G0.view(d2, d3, d2, d3)
-        D2_raw0 = torch.einsum("aebe->ab", G4) / d3
-        D3_raw0 = torch.einsum("iaib->ab", G4) / d2
-        row_sums = G0.sum(1).view(d2, d3)
+        others_i = torch.tensor([a for a in range(d2) if a != i], dtype=torch.long, device=cache.X.device)
+        others_j = torch.tensor([b for b in range(d3) if b != j], dtype=torch.long, device=cache.X.device)
         grid = cache.X.view(d2, d3, -1)
-        col = grid[:, j].clone()
-        col[i] = 0
-        row = grid[i].clone()
-        row[j] = 0
-        A0 = cache.A.clone()
-        A0[i] -= xk
-        B0 = cache.B.clone()
-        B0[j] -= xk
-        S0 = cache.S - xk
-        # A0_i = sum(row), B0_j = sum(col) and S0 = sum(A0) are redundant: only the 2 (d2 + d3) - 3
-        # independent vectors are stored, and the mat-vecs (memory-bound) shrink accordingly
-        A0 = torch.cat([A0[:i], A0[i + 1:]])
-        B0 = torch.cat([B0[:j], B0[j + 1:]])
-        col = torch.cat([col[:i], col[i + 1:]])
-        row = torch.cat([row[:j], row[j + 1:]])
-        self.V = torch.cat([col, row, A0, B0], dim=0).contiguous()  # [2 (d2 + d3) - 4, d1]
-        self.VT = self.V.T.contiguous()
-        m = 2 * (d2 + d3) + 2  # full q = (p [2 (d2 + d3) + 1], |y|^2)
-        # constant part (q = 0) and linear part (constants zeroed, evaluated on the unit vectors)
-        zero = torch.zeros(m, dtype=xk.dtype, device=xk.device)
-        self.C2, self.C3 = self._affine(zero, D2_raw0, D3_raw0, row_sums.sum(1), row_sums.sum(0), G0.sum())
-        eye = torch.eye(m, dtype=xk.dtype, device=xk.device)
-        T2, T3 = self._affine(eye, torch.zeros_like(D2_raw0), torch.zeros_like(D3_raw0),
-                              torch.zeros(d2, dtype=xk.dtype, device=xk.device),
-                              torch.zeros(d3, dtype=xk.dtype, device=xk.device), 0.0)
-        # fold the expansion p -> q into the maps: D2.flatten() = C2.flatten() + p @ T2
-        expand = self._expand(torch.eye(m - 5, dtype=xk.dtype, device=xk.device))  # [m - 5, m]
-        self.T2 = (expand @ T2.reshape(m, d2 * d2)).contiguous()
-        self.T3 = (expand @ T3.reshape(m, d3 * d3)).contiguous()
-        self.C2_reg = self.C2 + delta2 * torch.eye(d2, dtype=xk.dtype, device=xk.device)
-        self.C3_reg = self.C3 + delta3 * torch.eye(d3, dtype=xk.dtype, device=xk.device)
+        # A[others] and B[others] do not contain the slot; A[i], B[j] and S are sums of stored rows
+        self.V = torch.cat([grid[others_i, j], grid[i, others_j], cache.A[others_i], cache.B[others_j]])
+        # constant part: the covariances without the slot (its Gram row and column zeroed)
+        G4 = cache.G.view(d2, d3, d2, d3)
+        gkk = cache.G[k, k]
+        g2, g3 = G4[:, j, i, j], G4[i, :, i, j]
+        D2 = torch.einsum("aebe->ab", G4).clone()
+        D2[i] -= g2
+        D2[:, i] -= g2
+        D2[i, i] += gkk
+        D3 = torch.einsum("iaib->ab", G4).clone()
+        D3[j] -= g3
+        D3[:, j] -= g3
+        D3[j, j] += gkk
+        row_sums = (cache.R - cache.G[k]).view(d2, d3).clone()  # Gram row sums without the slot
+        row_sums[i, j] = 0
+        total = cache.R.sum() - 2 * cache.R[k] + gkk
+        z2 = -row_sums.sum(1) / (N * d3) + total / (2 * N ** 2)
+        z3 = -row_sums.sum(0) / (N * d2) + total / (2 * N ** 2)
+        C = torch.zeros(d2 + d3, d2 + d3, **opts)
+        C[:d2, :d2] = D2 / d3 + z2[:, None] + z2[None, :] + delta2 * torch.eye(d2, **opts)
+        C[d2:, d2:] = D3 / d2 + z3[:, None] + z3[None, :] + delta3 * torch.eye(d3, **opts)
+        self.C = C
+        s = d2 + d3
+        U = torch.zeros(4, s, **opts)
+        U[0, i] = 1
+        U[1, d2 + j] = 1
+        U[2, :d2] = 1
+        U[3, d2:] = 1
+        self.U = U
+        m = self.V.shape[0]
+        self.M = self._low_rank_factor(torch.eye(m + 1, **opts)).reshape(m + 1, 4 * s).contiguous()
+        # dE/dD = blockdiag(D2^-1 / d2, D3^-1 / d3): the per-block weights, and 2 log diag(chol)
+        self.block_weights = torch.block_diag(torch.full((d2, d2), 1.0 / d2, **opts),
+                                              torch.full((d3, d3), 1.0 / d3, **opts))
+        self._p = torch.empty(m + 1, **opts)  # evaluation buffers of the hot path
+        self._yc = torch.empty(cache.d1, **opts)
+        self.diag_weights = torch.cat([torch.full((d2,), 2.0 / d2, **opts), torch.full((d3,), 2.0 / d3, **opts)])
 
-    def _affine(self, q, D2_raw0, D3_raw0, aS, bS, SS):
-        """D2 [..., d2, d2], D3 [..., d3, d3] from q [..., m] = (p, |y|^2) and the fixed sums."""
+    def _low_rank_factor(self, p: torch.Tensor) -> torch.Tensor:
+        """W [..., 4, s] of D = C + U^T W + W^T U from p [..., m + 1] (linear; built once into M).
+
+        With N = d2 d3 and the slot's sums pa (identities), pb (expressions), ps (all):
+        D2 = D2_0 + (e_i c^T + c e_i^T + |y|^2 e_i e_i^T) / d3 - (r 1^T + 1 r^T) / d3 + mu 1 1^T,
+        r = (pa + e_i (ps + |y|^2)) / N, mu = (2 ps + |y|^2) / N^2 (variable parts), likewise D3.
+        """
         d2, d3, N, i, j = self.d2, self.d3, self.N, self.i, self.j
-        c_col, c_row = q[..., :d2], q[..., d2:d2 + d3]
-        pa, pb = q[..., d2 + d3:2 * d2 + d3], q[..., 2 * d2 + d3:2 * d2 + 2 * d3]
-        ps, yy = q[..., -2:-1], q[..., -1:]
-        ui = torch.zeros(d2, dtype=q.dtype, device=q.device)
-        ui[i] = 1
-        uj = torch.zeros(d3, dtype=q.dtype, device=q.device)
-        uj[j] = 1
-        r2 = (aS + pa + ui * (ps + yy)) / N
-        r3 = (bS + pb + uj * (ps + yy)) / N
-        mm = ((SS + 2 * ps + yy) / N ** 2)[..., None]
-
-        def block(raw, u, c, r, d_other):
-            uc = u[:, None] * c[..., None, :]
-            return (raw + (uc + uc.transpose(-1, -2) + yy[..., None] * torch.outer(u, u)) / d_other
-                    - (r[..., :, None] + r[..., None, :]) / d_other + mm)
-
-        return block(D2_raw0, ui, c_col, r2, d3), block(D3_raw0, uj, c_row, r3, d2)
-
-    def _expand(self, p: torch.Tensor) -> torch.Tensor:
-        """Full q [..., m] from p [..., m - 5] = (stored inner products, |y|^2): the redundant ones
-        re-summed, the slot's own zero. Linear; used once to fold itself into the affine maps."""
-        d2, d3, i, j = self.d2, self.d3, self.i, self.j
         col, row = p[..., :d2 - 1], p[..., d2 - 1:d2 + d3 - 2]
         a0, b0, yy = p[..., d2 + d3 - 2:2 * d2 + d3 - 3], p[..., 2 * d2 + d3 - 3:-1], p[..., -1:]
         zero = torch.zeros_like(yy)
-        pa = torch.cat([a0[..., :i], row.sum(-1, keepdim=True), a0[..., i:]], -1)
-        return torch.cat([col[..., :i], zero, col[..., i:], row[..., :j], zero, row[..., j:], pa,
-                          b0[..., :j], col.sum(-1, keepdim=True), b0[..., j:], pa.sum(-1, keepdim=True), yy], -1)
+
+        def insert(v, at, value):
+            return torch.cat([v[..., :at], value, v[..., at:]], -1)
+
+        srow, scol = row.sum(-1, keepdim=True), col.sum(-1, keepdim=True)
+        ps = a0.sum(-1, keepdim=True) + srow
+        pa, pb = insert(a0, i, srow), insert(b0, j, scol)
+        ui = torch.zeros(d2, dtype=p.dtype, device=p.device)
+        ui[i] = 1
+        uj = torch.zeros(d3, dtype=p.dtype, device=p.device)
+        uj[j] = 1
+        mu = (2 * ps + yy) / N ** 2
+        w2 = insert(col, i, zero) / d3 + yy * ui / (2 * d3)
+        w3 = insert(row, j, zero) / d2 + yy * uj / (2 * d2)
+        z2 = -(pa + ui * (ps + yy)) / (N * d3) + mu / 2
+        z3 = -(pb + uj * (ps + yy)) / (N * d2) + mu / 2
+        pad2, pad3 = torch.zeros_like(w3), torch.zeros_like(w2)
+        return torch.stack([torch.cat([w2, pad2], -1), torch.cat([pad3, w3], -1),
+                            torch.cat([z2, pad2], -1), torch.cat([pad3, z3], -1)], -2)
 
     def _inner(self, y: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """(p [m - 5] = (V yc, |yc|^2), yc [d1]) with yc = y - reference."""
+        """(p [m + 1] = (V yc, |yc|^2), yc [d1]) with yc = y - reference."""
         yc = y.reshape(-1) - self.reference
         return torch.cat([self.V @ yc, (yc @ yc).reshape(1)]), yc
 
+    def _regularised(self, p: torch.Tensor) -> torch.Tensor:
+        """blockdiag(D2 + delta2 I, D3 + delta3 I) [s, s] from p."""
+        UW = self.U.T @ (p @ self.M).view(4, -1)
+        return self.C + UW + UW.T
+
     def covariances(self, y: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """(D2 [d2, d2], D3 [d3, d3]) with shape (i, j) = y ([d1] or [n, 3])."""
-        q, _ = self._inner(y)
-        return self.C2 + (q @ self.T2).view(self.d2, self.d2), self.C3 + (q @ self.T3).view(self.d3, self.d3)
+        D = self._regularised(self._inner(y)[0])
+        d2 = self.d2
+        eye2 = torch.eye(d2, dtype=D.dtype, device=D.device)
+        eye3 = torch.eye(self.d3, dtype=D.dtype, device=D.device)
+        return D[:d2, :d2] - self.delta2 * eye2, D[d2:, d2:] - self.delta3 * eye3
 
     def __call__(self, y: torch.Tensor) -> torch.Tensor:
-        return compactness_from_covariances(*self.covariances(y), self.delta2, self.delta3)
+        D = self._regularised(self._inner(y)[0])
+        return logdet_spd(D[:self.d2, :self.d2]) / self.d2 + logdet_spd(D[self.d2:, self.d2:]) / self.d3
 
     @torch.no_grad()
     def value_and_grad(self, y: torch.Tensor) -> Tuple[float, torch.Tensor]:
         """E_C and its analytic gradient (same shape as y), without autograd (the L-BFGS hot path).
 
-        dE/dD_m = (D_m + delta I)^-1 / d_m, pulled back through the affine maps to p and then
-        through p = (V y, |y|^2): two [m - 6, d1] mat-vecs per evaluation.
+        dE/dD = blockdiag(D2 + delta2 I, D3 + delta3 I)^-1 weighted by 1/d2, 1/d3; through the
+        rank-4 update dE/dW = 2 U dE/dD, then dE/dp = M vec(dE/dW), then y's gradient
+        V^T dE/dp[:-1] + 2 dE/dp[-1] yc.
         """
-        d2, d3 = self.d2, self.d3
-        q, yc = self._inner(y)
-        L2 = torch.linalg.cholesky(self.C2_reg + (q @ self.T2).view(d2, d2))
-        L3 = torch.linalg.cholesky(self.C3_reg + (q @ self.T3).view(d3, d3))
-        value = 2 * torch.log(torch.diagonal(L2)).sum() / d2 + 2 * torch.log(torch.diagonal(L3)).sum() / d3
-        g_q = self.T2 @ (torch.cholesky_inverse(L2).reshape(-1) / d2) + self.T3 @ (torch.cholesky_inverse(L3).reshape(-1) / d3)
-        grad = torch.addmv(2 * g_q[-1] * yc, self.VT, g_q[:-1])
+        yc = torch.sub(y.reshape(-1), self.reference, out=self._yc)
+        p = self._p
+        torch.mv(self.V, yc, out=p[:-1])
+        torch.dot(yc, yc, out=p[-1])
+        L = torch.linalg.cholesky(self._regularised(p))
+        value = torch.dot(torch.log(torch.diagonal(L)), self.diag_weights)
+        dD = torch.cholesky_inverse(L).mul_(self.block_weights)
+        g_p = self.M @ (self.U @ dD).view(-1)
+        # a fresh tensor: the buffers are reused by the next evaluation
+        grad = torch.addmv(yc, self.V.T, g_p[:-1], beta=4 * float(g_p[-1]), alpha=2.0)
         return float(value), grad.reshape(y.shape)
 
 
@@ -262,25 +285,26 @@ class Smoothness:
     """E_R^mu with value and analytic gradient (the L-BFGS hot path); built once per mesh.
 
     E = |L v - t|^2 / n with t = mu L v~ (the reference's bi-Laplacian), dE/dv = 2 L^T (L v - t) / n;
-    L and L^T are kept as CSR.
+    L and 2 L^T / n are kept as CSR (two sparse products per evaluation).
     """
 
     def __init__(self, operator: torch.Tensor):
         import warnings
 
+        self.n = operator.shape[0]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
             self.L = operator.to_sparse_csr()
-            self.LT = operator.t().coalesce().to_sparse_csr()
-        self.n = operator.shape[0]
+            self.LT_scaled = (operator.t().coalesce() * (2.0 / self.n)).to_sparse_csr()
 
     @torch.no_grad()
     def value_and_grad(self, vertices: torch.Tensor, target: Optional[torch.Tensor] = None) -> Tuple[float, torch.Tensor]:
         v = vertices.reshape(-1, 3)
         r = self.L @ v
         if target is not None:
-            r = r - target
-        return float((r * r).sum()) / self.n, (2.0 / self.n * (self.LT @ r)).reshape(vertices.shape)
+            r.sub_(target)
+        flat = r.view(-1)
+        return float(torch.dot(flat, flat)) / self.n, (self.LT_scaled @ r).reshape(vertices.shape)
 
 
 def smoothness(vertices: torch.Tensor, operator: torch.Tensor, reference_laplacian: torch.Tensor = None,

@@ -335,13 +335,19 @@ class RMMTrainer:
         start = cache.shape(i, e).reshape(-1, 3).clone()
         y = start.clone().requires_grad_(True)
 
+        w_c, w_r, w_d = cfg.w_compactness, cfg.w_reg, cfg.w_data
+
         def energy(v):
-            ec, gc = fc.value_and_grad(v)
+            ec, grad = fc.value_and_grad(v)
             er, gr = smooth.value_and_grad(v, ref_lap)
-            value, grad = cfg.w_compactness * ec + cfg.w_reg * er, cfg.w_compactness * gc + cfg.w_reg * gr
+            if w_c != 1.0:
+                grad.mul_(w_c)
+            value = w_c * ec + w_r * er
+            grad.add_(gr, alpha=w_r)
             if data_term is not None:
                 ed, gd = data_term.value_and_grad(v)
-                value, grad = value + cfg.w_data * ed, grad + cfg.w_data * gd
+                value += w_d * ed
+                grad.add_(gd, alpha=w_d)
             return value, grad
 
         scale = 1.0
@@ -353,11 +359,12 @@ class RMMTrainer:
         best = {"value": float("inf"), "y": start}
 
         def closure():
+            # LBFGS only needs float(loss): a Python float avoids a tensor per evaluation
             value, grad = energy(y.detach())
-            y.grad = grad / scale
+            y.grad = grad.div_(scale) if scale != 1.0 else grad
             if value < best["value"]:
                 best["value"], best["y"] = value, y.detach().clone()
-            return torch.tensor(value / scale, dtype=y.dtype)
+            return value / scale
 
         opt.step(closure)
         out = best["y"]
