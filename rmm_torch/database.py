@@ -283,6 +283,22 @@ class FaceDatabase:
                             self.texcoords, self.names, source or self.source)
 
 
+    def relabelled(self, permutation: torch.Tensor) -> "FaceDatabase":
+        """The database with identity i's expressions reordered: slot (i, e) of the result is input
+        slot (i, permutation[i, e]); shapes, masks, names and scans travel together."""
+        d2, d3 = self.num_identities, self.num_expressions
+        perm = torch.as_tensor(permutation, dtype=torch.long)
+        if tuple(perm.shape) != (d2, d3) or not (perm.sort(1).values == torch.arange(d3)).all():
+            raise DataError(f"{self.source}: a relabelling must hold a permutation of 0..{d3 - 1} per identity")
+        shapes = torch.gather(self.shapes, 1, perm[:, :, None, None].expand_as(self.shapes))
+        registered = torch.gather(self.registered, 1, perm)
+        names = [[self.names[i][int(perm[i, e])] for e in range(d3)] for i in range(d2)]
+        position = perm.argsort(1)  # position[i, u]: where input expression u goes
+        scans = {(i, int(position[i, u])): scan for (i, u), scan in self.scans.items()}
+        return FaceDatabase(shapes, registered, self.faces, scans, self.landmark_indices, self.texcoords,
+                            names, self.source)
+
+
 def _pattern(names: Sequence[str]) -> str:
     """A short label for a row/column of names, e.g. ``Id_3_Exp*``."""
     stems = [nm.rsplit(".", 1)[0] for nm in names]

@@ -15,8 +15,12 @@ Pipeline of :meth:`RMMTrainer.fit`:
    E_R's reference is the initial estimate.
 4. **Model**: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
 
-Relabelling and vertex-correspondence optimisation are not implemented in this version: asking
-for ``relabel`` or ``vertex_correspondence`` raises ``NotImplementedError``.
+With ``relabel``, relabelling passes (:mod:`rmm_torch.relabel`) run between steps 1 and 2 until
+the labels settle, and the initial estimate is redone in each new labelling; the paper interleaves
+one pass with every outer iteration instead, but there the estimate of a missing shape would not
+follow its identity's corrected labels until the shape-wise pass reaches it.
+Vertex-correspondence optimisation is not implemented in this version: asking for
+``vertex_correspondence`` raises ``NotImplementedError``.
 """
 from __future__ import annotations
 
@@ -34,6 +38,7 @@ from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
 from .errors import DataError
 from .model import MultilinearModel
+from .relabel import PassReport, RelabelSettings, centred_gram, relabel_pass
 from .scans import DataTerm, PreparedScan, Similarity, icp, landmark_alignment, overlap
 
 log = logging.getLogger(__name__)
@@ -72,7 +77,17 @@ class RMMConfig:
         seed: seeds the shape order and the validation folds.
         device, dtype: torch device and dtype of the optimisation (float64 recommended).
         log_dir: TensorBoard folder (None: no logging).
-        relabel, vertex_correspondence: not available in this version (must be False).
+        relabel: semantic correspondence (:mod:`rmm_torch.relabel`): before the shape-wise pass,
+            relabelling passes over all identities (at most ``outer_iterations``, until one changes
+            nothing), each followed by a new initial estimate of the unknown slots in the new labelling.
+        relabel_neighbours: ``current`` (paper Algorithm 2, default) or ``best`` (original tool).
+        relabel_margin: evidence rule, the share of the data's label-error scale an identity's E_C
+            gain must exceed before its labels change (0: any gain, as paper and original).
+        relabel_missing_margin: the same for a change that moves missing inputs to other positions
+            (see :class:`rmm_torch.relabel.RelabelSettings`).
+        relabel_min_identities: below this many identities no relabelling is attempted (warning).
+        relabel_levels, relabel_candidates: N_t and N_s of threshold accepting.
+        vertex_correspondence: not available in this version (must be False).
     """
 
     completion: str = "auto"
@@ -97,6 +112,12 @@ class RMMConfig:
     dtype: str = "float64"
     log_dir: Optional[str] = None
     relabel: bool = False
+    relabel_neighbours: str = "current"
+    relabel_margin: float = 0.01
+    relabel_missing_margin: float = 0.5
+    relabel_min_identities: int = 5
+    relabel_levels: int = 10
+    relabel_candidates: int = 200
     vertex_correspondence: bool = False
 
     @classmethod
@@ -116,10 +137,15 @@ class RMMConfig:
             raise ValueError(f"energy_scale must be 'gradient' or 'none', got '{self.energy_scale}'")
         if self.outer_iterations < 0 or self.lbfgs_max_eval < 1:
             raise ValueError("outer_iterations must be >= 0 and lbfgs_max_eval >= 1")
-        if self.relabel:
-            raise NotImplementedError("relabelling (semantic correspondence) is not available in this version")
+        self.relabel_settings().validate()
         if self.vertex_correspondence:
             raise NotImplementedError("vertex-correspondence optimisation is not available in this version")
+
+    def relabel_settings(self) -> RelabelSettings:
+        return RelabelSettings(levels=self.relabel_levels, candidates=self.relabel_candidates,
+                               neighbours=self.relabel_neighbours, margin_factor=self.relabel_margin,
+                               missing_margin_factor=self.relabel_missing_margin,
+                               min_identities=self.relabel_min_identities, delta=self.delta)
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -131,13 +157,15 @@ class RMMResult:
     """Outcome of :meth:`RMMTrainer.fit`.
 
     shapes [d2, d3, n, 3]: every slot filled; ``shapes[i, e]`` is input slot (i, permutation[i, e]).
-    permutation long [d2, d3] (identity labelling in this version).
+    permutation long [d2, d3]: ``permutation[i, e]`` is the input expression whose shape sits at
+    expression e of identity i (the identity labelling unless ``relabel`` changed something).
     model: MultilinearModel of ``shapes`` (full rank).
     history: per outer iteration, energies and timings.
     validation: self-validation report (estimated completion error) when it ran.
     estimator: name of the initial estimator used.
-    transforms: per used corrupt slot (i, e), the final model -> scan similarity.
-    data_energy: per used corrupt slot, E_D (without w_D, mm^2) of the final shape.
+    transforms: per used corrupt slot (i, e) of the result's labelling, the final model -> scan similarity.
+    data_energy: per used corrupt slot (result's labelling), E_D (without w_D, mm^2) of the final shape.
+    relabelling: one report per relabelling pass (:class:`rmm_torch.relabel.PassReport`).
     """
 
     shapes: torch.Tensor
@@ -148,6 +176,13 @@ class RMMResult:
     estimator: str = ""
     transforms: Dict[Tuple[int, int], Similarity] = field(default_factory=dict)  # model -> scan, per corrupt slot
     data_energy: Dict[Tuple[int, int], float] = field(default_factory=dict)
+    relabelling: List[PassReport] = field(default_factory=list)
+
+    def in_input_order(self) -> torch.Tensor:
+        """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e]."""
+        out = torch.empty_like(self.shapes)
+        out.scatter_(1, self.permutation[:, :, None, None].expand_as(self.shapes), self.shapes)
+        return out
 
 
 class DataTensor(nn.Module):
@@ -192,6 +227,13 @@ class RMMTrainer:
         initial, estimator, report = self._initial_estimate(db)
         history: List[dict] = []
         writer = self._writer()
+        perm = torch.arange(db.num_expressions).repeat(db.num_identities, 1)
+        passes: List[PassReport] = []
+        if cfg.relabel:
+            db, initial, perm, passes = self._relabel(db, initial, estimator, report, writer)
+            if any(rep.changed for rep in passes) and (~db.registered).any():
+                # the estimator (and its self-validation) chosen under the old labels: choose again
+                initial, estimator, report = self._initial_estimate(db)
         scans = self._prepare_scans(db, initial) if cfg.use_scans and db.corrupt.any() else {}
         refine = cfg.completion == "rmm" or cfg.refine_missing
         slots = [tuple(s) for s in (~db.registered).nonzero().tolist()
@@ -203,7 +245,6 @@ class RMMTrainer:
         shapes = shapes.to(cfg.device)
         shapes[db.registered.to(cfg.device)] = db.shapes.to(cfg.device)[db.registered.to(cfg.device)]
         model = MultilinearModel.from_tensor(shapes.to(torch.float64).cpu(), db.faces)
-        perm = torch.arange(db.num_expressions).repeat(db.num_identities, 1)
         if writer is not None:
             if report is not None:
                 writer.add_scalar("validation/estimated_median_error_mm", report.estimated_median_error, 0)
@@ -211,7 +252,7 @@ class RMMTrainer:
             writer.close()
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimator)
         return RMMResult(shapes.cpu(), perm, model, history, report, estimator,
-                         {k: v[1] for k, v in scans.items()}, data_energy)
+                         {k: v[1] for k, v in scans.items()}, data_energy, passes)
 
     # ------------------------------------------------------------------ steps
     def _initial_estimate(self, db: FaceDatabase) -> Tuple[torch.Tensor, str, Optional[ValidationReport]]:
@@ -235,6 +276,54 @@ class RMMTrainer:
             log.info("self-validation: chose %s, estimated median completion error %.2f mm (%d folds)",
                      est, report.estimated_median_error, report.folds)
         return complete(db, est, gram), str(est), report
+
+    def _relabel(self, db: FaceDatabase, initial: torch.Tensor, estimator: str,
+                 report: Optional[ValidationReport], writer):
+        """Relabelling passes on the complete current tensor until one changes nothing (at most
+        ``outer_iterations``, at least one); after a pass that changed labels, the unknown slots are
+        estimated again in the new labelling with the same estimator. Returns the relabelled
+        database, its initial estimate, the permutation and the pass reports."""
+        cfg = self.config
+        d2, d3 = db.num_identities, db.num_expressions
+        settings = cfg.relabel_settings()
+        perm = torch.arange(d3).repeat(d2, 1)
+        current_db, current = db, initial
+        passes: List[PassReport] = []
+        for it in range(max(cfg.outer_iterations, 1)):
+            # the current estimate in the input labelling: relabelling re-indexes input slots
+            in_input = torch.empty_like(current)
+            in_input.scatter_(1, perm[:, :, None, None].expand_as(current), current)
+            gram = centred_gram(in_input.reshape(d2, d3, -1).to(torch.float64))
+            rep = relabel_pass(gram, perm, d2, d3, seed=cfg.seed * 1000003 + it, settings=settings,
+                               registered=db.registered)
+            passes.append(rep)
+            if rep.skipped:
+                log.warning("relabelling skipped for %s: %s", db.source, rep.skipped)
+                break
+            changed = rep.changed
+            log.info("relabelling pass %d: %d identities relabelled (%s), %d candidates in %.2f s "
+                     "(%.1f us each), margin %.3g", it + 1, len(changed),
+                     ", ".join(db.names[i][0].rsplit("_", 1)[0] for i in changed[:8]) + ("…" if len(changed) > 8 else ""),
+                     rep.evaluations, rep.seconds, 1e6 * rep.seconds_per_candidate, rep.margin)
+            if writer is not None:
+                writer.add_scalar("relabel/identities_changed", len(changed), it + 1)
+            if not changed:
+                break
+            try:
+                candidate_db = db.relabelled(rep.permutation)
+            except DataError as exc:
+                log.warning("relabelling pass %d would leave the database unusable (%s); keeping the previous "
+                            "labelling", it + 1, exc)
+                break
+            perm, current_db = rep.permutation, candidate_db
+            current = self._estimate_again(current_db, estimator, report)
+        return current_db, current, perm, passes
+
+    def _estimate_again(self, db: FaceDatabase, estimator: str, report: Optional[ValidationReport]) -> torch.Tensor:
+        """The initial estimate of a relabelled database with the estimator chosen before."""
+        if report is not None:
+            return complete(db, report.chosen, None)
+        return self._initial_estimate(db)[0]
 
     def _writer(self):
         if not self.config.log_dir:

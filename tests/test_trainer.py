@@ -76,6 +76,8 @@ def test_config_rejects_unavailable_features():
     import pytest
 
     with pytest.raises(NotImplementedError):
-        RMMTrainer(RMMConfig(relabel=True))
+        RMMTrainer(RMMConfig(vertex_correspondence=True))
+    with pytest.raises(ValueError):
+        RMMTrainer(RMMConfig(relabel=True, relabel_neighbours="sideways"))
     with pytest.raises(ValueError):
         RMMTrainer(RMMConfig(completion="magic"))

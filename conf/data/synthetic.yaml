@@ -5,4 +5,5 @@ expressions: 6
 missing_rate: 0.2
 identity_dependence: 1.0
 performance_noise: 0.25
+permuted_rate: 0.0
 seed: 0

@@ -42,7 +42,8 @@ def load_data(data: DictConfig):
     source = builtin_face_model() if kind == "synthetic" else load_sfm(data.path)
     syn = make_database(source, data.identities, data.expressions, missing_rate=data.missing_rate,
                         seed=data.seed, identity_dependence=data.identity_dependence,
-                        performance_noise=data.performance_noise)
+                        performance_noise=data.performance_noise,
+                        permuted_rate=data.get("permuted_rate", 0.0))
     return syn.database, syn.truth
 
 
@@ -66,12 +67,20 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
         metrics["self_validation"] = result.validation.as_dict()
     if result.history:
         metrics["history"] = result.history
-    if result.transforms:
-        metrics["corrupt_scans"] = {db.slot_name(i, e): {"E_D_mm2": result.data_energy.get((i, e)),
-                                                         "model_to_scan": result.transforms[(i, e)].as_dict()}
-                                    for (i, e) in sorted(result.transforms)}
-    if truth is not None:
-        metrics["completion_error_mm"] = completion_errors(shapes, truth, ~db.registered)
+    perm = result.permutation
+    if result.transforms:  # keyed by the result's labelling; named by the input slot
+        metrics["corrupt_scans"] = {db.slot_name(i, int(perm[i, e])): {
+            "E_D_mm2": result.data_energy.get((i, e)), "model_to_scan": result.transforms[(i, e)].as_dict()}
+            for (i, e) in sorted(result.transforms)}
+    if result.relabelling:
+        metrics["relabelling"] = [{
+            "skipped": rep.skipped, "margin": rep.margin, "candidates": rep.evaluations, "seconds": rep.seconds,
+            "changed": {db.names[c.identity][0].rsplit("_", 1)[0]: {
+                "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
+            for rep in result.relabelling]
+        metrics["permutation"] = perm.tolist()
+    if truth is not None:  # the truth is in the input labelling
+        metrics["completion_error_mm"] = completion_errors(result.in_input_order(), truth, ~db.registered)
     return metrics
 
 

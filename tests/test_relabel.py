@@ -1,0 +1,151 @@
+import numpy as np
+import pytest
+import torch
+
+from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer
+from rmm_torch.energies import compactness
+from rmm_torch.relabel import (IdentityEnergy, RelabelSettings, centred_gram, labelled_compactness, relabel_pass,
+                               restored_fraction, virtual_shapes)
+from rmm_torch.scans import Scan
+from rmm_torch.synthetic import make_database
+
+
+def low_rank_tensor(d2=12, d3=5, d1=60, seed=0):
+    """Multilinear rank (3, d3) plus a mean: low identity rank, every expression distinct."""
+    g = torch.Generator().manual_seed(seed)
+    U2, U3 = torch.randn(d2, 3, generator=g), torch.randn(d3, d3, generator=g)
+    core = torch.randn(3, d3, d1, generator=g) * 10
+    return 50 * torch.randn(d1, generator=g) + torch.einsum("pqd,ip,eq->ied", core, U2, U3)
+
+
+def permuted(X, perm):
+    """Tensor whose position (i, e) holds X[i, perm[i, e]]."""
+    return torch.gather(X, 1, perm[:, :, None].expand_as(X))
+
+
+def test_candidate_energy_equals_full_recompute():
+    X = low_rank_tensor()
+    d2, d3, _ = X.shape
+    G = centred_gram(X)
+    rng = np.random.default_rng(0)
+    perm = np.stack([rng.permutation(d3) for _ in range(d2)])
+    assert abs(labelled_compactness(G, torch.from_numpy(perm), d2, d3)
+               - float(compactness(permuted(X, torch.from_numpy(perm))))) < 1e-10
+    for i in (0, 5, 11):
+        f = IdentityEnergy(G.numpy().reshape(d2, d3, d2, d3), perm, i)
+        for _ in range(5):
+            sigma = rng.permutation(d3)
+            p2 = perm.copy()
+            p2[i] = sigma
+            full = float(compactness(permuted(X, torch.from_numpy(p2))))
+            assert abs(f(sigma) - full) <= 1e-10 * abs(full)
+
+
+def test_missing_inputs_stand_for_their_positions_virtual_shape():
+    """With identity i's missing inputs replaced by the additive prediction of the position they are
+    placed at, the energy equals a full recompute of that tensor (centred by the current mean)."""
+    X = low_rank_tensor(seed=1)
+    d2, d3, d1 = X.shape
+    registered = torch.ones(d2, d3, dtype=torch.bool)
+    registered[2, 1] = registered[2, 3] = registered[7, 0] = False
+    G = centred_gram(X)
+    perm = np.tile(np.arange(d3), (d2, 1))
+    VG, VV = virtual_shapes(G.numpy(), perm, registered.numpy(), 2)
+    f = IdentityEnergy(G.numpy().reshape(d2, d3, d2, d3), perm, 2, missing=~registered[2].numpy(), virtual=(VG, VV))
+    # explicit virtual shapes: least-squares additive prediction from the registered slots
+    ii, ee = torch.meshgrid(torch.arange(d2), torch.arange(d3), indexing="ij")
+    design = torch.zeros(d2 * d3, 1 + d2 + d3)
+    design[:, 0] = 1
+    design[torch.arange(d2 * d3), 1 + ii.reshape(-1)] = 1
+    design[torch.arange(d2 * d3), 1 + d2 + ee.reshape(-1)] = 1
+    obs = registered.reshape(-1)
+    coef = torch.linalg.pinv(design[obs]) @ X.reshape(-1, d1)[obs]
+    virtual = (design @ coef).reshape(d2, d3, d1)[2]
+    mean = X.mean((0, 1))
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        sigma = rng.permutation(d3)
+        Z = X.clone()
+        Z[2] = torch.stack([virtual[e] if not registered[2, sigma[e]] else X[2, sigma[e]] for e in range(d3)])
+        C = Z - mean
+        D2 = torch.einsum("aed,bed->ab", C, C) / d3 + 0.01 * torch.eye(d2)
+        D3 = torch.einsum("aed,afd->ef", C, C) / d2 + 0.01 * torch.eye(d3)
+        full = float(torch.logdet(D2) / d2 + torch.logdet(D3) / d3)
+        assert abs(f(sigma) - full) <= 1e-9 * abs(full)
+
+
+def test_planted_permutations_are_restored_and_correct_labels_kept():
+    X = low_rank_tensor(d2=16, d3=6, seed=2)
+    d2, d3, _ = X.shape
+    g = torch.Generator().manual_seed(3)
+    true = torch.arange(d3).repeat(d2, 1)
+    for i in (1, 4, 6, 9, 13):
+        true[i] = torch.randperm(d3, generator=g)
+    data = permuted(X, true)  # input slot (i, u) holds true expression true[i, u]
+    G = centred_gram(data)
+    perm = torch.arange(d3).repeat(d2, 1)
+    changed = set()
+    for seed in range(5):  # passes until one changes nothing, as the trainer does
+        report = relabel_pass(G, perm, d2, d3, seed=seed)
+        changed |= set(report.changed)
+        perm = report.permutation
+        if not report.changed:
+            break
+    assert not report.changed and changed == {1, 4, 6, 9, 13}
+    assert restored_fraction(perm, true) == 1.0
+    perm = torch.arange(d3).repeat(d2, 1)
+    clean = relabel_pass(centred_gram(X), perm, d2, d3, seed=0)
+    assert clean.changed == [] and torch.equal(clean.permutation, perm)
+
+
+def test_trainer_relabels_builtin_faces_with_missing_shapes_and_is_deterministic():
+    syn = make_database(None, 30, 6, missing_rate=0.1, permuted_rate=0.5, seed=4, performance_noise=0.25)
+    cfg = RMMConfig(relabel=True, seed=2)
+    r1 = RMMTrainer(cfg).fit(syn.database)
+    r2 = RMMTrainer(cfg).fit(syn.database)
+    assert torch.equal(r1.permutation, r2.permutation) and torch.equal(r1.shapes, r2.shapes)
+    assert restored_fraction(r1.permutation, syn.true_permutation, syn.database.registered) >= 0.9
+    # shapes are in the corrected order; registered ones unchanged, only moved
+    back = r1.in_input_order()
+    reg = syn.database.registered
+    assert torch.equal(back[reg], syn.database.shapes[reg])
+    assert r1.relabelling and r1.relabelling[0].changed
+
+
+def test_correctly_labelled_database_comes_back_unchanged():
+    syn = make_database(None, 12, 5, missing_rate=0.1, seed=5, performance_noise=0.25)
+    r = RMMTrainer(RMMConfig(relabel=True)).fit(syn.database)
+    assert torch.equal(r.permutation, torch.arange(5).repeat(12, 1))
+    assert all(not rep.changed for rep in r.relabelling)
+
+
+def test_too_few_identities_are_not_relabelled(caplog):
+    syn = make_database(None, 4, 3, permuted_rate=0.5, seed=0)
+    r = RMMTrainer(RMMConfig(relabel=True)).fit(syn.database)
+    assert torch.equal(r.permutation, torch.arange(3).repeat(4, 1))
+    assert r.relabelling[0].skipped and "too few" in caplog.text
+
+
+def test_relabelled_database_moves_names_masks_and_scans():
+    syn = make_database(None, 5, 4, missing_rate=0.2, seed=1)
+    db = syn.database
+    scan = Scan(torch.randn(40, 3) * 30, torch.tensor([[0, 1, 2]]), name="s.off")
+    i, u = [tuple(s) for s in (~db.registered).nonzero().tolist()][0]
+    db = FaceDatabase(db.shapes, db.registered, db.faces, {(i, u): scan}, names=db.names)
+    perm = torch.arange(4).repeat(5, 1)
+    perm[i] = torch.tensor([3, 2, 1, 0])
+    rel = db.relabelled(perm)
+    assert rel.names[i][0] == db.names[i][3] and rel.registered[i, 3 - u] == db.registered[i, u]
+    assert (i, 3 - u) in rel.scans
+    reg = db.registered[i, 3]
+    if reg:
+        assert torch.equal(rel.shapes[i, 0], db.shapes[i, 3])
+    with pytest.raises(Exception, match="permutation"):
+        db.relabelled(torch.zeros(5, 4, dtype=torch.long))
+
+
+def test_bad_relabel_settings():
+    with pytest.raises(ValueError):
+        RelabelSettings(margin_factor=-1).validate()
+    with pytest.raises(ValueError):
+        RelabelSettings(levels=0).validate()
