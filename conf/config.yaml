@@ -5,6 +5,8 @@ defaults:
   - _self_
 
 # run outputs go to Hydra's run dir (outputs/<date>/<time>, or multirun/... for -m sweeps)
+# continue a killed run from checkpoint.pt in its run dir (set hydra.run.dir to that dir)
+resume: false
 metrics:
   specificity_samples: 2000
   seed: 0

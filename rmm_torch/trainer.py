@@ -32,7 +32,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import nn
 
-from . import baselines
+from . import baselines, checkpoint
 from .completion import Estimator, SelfValidator, ValidationReport, complete
 from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
@@ -77,6 +77,8 @@ class RMMConfig:
         seed: seeds the shape order and the validation folds.
         device, dtype: torch device and dtype of the optimisation (float64 recommended).
         log_dir: TensorBoard folder (None: no logging).
+        checkpoint: file written atomically after every outer iteration of the shape-wise pass
+            (:mod:`rmm_torch.checkpoint`); ``fit(db, resume_from=...)`` continues from it.
         relabel: semantic correspondence (:mod:`rmm_torch.relabel`): before the shape-wise pass,
             relabelling passes over all identities (at most ``outer_iterations``, until one changes
             nothing), each followed by a new initial estimate of the unknown slots in the new labelling.
@@ -111,6 +113,7 @@ class RMMConfig:
     device: str = "cpu"
     dtype: str = "float64"
     log_dir: Optional[str] = None
+    checkpoint: Optional[str] = None
     relabel: bool = False
     relabel_neighbours: str = "current"
     relabel_margin: float = 0.01
@@ -217,10 +220,19 @@ class RMMTrainer:
         self.config.validate()
 
     # ------------------------------------------------------------------ public
-    def fit(self, db: FaceDatabase) -> RMMResult:
+    def fit(self, db: FaceDatabase, resume_from=None) -> RMMResult:
+        """Complete ``db`` and learn its model.
+
+        ``resume_from``: a checkpoint written by a run with the same database and settings (only
+        ``outer_iterations``, ``log_dir``, ``checkpoint`` and ``device`` may differ); the steps before
+        the shape-wise pass are deterministic and run again, the pass continues after the
+        checkpoint's iteration, and the result equals that of an uninterrupted run.
+        """
         cfg = self.config
         t0 = time.perf_counter()
         db = db.to(torch.float64)
+        resume = checkpoint.load(resume_from, cfg, db) if resume_from is not None else None
+        fingerprint = checkpoint.database_fingerprint(db) if cfg.checkpoint else None
         if db.corrupt.any() and not cfg.use_scans:
             log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
                      int(db.corrupt.sum()))
@@ -241,7 +253,7 @@ class RMMTrainer:
         shapes = initial
         data_energy: Dict[Tuple[int, int], float] = {}
         if cfg.outer_iterations > 0 and slots:
-            shapes = self._shape_wise(db, initial, slots, scans, history, writer, data_energy)
+            shapes = self._shape_wise(db, initial, slots, scans, history, writer, data_energy, resume, fingerprint)
         shapes = shapes.to(cfg.device)
         shapes[db.registered.to(cfg.device)] = db.shapes.to(cfg.device)[db.registered.to(cfg.device)]
         model = MultilinearModel.from_tensor(shapes.to(torch.float64).cpu(), db.faces)
@@ -355,9 +367,10 @@ class RMMTrainer:
         return out
 
     def _shape_wise(self, db: FaceDatabase, initial: torch.Tensor, slots: List[Tuple[int, int]], scans: dict,
-                    history: List[dict], writer, data_energy: Dict[Tuple[int, int], float]) -> torch.Tensor:
+                    history: List[dict], writer, data_energy: Dict[Tuple[int, int], float],
+                    resume: Optional[dict] = None, fingerprint: Optional[str] = None) -> torch.Tensor:
         """Algorithm 1 on ``slots``: E_C + w_R E_R^1 (+ w_D E_D for corrupt slots with a scan),
-        the initial estimate as E_R's reference."""
+        the initial estimate as E_R's reference; from ``resume`` (a loaded checkpoint) onwards."""
         cfg = self.config
         dev, dt = torch.device(cfg.device), cfg.torch_dtype
         d2, d3, n, _ = db.shapes.shape
@@ -369,7 +382,18 @@ class RMMTrainer:
         cache = GramCache(data.tensor().detach())
         smooth = Smoothness(operator)
         gen = torch.Generator().manual_seed(cfg.seed)
-        for it in range(cfg.outer_iterations):
+        start = checkpoint.resume_point(resume)
+        if resume is not None:
+            for key in ("X", "G", "A", "B", "S", "R"):
+                setattr(cache, key, resume[key].to(dev, dt))
+            with torch.no_grad():
+                data.unknown.copy_(resume["unknown"].to(dev, dt))
+            checkpoint.transforms_from_state(resume["transforms"], scans)
+            gen.set_state(resume["generator"])
+            history.extend(resume["history"])
+            data_energy.update({tuple(int(v) for v in k.split(",")): float(x) for k, x in resume["data_energy"].items()})
+            log.info("resuming after outer iteration %d of %d", start, cfg.outer_iterations)
+        for it in range(start, cfg.outer_iterations):
             t_it = time.perf_counter()
             order = torch.randperm(len(slots), generator=gen).tolist()
             e_r_total, e_d = 0.0, {}
@@ -405,6 +429,13 @@ class RMMTrainer:
                 for key in ("E_C", "E_R_mean", "E_D_mean"):
                     if key in rec:
                         writer.add_scalar(f"energy/{key}", rec[key], it + 1)
+            if cfg.checkpoint:
+                checkpoint.save(cfg.checkpoint, {
+                    "iteration": it + 1, "settings": checkpoint.settings_of(cfg), "fingerprint": fingerprint,
+                    **{key: getattr(cache, key).cpu() for key in ("X", "G", "A", "B", "S", "R")},
+                    "unknown": data.unknown.detach().cpu(), "transforms": checkpoint.transforms_to_state(scans),
+                    "generator": gen.get_state(), "history": history,
+                    "data_energy": {f"{i},{e}": v for (i, e), v in data_energy.items()}})
         return data.tensor().detach().reshape(d2, d3, n, 3)
 
     def _optimise_shape(self, cache: GramCache, i: int, e: int, smooth: Smoothness, ref_lap,

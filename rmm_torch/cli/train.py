@@ -1,7 +1,10 @@
 """``rmm-train``: Hydra app that completes a database, learns the model and writes a run folder.
 
 Outputs in the Hydra run dir: ``model.npz``, ``shapes/`` (every slot under its input name),
-``FileCollection.txt``, ``metrics.json`` and TensorBoard events under ``tb/``. They are staged in
+``shapes.npz`` (float64 ``shapes`` [d2, d3, n, 3] in the result's labelling and ``permutation``),
+``FileCollection.txt``, ``metrics.json`` and TensorBoard events under ``tb/``. While the shape-wise
+pass runs, ``checkpoint.pt`` is updated after every outer iteration; ``resume=true`` (with
+``hydra.run.dir`` set to the killed run's dir) continues from it. They are staged in
 a temporary folder and moved in only when everything was written.
 """
 from __future__ import annotations
@@ -105,7 +108,16 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     try:
         trainer_cfg: RMMConfig = OmegaConf.to_object(cfg.trainer)
         trainer_cfg.log_dir = str(staging / "tb")
-        result = RMMTrainer(trainer_cfg).fit(db)
+        ckpt = run_dir / "checkpoint.pt"
+        trainer_cfg.checkpoint = str(ckpt)
+        if cfg.get("resume", False):
+            if not ckpt.is_file():
+                raise DataError(f"{ckpt}: no checkpoint to resume from (resume=true continues a killed run in "
+                                f"its own run dir: pass hydra.run.dir=<that dir>)")
+            result = RMMTrainer(trainer_cfg).fit(db, resume_from=ckpt)
+        else:
+            ckpt.unlink(missing_ok=True)  # a stale checkpoint of an earlier run in this dir
+            result = RMMTrainer(trainer_cfg).fit(db)
         metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed)
         from torch.utils.tensorboard import SummaryWriter
 
@@ -118,11 +130,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         write_shapes(staging / "shapes", result.shapes, db.faces, db.names, result.permutation)
         write_file_collection(staging / "FileCollection.txt", db.names, result.permutation)
         (staging / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        import numpy as np
+
+        np.savez(staging / "shapes.npz", shapes=result.shapes.numpy(), permutation=result.permutation.numpy())
         for entry in staging.iterdir():
             target = run_dir / entry.name
             if target.exists():
                 shutil.rmtree(target) if target.is_dir() else target.unlink()
             os.replace(entry, target)
+        ckpt.unlink(missing_ok=True)  # the outputs are complete: nothing left to resume
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     summary = [f"rmm_torch: {db.describe()}", f"  estimator: {result.estimator}"]

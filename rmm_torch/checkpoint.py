@@ -1,0 +1,88 @@
+"""Checkpoints of the shape-wise pass: written atomically after every outer iteration, read to
+resume a killed run with exactly the result of an uninterrupted one.
+
+A checkpoint holds only tensors, numbers and strings (``torch.load(weights_only=True)`` reads it):
+the Gram cache of the current tensor (X, G, A, B, S, R, bit-for-bit, so the resumed run does not
+re-accumulate them differently), the unknown shapes, the corrupt slots' transforms, the state of the
+shape-order generator, the per-iteration history, plus the settings and a fingerprint of the
+database, which must match on resume.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from .errors import DataError
+from .io.atomic import atomic_write_bytes
+
+FORMAT_VERSION = 1
+#: settings that may differ between the killed run and its resumption
+RESUMABLE = ("log_dir", "checkpoint", "outer_iterations", "device")
+
+
+def database_fingerprint(db) -> str:
+    """sha256 of what the result depends on: sizes, masks, registered shapes, scans, landmarks."""
+    h = hashlib.sha256()
+    h.update(repr(tuple(db.shapes.shape)).encode())
+    h.update(db.registered.numpy().tobytes())
+    h.update(db.shapes[db.registered].double().contiguous().numpy().tobytes())
+    h.update(db.faces.numpy().tobytes())
+    for (i, e), scan in sorted(db.scans.items()):
+        h.update(f"{i},{e},{scan.name}".encode())
+        h.update(scan.vertices.double().contiguous().numpy().tobytes())
+    if db.landmark_indices is not None:
+        h.update(db.landmark_indices.numpy().tobytes())
+    return h.hexdigest()
+
+
+def settings_of(config) -> dict:
+    return {k: v for k, v in dataclasses.asdict(config).items() if k not in RESUMABLE}
+
+
+def save(path, state: dict) -> None:
+    """Write ``state`` atomically (a killed write leaves the previous checkpoint intact)."""
+    buf = io.BytesIO()
+    torch.save({"format_version": FORMAT_VERSION, **state}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load(path, config, db) -> dict:
+    """Read a checkpoint and check that it belongs to this database and these settings."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no checkpoint to resume from")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, not a torch file, or foreign objects inside
+        raise DataError(f"{path}: not a readable rmm_torch checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format_version") != FORMAT_VERSION:
+        raise DataError(f"{path}: not an rmm_torch checkpoint of format version {FORMAT_VERSION}")
+    if state.get("fingerprint") != database_fingerprint(db):
+        raise DataError(f"{path}: the checkpoint was written for a different database than {db.source}")
+    saved, now = state.get("settings", {}), settings_of(config)
+    diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    if diff:
+        raise DataError(f"{path}: the checkpoint was written with other settings ({', '.join(diff)})")
+    return state
+
+
+def transforms_to_state(scans: dict) -> dict:
+    return {f"{i},{e}": {"s": float(t.s), "R": t.R, "t": t.t} for (i, e), (_, t) in scans.items()}
+
+
+def transforms_from_state(saved: dict, scans: dict) -> None:
+    from .scans import Similarity
+
+    for key, val in saved.items():
+        i, e = (int(v) for v in key.split(","))
+        if (i, e) in scans:
+            scans[(i, e)][1] = Similarity(val["s"], val["R"], val["t"])
+
+
+def resume_point(state: Optional[dict]) -> int:
+    return 0 if state is None else int(state["iteration"])
