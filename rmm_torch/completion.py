@@ -67,6 +67,8 @@ def interaction_weights(registered: torch.Tensor, gram: torch.Tensor, ranks, max
     if r2 <= 0 or r3 <= 0:
         return W
     r2, r3 = min(r2, d2 - 1), min(r3, d3 - 1)
+    if r1 <= 0:
+        return _interaction_weights_kron(registered, gram, W, r2, r3, max_outer, tol)
     obs = registered.reshape(-1)
     u = (~obs).nonzero().squeeze(1)
     H = torch.kron(_centring(d2), _centring(d3))
@@ -97,6 +99,61 @@ def interaction_weights(registered: torch.Tensor, gram: torch.Tensor, ranks, max
         change = float(torch.einsum("ua,ab,ub->", delta, gram, delta) / (scale * u.numel()))
         W = W.clone()
         W[u] = Wu
+        if change < tol or (change >= prev_change and it > 10):
+            break
+        prev_change = change
+    return W
+
+
+def _double_centre(M: torch.Tensor, d2: int, d3: int) -> torch.Tensor:
+    """H M for M [N, k] with H = kron(C_d2, C_d3) (centring over identities and expressions), O(N k)."""
+    V = M.reshape(d2, d3, -1)
+    V = V - V.mean(0, keepdim=True)
+    V = V - V.mean(1, keepdim=True)
+    return V.reshape(d2 * d3, -1)
+
+
+def _interaction_weights_kron(registered, gram, W, r2: int, r3: int, max_outer: int, tol: float) -> torch.Tensor:
+    """The EM of :func:`interaction_weights` without N x N matrices: H and the projection are
+    Kronecker products (kron(C2, C3), kron(Q2, Q3)), so H W is a double centring, the mode
+    covariances of the fitted tensor come from (H W G) and H W directly, and only the unknown rows
+    of the fixed-point map L are formed. W's registered rows are unit rows, so W G needs only the
+    unknown rows: O(|u| N_obs^2 + N N_obs (d2 + d3)) per iteration instead of O(N^3)."""
+    d2, d3 = registered.shape
+    obs = registered.reshape(-1)
+    u = (~obs).nonzero().squeeze(1)
+    if u.numel() == 0:
+        return W
+    dtype = W.dtype
+    C2, C3 = _centring(d2, dtype), _centring(d3, dtype)
+    a_u, e_u = u // d3, u % d3
+    base = -(C2[a_u][:, :, None] * C3[e_u][:, None, :]).reshape(u.numel(), -1)  # rows u of -kron(C2, C3)
+    base[torch.arange(u.numel()), u] += 1.0  # rows u of M_add = I - H
+    WG = torch.empty(d2 * d3, gram.shape[0], dtype=dtype)
+    WG[obs] = gram
+    WG[u] = W[u] @ gram
+    scale = torch.diagonal(gram).mean().clamp_min(1e-300)
+    prev_change = math.inf
+    for it in range(max_outer):
+        R = _double_centre(W, d2, d3).view(d2, d3, -1)
+        RG = _double_centre(WG, d2, d3).view(d2, d3, -1)
+        _, P2 = sorted_eigh(torch.einsum("aek,bek->ab", RG, R))
+        _, P3 = sorted_eigh(torch.einsum("aek,afk->ef", RG, R))
+        Q2 = P2[:, :r2] @ P2[:, :r2].T @ C2
+        Q3 = P3[:, :r3] @ P3[:, :r3].T @ C3
+        Lu = base + (Q2[a_u][:, :, None] * Q3[e_u][:, None, :]).reshape(u.numel(), -1)
+        A = torch.eye(u.numel(), dtype=dtype) - Lu[:, u]
+        rhs = Lu[:, obs]
+        try:
+            Wu = torch.linalg.solve(A, rhs)
+        except RuntimeError:  # not identifiable at these ranks: minimum-norm solution
+            Wu = torch.linalg.lstsq(A, rhs, driver="gelsd").solution
+        WGu = Wu @ gram
+        delta = Wu - W[u]
+        change = float(torch.einsum("ua,ua->", delta, WGu - WG[u]) / (scale * u.numel()))
+        W = W.clone()
+        W[u] = Wu
+        WG[u] = WGu
         if change < tol or (change >= prev_change and it > 10):
             break
         prev_change = change

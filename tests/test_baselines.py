@@ -2,6 +2,7 @@ import torch
 
 from rmm_torch import FaceDatabase, baselines
 from rmm_torch.metrics import completion_errors
+from rmm_torch.synthetic import make_database
 
 
 def grid_db(values, registered):
@@ -54,3 +55,49 @@ def test_halrtc_recovers_low_rank_better_than_avs():
     e_avs = completion_errors(baselines.avs(db), X, ~reg)["median"]
     e_hal = completion_errors(baselines.halrtc(db), X, ~reg)["median"]
     assert e_hal < 0.5 * e_avs
+
+
+def _dense_interaction_weights(registered, gram, ranks, max_outer=20, tol=1e-7):
+    """Deliberately dense reference of the EM (N x N kron matrices), as the code first had it."""
+    import math
+
+    from rmm_torch.baselines import additive_weights
+    from rmm_torch.model import sorted_eigh
+
+    d2, d3 = registered.shape
+    W = additive_weights(registered)
+    r2, r3 = min(ranks[0], d2 - 1), min(ranks[1], d3 - 1)
+    C = lambda d: torch.eye(d) - 1.0 / d
+    obs = registered.reshape(-1)
+    u = (~obs).nonzero().squeeze(1)
+    H = torch.kron(C(d2), C(d3))
+    M_add = torch.eye(d2 * d3) - H
+    scale = torch.diagonal(gram).mean()
+    prev = math.inf
+    for it in range(max_outer):
+        R = H @ W
+        K = (R @ gram @ R.T).view(d2, d3, d2, d3)
+        _, P2 = sorted_eigh(torch.einsum("aebe->ab", K))
+        _, P3 = sorted_eigh(torch.einsum("iaib->ab", K))
+        proj = torch.kron(P2[:, :r2] @ P2[:, :r2].T, P3[:, :r3] @ P3[:, :r3].T)
+        L = M_add + proj @ H
+        Wu = torch.linalg.solve(torch.eye(u.numel()) - L[u][:, u], L[u][:, obs])
+        delta = Wu - W[u]
+        change = float(torch.einsum("ua,ab,ub->", delta, gram, delta) / (scale * u.numel()))
+        W = W.clone()
+        W[u] = Wu
+        if change < tol or (change >= prev and it > 10):
+            break
+        prev = change
+    return W
+
+
+def test_kronecker_em_equals_dense_reference():
+    from rmm_torch.completion import interaction_weights, registered_gram
+
+    syn = make_database(None, 9, 6, missing_rate=0.25, seed=4, performance_noise=0.25)
+    _, gram = registered_gram(syn.database)
+    for ranks in [(1, 1), (2, 3), (4, 4)]:
+        fast = interaction_weights(syn.database.registered, gram, ranks)
+        dense = _dense_interaction_weights(syn.database.registered, gram, ranks)
+        assert torch.allclose(fast, dense, atol=1e-9), ranks

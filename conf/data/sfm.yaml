@@ -7,4 +7,5 @@ missing_rate: 0.1
 identity_dependence: 1.0
 performance_noise: 0.25
 permuted_rate: 0.0
+corrupt_rate: 0.0
 seed: 0

@@ -6,4 +6,5 @@ missing_rate: 0.2
 identity_dependence: 1.0
 performance_noise: 0.25
 permuted_rate: 0.0
+corrupt_rate: 0.0
 seed: 0

@@ -46,7 +46,7 @@ def load_data(data: DictConfig):
     syn = make_database(source, data.identities, data.expressions, missing_rate=data.missing_rate,
                         seed=data.seed, identity_dependence=data.identity_dependence,
                         performance_noise=data.performance_noise,
-                        permuted_rate=data.get("permuted_rate", 0.0))
+                        permuted_rate=data.get("permuted_rate", 0.0), corrupt_rate=data.get("corrupt_rate", 0.0))
     return syn.database, syn.truth
 
 
