@@ -2,6 +2,7 @@
 defaults:
   - data: synthetic
   - trainer: default
+  - experiment: null
   - _self_
 
 # run outputs go to Hydra's run dir (outputs/<date>/<time>, or multirun/... for -m sweeps)

@@ -110,6 +110,7 @@ class PassReport:
     evaluations: int = 0
     seconds: float = 0.0
     skipped: str = ""
+    acceptance_rate: float = 0.0  # threshold accepting: accepted / proposed moves
 
     @property
     def changed(self) -> List[int]:
@@ -330,7 +331,7 @@ def _neighbour(sigma: np.ndarray, swaps: int, rng: np.random.Generator) -> np.nd
 
 
 def threshold_accepting(energy, start: np.ndarray, tau0: float, rng: np.random.Generator,
-                        settings: RelabelSettings):
+                        settings: RelabelSettings, stats: Optional[dict] = None):
     """Paper Algorithm 2 for one identity, started from :func:`assignment_candidates` and finished
     by :func:`transposition_descent`. Returns (best sigma, E(start), E(best), evaluations)."""
     d3 = len(start)
@@ -351,8 +352,12 @@ def threshold_accepting(energy, start: np.ndarray, tau0: float, rng: np.random.G
             cand = _neighbour(base, swaps, rng)
             e = energy(cand)
             evaluations += 1
+            if stats is not None:
+                stats["proposed"] = stats.get("proposed", 0) + 1
             if e - e_cur < tau:
                 cur, e_cur, rejections = cand, e, 0
+                if stats is not None:
+                    stats["accepted"] = stats.get("accepted", 0) + 1
                 if e < e_best:
                     best, e_best = cand.copy(), e
             else:
@@ -450,6 +455,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     margin = settings.margin_factor * scale
     report.tau0, report.margin, report.scale = tau0, margin, scale
     start = current.copy()
+    stats: dict = {}
     # cheap sweeps first: each identity to its best assignment-problem labelling, repeated until no
     # identity moves, so that mislabelled identities agree on a consensus before the slow search
     for _ in range(settings.sweeps):
@@ -465,13 +471,14 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             break
     for i in rng.permutation(d2).tolist():
         f = energy(i)
-        best, e0, e_best, n_eval = threshold_accepting(f, current[i], tau0, rng, settings)
+        best, e0, e_best, n_eval = threshold_accepting(f, current[i], tau0, rng, settings, stats)
         evaluations += n_eval
         accepted = supported(i, f, best, e0, e_best)
         if accepted:
             current[i] = best
         report.changes.append(IdentityChange(i, start[i].tolist(), current[i].tolist(), e0, e_best, margin,
                                              not np.array_equal(current[i], start[i]), n_eval))
+    report.acceptance_rate = stats.get("accepted", 0) / max(stats.get("proposed", 0), 1)
     report.permutation = torch.from_numpy(current).to(perm.device)
     report.evaluations = evaluations
     report.seconds = time.perf_counter() - t0

@@ -30,25 +30,34 @@ def _plt():
     return plt
 
 
-def error_cdf(distances: np.ndarray, upto: float = 10.0, steps: int = 101) -> Dict[str, list]:
-    """Share of per-vertex errors at or below each threshold (mm), 0..``upto``."""
+def error_cdf(distances: np.ndarray, upto: float = 50.0, steps: int = 1001) -> Dict[str, list]:
+    """Share of per-vertex errors at or below each threshold (mm), on one fixed grid 0..``upto`` so
+    that runs of a sweep can be drawn together (the figure picks the visible range)."""
     d = np.sort(np.asarray(distances, dtype=float).ravel())
     mm = np.linspace(0.0, upto, steps)
     share = np.searchsorted(d, mm, side="right") / max(d.size, 1)
     return {"mm": mm.tolist(), "share": share.tolist()}
 
 
+def _nice_ceil(x: float) -> float:
+    steps = [m * 10.0 ** k for k in range(-3, 4) for m in (1, 2, 5)]
+    return next((v for v in steps if v >= x), steps[-1])
+
+
 def model_quality_figure(metrics: dict, path: Path, title: str = "") -> Path:
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
+
     fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
     for row, mode in enumerate(("identity", "expression")):
         comp = metrics["compactness"][mode]
         ax = axes[row, 0]
         ax.plot(range(1, len(comp) + 1), [100 * c for c in comp], marker="o")
+        ax.set_ylim(min(85.0, 100 * min(comp)) - 2, 101)
         c90 = metrics.get("components_for_90", {}).get(mode)
         if c90:
             ax.axhline(90, color="grey", ls="--", lw=0.8)
-            ax.annotate(f"90% with {c90}", (c90, 90), textcoords="offset points", xytext=(6, -14), fontsize=8)
+            ax.annotate(f"90% reached with {c90}", (c90, 90), textcoords="offset points", xytext=(8, 6), fontsize=8)
         ax.set_ylabel("cumulative variance (%)")
         ax.set_title(f"compactness, {mode} mode")
         for col, key in ((1, "generalization"), (2, "specificity")):
@@ -60,6 +69,7 @@ def model_quality_figure(metrics: dict, path: Path, title: str = "") -> Path:
             ax.set_title(f"{key}, {mode} mode")
         for ax in axes[row]:
             ax.set_xlabel(f"{mode} components")
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
@@ -73,14 +83,17 @@ def energies_figure(history: List[dict], path: Path) -> Optional[Path]:
     if not history:
         return None
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
+
     keys = [k for k in ("E_C", "E_R_mean", "E_D_mean") if k in history[0]]
     fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.6), squeeze=False)
-    labels = {"E_C": "E_C (compactness)", "E_R_mean": "mean E_R (smoothness, mm^2)",
-              "E_D_mean": "mean E_D (scan distance, mm^2)"}
+    labels = {"E_C": "E_C (compactness)", "E_R_mean": "mean E_R (smoothness, mm²)",
+              "E_D_mean": "mean E_D (scan distance, mm²)"}
     for ax, k in zip(axes[0], keys):
         ax.plot([h["iteration"] for h in history], [h[k] for h in history], marker="o")
         ax.set_xlabel("outer iteration")
         ax.set_title(labels[k])
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -94,6 +107,9 @@ def cumulative_error_figure(curves: Dict[str, Dict[str, list]], path: Path, titl
     fig, ax = plt.subplots(figsize=(5.5, 4.2))
     for name, c in curves.items():
         ax.plot(c["mm"], [100 * s for s in c["share"]], label=name)
+    # visible range: where every curve has reached 97% (the tail is flat and only squeezes the rest)
+    reach = [next((m for m, sh in zip(c["mm"], c["share"]) if sh >= 0.97), c["mm"][-1]) for c in curves.values()]
+    ax.set_xlim(0, _nice_ceil(1.2 * max(reach + [1e-3])))
     ax.set_xlabel("per-vertex error (mm)")
     ax.set_ylabel("vertices with at most this error (%)")
     ax.set_title(title or "cumulative completion error")
@@ -119,14 +135,16 @@ def error_faces_figure(shapes: np.ndarray, errors: np.ndarray, faces: np.ndarray
         im = ax.tripcolor(v[:, 0], v[:, 1], faces, facecolors=face_err, cmap="viridis", vmin=0, vmax=vmax)
         ax.set_aspect("equal")
         ax.set_axis_off()
-        ax.set_title(f"{name}\nmedian {np.median(err):.2f} mm", fontsize=9)
+        ax.set_title(f"{name}\nmedian error {np.median(err):.2f} mm", fontsize=9)
     fig.colorbar(im, ax=list(axes[0]), label="per-vertex error (mm)", shrink=0.85)
+    fig.suptitle("completed shapes, frontal view, coloured by distance to the truth", fontsize=10, y=1.06)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
 
-def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, faces=None, names=None) -> List[Path]:
+def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, faces=None, names=None,
+                corrupt=None) -> List[Path]:
     """All per-run figures into ``out_dir``; arrays as numpy ([d2, d3, n, 3], bool [d2, d3], [F, 3])."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -138,9 +156,12 @@ def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, f
         written.append(cumulative_error_figure({"this run": metrics["completion_error_cdf"]},
                                                out / "error_cumulative.png"))
     if truth is not None and unknown is not None and unknown.any():
-        slots = np.argwhere(unknown)[:4]
+        picked = [s for s in np.argwhere(corrupt)[:2]] if corrupt is not None else []
+        picked += [s for s in np.argwhere(unknown & ~(corrupt if corrupt is not None else False))[:4 - len(picked)]]
+        slots = np.array(picked)
         err = np.linalg.norm(shapes[slots[:, 0], slots[:, 1]] - truth[slots[:, 0], slots[:, 1]], axis=-1)
-        labels = [names[i][e].rsplit(".", 1)[0] if names else f"({i}, {e})" for i, e in slots]
+        kinds = ["corrupt scan" if corrupt is not None and corrupt[i, e] else "missing" for i, e in slots]
+        labels = [f"{names[i][e].rsplit('.', 1)[0] if names else (i, e)} ({k})" for (i, e), k in zip(slots, kinds)]
         written.append(error_faces_figure(shapes[slots[:, 0], slots[:, 1]], err, faces, labels,
                                           out / "error_faces.png"))
     return written
@@ -201,6 +222,9 @@ def sweep_figures(run_dirs: Sequence, out_dir) -> List[Path]:
     ax.set_xticks(xs, labels)
     ax.set_xlabel(key.replace("_", " ").replace("rate", "(%)"))
     ax.set_ylabel("components for 90% of the variability")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()

@@ -319,6 +319,9 @@ class RMMTrainer:
                      rep.evaluations, rep.seconds, 1e6 * rep.seconds_per_candidate, rep.margin)
             if writer is not None:
                 writer.add_scalar("relabel/identities_changed", len(changed), it + 1)
+                writer.add_scalar("relabel/acceptance_rate", rep.acceptance_rate, it + 1)
+                writer.add_scalar("relabel/initial_threshold", rep.tau0, it + 1)
+                writer.add_scalar("relabel/margin", rep.margin, it + 1)
             if not changed:
                 break
             try:

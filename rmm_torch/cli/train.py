@@ -82,8 +82,13 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
                 "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
             for rep in result.relabelling]
         metrics["permutation"] = perm.tolist()
-    if truth is not None:  # the truth is in the input labelling
-        metrics["completion_error_mm"] = completion_errors(result.in_input_order(), truth, ~db.registered)
+    if truth is not None and (~db.registered).any():  # the truth is in the input labelling
+        from ..report import error_cdf
+
+        estimate = result.in_input_order()
+        metrics["completion_error_mm"] = completion_errors(estimate, truth, ~db.registered)
+        unknown = ~db.registered
+        metrics["completion_error_cdf"] = error_cdf((estimate[unknown] - truth[unknown]).norm(dim=-1).numpy())
     return metrics
 
 
@@ -97,6 +102,35 @@ def log_metrics(writer, metrics: dict) -> None:
                 writer.add_scalar(f"{group}/{mode}_mm", v, k)
     if "completion_error_mm" in metrics:
         writer.add_scalar("completion/median_error_mm", metrics["completion_error_mm"]["median"], 0)
+
+
+def log_meshes(writer, result, db, truth, count: int = 3) -> None:
+    """A few completed shapes as TensorBoard meshes, coloured by per-vertex error (truth known) or
+    by how far the result moved them from the AVS estimate (dark: 0, yellow: the 99th percentile)."""
+    import matplotlib
+
+    from .. import baselines
+
+    estimate = result.in_input_order()
+    unknown = (~db.registered).nonzero().tolist()[:count]
+    if not unknown:
+        return
+    reference = truth if truth is not None else baselines.avs(db)
+    cmap = matplotlib.colormaps["viridis"]
+    for i, e in unknown:
+        d = (estimate[i, e] - reference[i, e]).norm(dim=-1).numpy()
+        colours = (255 * cmap(d / max(float(torch.tensor(d).quantile(0.99)), 1e-9))[:, :3]).astype("uint8")
+        what = "error" if truth is not None else "change"
+        writer.add_mesh(f"completed/{db.slot_name(i, e).rsplit('.', 1)[0]}_{what}", vertices=estimate[i, e][None].float(),
+                        colors=torch.from_numpy(colours)[None], faces=db.faces[None].int())
+
+
+def log_figures(writer, paths) -> None:
+    import matplotlib.image as mpimg
+
+    for p in paths:
+        img = mpimg.imread(str(p))[:, :, :3]
+        writer.add_image(f"report/{p.stem}", img, 0, dataformats="HWC")
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
@@ -119,10 +153,18 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             ckpt.unlink(missing_ok=True)  # a stale checkpoint of an earlier run in this dir
             result = RMMTrainer(trainer_cfg).fit(db)
         metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed)
+        metrics["data"] = OmegaConf.to_container(cfg.data, resolve=True)
         from torch.utils.tensorboard import SummaryWriter
 
+        from ..report import run_figures
+
+        figures = run_figures(staging / "report", metrics, result.in_input_order().numpy(),
+                              None if truth is None else truth.numpy(), (~db.registered).numpy(),
+                              db.faces.numpy(), db.names, db.corrupt.numpy())
         with SummaryWriter(str(staging / "tb")) as writer:
             log_metrics(writer, metrics)
+            log_meshes(writer, result, db, truth)
+            log_figures(writer, figures)
         from ..io.reference_layout import write_file_collection, write_shapes
 
         result.model.save(staging / "model.npz")
@@ -144,9 +186,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     summary = [f"rmm_torch: {db.describe()}", f"  estimator: {result.estimator}"]
     if result.validation is not None:
         summary.append(f"  self-validated median completion error: {result.validation.estimated_median_error:.2f} mm")
-    if truth is not None:
+    if "completion_error_mm" in metrics:
         summary.append(f"  true median completion error: {metrics['completion_error_mm']['median']:.2f} mm")
+    if result.relabelling:
+        changed = sorted({c.identity for rep in result.relabelling for c in rep.changes if c.accepted})
+        skipped = next((rep.skipped for rep in result.relabelling if rep.skipped), "")
+        summary.append(f"  relabelling: {skipped}" if skipped else
+                       f"  relabelled identities: {len(changed)} of {db.num_identities}")
     summary += [f"  model:  {run_dir / 'model.npz'}", f"  shapes: {run_dir / 'shapes'}",
+                f"  figures: {run_dir / 'report'}",
                 f"  metrics: {run_dir / 'metrics.json'}", f"  TensorBoard: tensorboard --logdir {run_dir / 'tb'}"]
     print("\n".join(summary))
     return metrics

@@ -1,0 +1,56 @@
+"""Every experiment config composes with Hydra's compose API and runs on a tiny synthetic database."""
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from rmm_torch.cli.train import CONF_DIR, run
+from rmm_torch.report import main as report_main
+
+EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
+TINY = ["data.identities=8", "data.expressions=4", "metrics.specificity_samples=50"]
+
+
+def compose_cfg(overrides):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def test_every_experiment_is_there():
+    assert set(EXPERIMENTS) >= {"missing", "corrupt", "relabel", "full"}
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_experiment_composes_and_runs(name, tmp_path):
+    cfg = compose_cfg([f"experiment={name}"] + TINY)
+    assert cfg.data.kind == "synthetic"
+    metrics = run(cfg, tmp_path)
+    assert (tmp_path / "model.npz").is_file() and (tmp_path / "report" / "model_quality.png").is_file()
+    assert len(list((tmp_path / "shapes").glob("*.off"))) == 32
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["data"]["missing_rate"] == cfg.data.missing_rate
+    if cfg.trainer.relabel:
+        assert "relabelling" in saved and "permutation" in saved
+    if cfg.data.corrupt_rate > 0:
+        assert saved["database"].count("corrupt") and "corrupt_scans" in saved
+    if cfg.data.missing_rate > 0 or cfg.data.corrupt_rate > 0:
+        assert "completion_error_mm" in metrics and (tmp_path / "report" / "error_faces.png").is_file()
+
+
+def test_report_over_a_sweep_draws_error_vs_rate(tmp_path, capsys):
+    dirs = []
+    for rate in (0.1, 0.3):
+        d = tmp_path / f"run_{rate}"
+        run(compose_cfg(["experiment=missing", f"data.missing_rate={rate}"] + TINY), d)
+        dirs.append(str(d))
+    report_main(dirs + ["--out", str(tmp_path / "fig")])
+    assert (tmp_path / "fig" / "error_vs_rate.png").is_file()
+    assert (tmp_path / "fig" / "components_for_90.png").is_file()
+    assert "error_vs_rate.png" in capsys.readouterr().out
+
+
+def test_report_refuses_a_dir_without_metrics(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        report_main([str(tmp_path)])
+    assert exc.value.code == 2 and "no metrics.json" in capsys.readouterr().err
