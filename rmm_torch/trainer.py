@@ -254,7 +254,7 @@ class RMMTrainer:
         data_energy: Dict[Tuple[int, int], float] = {}
         if cfg.outer_iterations > 0 and slots:
             shapes = self._shape_wise(db, initial, slots, scans, history, writer, data_energy, resume, fingerprint)
-        shapes = shapes.to(cfg.device)
+        shapes = shapes.to(cfg.device, torch.float64)  # results in float64 whatever the optimisation dtype
         shapes[db.registered.to(cfg.device)] = db.shapes.to(cfg.device)[db.registered.to(cfg.device)]
         model = MultilinearModel.from_tensor(shapes.to(torch.float64).cpu(), db.faces)
         if writer is not None:
