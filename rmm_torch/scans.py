@@ -159,6 +159,7 @@ def icp(scan: PreparedScan, vertices: torch.Tensor, transform: Similarity, itera
     on failure (fewer than 3 pairs, degenerate) the input transform comes back with ok False.
     """
     current = transform
+    vertices = vertices.detach().to("cpu", torch.float64)  # the scan and its kd-tree live on the CPU
     for _ in range(iterations):
         y = current.apply(vertices)
         d, idx = scan.nearest(y)
@@ -217,10 +218,14 @@ class DataTerm:
 
     @torch.no_grad()
     def value_and_grad(self, vertices: torch.Tensor) -> Tuple[float, torch.Tensor]:
-        v = vertices.reshape(-1, 3)
+        """(E_D, dE_D/dvertices) for vertices [n, 3] (or [3n]) on any device and dtype; the scan
+        side (kd-tree, normals) is CPU float64, and the gradient comes back like ``vertices``."""
+        device, dtype = vertices.device, vertices.dtype
+        v = vertices.reshape(-1, 3).to("cpu", torch.float64)
         q, m, c = self.correspondences(v)
         T = self.transform
         y = T.apply(v)
         r = c[:, None] * ((((y - q) * m).sum(1, keepdim=True) * m) @ T.R) / T.s
         n = v.shape[0]
-        return float((r * r).sum()) / n, (2.0 / n * c[:, None] * r).reshape(vertices.shape)
+        grad = (2.0 / n * c[:, None] * r).reshape(vertices.shape)
+        return float((r * r).sum()) / n, grad.to(device, dtype)
