@@ -44,7 +44,8 @@ def test_report_over_a_sweep_draws_error_vs_rate(tmp_path, capsys):
         d = tmp_path / f"run_{rate}"
         run(compose_cfg(["experiment=missing", f"data.missing_rate={rate}"] + TINY), d)
         dirs.append(str(d))
-    report_main(dirs + ["--out", str(tmp_path / "fig")])
+    (tmp_path / "multirun.yaml").write_text("hydra: {}\n")  # what a shell glob over a multirun dir also yields
+    report_main(dirs + [str(tmp_path / "multirun.yaml"), "--out", str(tmp_path / "fig")])
     assert (tmp_path / "fig" / "error_vs_rate.png").is_file()
     assert (tmp_path / "fig" / "components_for_90.png").is_file()
     assert "error_vs_rate.png" in capsys.readouterr().out
