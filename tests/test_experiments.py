@@ -32,6 +32,10 @@ def test_experiment_composes_and_runs(name, tmp_path):
     assert saved["data"]["missing_rate"] == cfg.data.missing_rate
     if cfg.trainer.relabel:
         assert "relabelling" in saved and "permutation" in saved
+        # the written collection lists, expression-major, the input file now at each position
+        lines = (tmp_path / "FileCollection.txt").read_text().splitlines()[2:]
+        perm = saved["permutation"]
+        assert lines == [f"Id_{i + 1}_Exp{perm[i][e] + 1}.off" for e in range(4) for i in range(8)]
     if cfg.data.corrupt_rate > 0:
         assert saved["database"].count("corrupt") and "corrupt_scans" in saved
     if cfg.data.missing_rate > 0 or cfg.data.corrupt_rate > 0:
