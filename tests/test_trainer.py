@@ -81,3 +81,13 @@ def test_config_rejects_unavailable_features():
         RMMTrainer(RMMConfig(relabel=True, relabel_neighbours="sideways"))
     with pytest.raises(ValueError):
         RMMTrainer(RMMConfig(completion="magic"))
+
+
+def test_float32_optimisation_runs_and_returns_float64():
+    """dtype is honoured end to end (missing and corrupt slots); results always come back float64."""
+    syn = make_database(None, 8, 4, missing_rate=0.1, corrupt_rate=0.1, seed=6)
+    res = RMMTrainer(RMMConfig(dtype="float32", refine_missing=True, outer_iterations=1, lbfgs_max_eval=5)).fit(
+        syn.database)
+    assert res.shapes.dtype == torch.float64 and torch.isfinite(res.shapes).all()
+    reg = syn.database.registered
+    assert torch.equal(res.shapes[reg], syn.database.shapes[reg])
