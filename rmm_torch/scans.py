@@ -129,16 +129,17 @@ class PreparedScan:
         return torch.from_numpy(d), torch.from_numpy(idx.astype(np.int64))
 
 
-def landmark_alignment(scan: PreparedScan, model_landmarks: torch.Tensor, slot: str) -> Similarity:
-    """Similarity from the template landmarks of the current estimate [L, 3] to the scan's
-    present landmarks (absent ones skipped). Fewer than 3 usable landmarks -> ``DataError``."""
+def landmark_alignment(scan: PreparedScan, model_landmarks: torch.Tensor, slot: str, scale: bool = True) -> Similarity:
+    """Similarity (``scale``) or rigid transform from the template landmarks of the current
+    estimate [L, 3] to the scan's present landmarks (absent ones skipped). Fewer than 3 usable
+    landmarks -> ``DataError``."""
     if scan.landmarks is None:
         raise DataError(f"{slot} ({scan.name}): the scan has no landmarks; at least 3 are needed to align it")
     present = torch.isfinite(scan.landmarks).all(1)
     if int(present.sum()) < 3:
         raise DataError(f"{slot} ({scan.name}): {int(present.sum())} usable landmarks, at least 3 are needed")
     try:
-        return fit_similarity(model_landmarks[present], scan.landmarks[present], scale=True)
+        return fit_similarity(model_landmarks[present], scan.landmarks[present], scale=scale)
     except ValueError as exc:
         raise DataError(f"{slot} ({scan.name}): cannot align the landmarks ({exc})") from None
 

@@ -64,6 +64,8 @@ class RMMConfig:
         w_data: w_D of E_D for corrupt scans (original code: 0.002).
         use_scans: use the corrupt slots' scans (E_D); False completes those slots like missing ones.
         rho: E_D truncation radius and ICP rejection distance (mm).
+        scan_scale: fit a scale in the landmark alignment of the scans (a similarity, as the paper
+            and original); False fits a rigid transform (model and scans both in mm).
         icp_iterations: fixed ICP count before each corrupt-shape optimisation (original: 20).
         min_overlap: a scan whose share of template vertices within ``rho`` (after alignment) is
             below this is not used (warning; the slot is completed as missing).
@@ -101,6 +103,7 @@ class RMMConfig:
     w_data: float = 0.002
     use_scans: bool = True
     rho: float = 5.0
+    scan_scale: bool = True
     icp_iterations: int = 20
     min_overlap: float = 0.2
     delta: float = 0.01
@@ -358,7 +361,7 @@ class RMMTrainer:
             slot = db.slot_name(i, e)
             prepared = PreparedScan(scan)
             v = initial[i, e].reshape(-1, 3)
-            transform = landmark_alignment(prepared, v[db.landmark_indices], slot)
+            transform = landmark_alignment(prepared, v[db.landmark_indices], slot, cfg.scan_scale)
             transform, _ = icp(prepared, v, transform, cfg.icp_iterations, cfg.rho)
             share = overlap(prepared, v, transform, cfg.rho)
             if share < cfg.min_overlap:

@@ -124,3 +124,12 @@ def test_scan_without_overlap_warns_and_falls_back(caplog):
     assert any("not used" in r.message and scan.name in r.message for r in caplog.records)
     assert slot not in result.transforms
     assert torch.isfinite(result.shapes).all()
+
+
+def test_rigid_scan_alignment_keeps_unit_scale():
+    from rmm_torch import RMMConfig, RMMTrainer
+    from rmm_torch.synthetic import make_database
+
+    syn = make_database(None, 6, 4, corrupt_rate=0.1, seed=2)
+    rigid = RMMTrainer(RMMConfig(scan_scale=False, outer_iterations=1, lbfgs_max_eval=3)).fit(syn.database)
+    assert rigid.transforms and all(abs(t.s - 1.0) < 1e-12 for t in rigid.transforms.values())
