@@ -202,6 +202,7 @@ def sweep_figures(run_dirs: Sequence, out_dir) -> List[Path]:
         ax.plot(x, [r["completion_error_mm"]["mean"] for r in with_err], marker="s", ls="--", label="mean")
         ax.set_xlabel(key.replace("_", " ").replace("rate", "(%)"))
         ax.set_ylabel("completion error (mm)")
+        ax.set_ylim(bottom=0)
         ax.set_title("completion error against " + key.split("_")[0] + " share")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
