@@ -51,8 +51,9 @@ def save(path, state: dict) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load(path, config, db) -> dict:
-    """Read a checkpoint and check that it belongs to this database and these settings."""
+def load(path, config, fingerprint: str, source: str) -> dict:
+    """Read a checkpoint and check that it belongs to the database with ``fingerprint``
+    (:func:`database_fingerprint`; ``source`` names it in messages) and to these settings."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no checkpoint to resume from")
@@ -62,8 +63,8 @@ def load(path, config, db) -> dict:
         raise DataError(f"{path}: not a readable rmm_torch checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or state.get("format_version") != FORMAT_VERSION:
         raise DataError(f"{path}: not an rmm_torch checkpoint of format version {FORMAT_VERSION}")
-    if state.get("fingerprint") != database_fingerprint(db):
-        raise DataError(f"{path}: the checkpoint was written for a different database than {db.source}")
+    if state.get("fingerprint") != fingerprint:
+        raise DataError(f"{path}: the checkpoint was written for a different database than {source}")
     saved, now = state.get("settings", {}), settings_of(config)
     diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
     if diff:

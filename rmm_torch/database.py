@@ -204,6 +204,10 @@ class FaceDatabase:
     def slot_name(self, i: int, e: int) -> str:
         return self.names[i][e]
 
+    def identity_name(self, i: int) -> str:
+        """Identity i named by its slots' file names, e.g. ``Id_3_Exp*``."""
+        return _pattern(self.names[i])
+
     def describe(self) -> str:
         d2, d3, n, _ = self.shapes.shape
         return (f"{d2} identities x {d3} expressions, {n} vertices: {int(self.registered.sum())} registered, "
@@ -222,7 +226,7 @@ class FaceDatabase:
             raise DataError(f"{self.source}: a multilinear model needs at least 2 identities, got {d2}")
         for i in range(d2):
             if not known[i].any():
-                raise DataError(f"{self.source}: identity {i + 1} ({_pattern(self.names[i])}) has no registered "
+                raise DataError(f"{self.source}: identity {i + 1} ({self.identity_name(i)}) has no registered "
                                 "or corrupt shape")
         for e in range(d3):
             if not known[:, e].any():

@@ -110,7 +110,8 @@ class ShapeCompactness:
     with C constant (fixed shapes, delta I included), U [4, s] the indicator rows (e_i, e_(d2+j),
     block-2 ones, block-3 ones) and M [m + 1, 4 s] linear: a rank-4 symmetric update. One
     evaluation is two [m, d1] mat-vecs, one [s, s] Cholesky factorisation and O(m s + s^2) small
-    products: O(d1 (d2 + d3)), independent of N. Building costs one O(d1 m) copy plus O(N (d2 + d3)).
+    products: O(d1 (d2 + d3)), independent of N. Building costs one O(d1 m) copy, O(N (d2 + d3))
+    reads of the Gram matrix and O(m^2 s) for the map M.
     ``__call__`` is differentiable in y (autograd gives the exact gradient of paper eq. 4, including
     the mean's dependence on y); :meth:`value_and_grad` is the same gradient in closed form.
     """

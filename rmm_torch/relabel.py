@@ -9,8 +9,9 @@ Gram matrix G of the centred shapes (in input-slot order) the mode covariances o
     D3[e, f] = (1/d2) sum_a G[(a, perm[a, e]), (a, perm[a, f])].
 
 Changing identity i's labelling changes only row/column i of D2 (its diagonal is invariant) and
-identity i's own term of D3, so one candidate costs O(d2 d3 + d3^2) plus two small Cholesky
-factorisations (:class:`IdentityEnergy`) instead of the original's O(d1 N (d2 + d3)).
+identity i's own term of D3, so one candidate costs O(d2 d3 + d2^2 + d3^3): a determinant-lemma
+update of D2 and a [d3, d3] Cholesky factorisation (:class:`IdentityEnergy`), instead of the
+original's O(d1 N (d2 + d3)).
 
 The search runs in numpy: a candidate touches only matrices of size d2 and d3, where numpy's
 per-call overhead (about 1 us) is several times lower than torch's, and candidates are evaluated
@@ -152,7 +153,7 @@ def _logdet(matrix: np.ndarray) -> float:
 
 class IdentityEnergy:
     """E_C as a function of identity i's labelling sigma [d3] (input expression per position), all
-    other identities' labellings fixed. Built in O(d2 d3^2 + d2^3); one evaluation costs
+    other identities' labellings fixed. Built in O(d2^2 d3 + d2 d3^2 + d2^3); one evaluation costs
     O(d2 d3 + d2^2 + d3^3): D2 changes by the symmetric rank-2 update of row/column i, whose
     log-det follows from the matrix determinant lemma with the current D2's inverse, and D3 is
     re-factorised ([d3, d3]).
@@ -174,11 +175,11 @@ class IdentityEnergy:
         d2, d3 = perm.shape
         self.i, self.d2, self.d3, self.delta = i, d2, d3, delta
         self.e = np.arange(d3)
-        # Gl[a, e, b, f] = G[(a, perm[a, e]), (b, perm[b, f])]: the current labelling's Gram
-        Gl = G4[np.arange(d2)[:, None, None, None], perm[:, :, None, None],
-                np.arange(d2)[None, None, :, None], perm[None, None, :, :]]
-        D2 = np.einsum("aebe->ab", Gl) / d3 + delta * np.eye(d2)
-        D3 = np.einsum("aiaj->ij", Gl) / d2
+        a = np.arange(d2)
+        # the current labelling's covariances, gathering only the O(N (d2 + d3)) Gram entries they sum:
+        # D2[a, b] = sum_e G[(a, perm[a, e]), (b, perm[b, e])], D3[e, f] = sum_a G[(a, perm[a, e]), (a, perm[a, f])]
+        D2 = G4[a[:, None, None], perm[:, None, :], a[None, :, None], perm[None, :, :]].sum(2) / d3 + delta * np.eye(d2)
+        D3 = G4[a[:, None, None], perm[:, :, None], a[:, None, None], perm[:, None, :]].sum(0) / d2
         self.D3_rest = D3 - G4[i, :, i, :][np.ix_(perm[i], perm[i])] / d2 + delta * np.eye(d3)
         self.missing = None if missing is None or not np.any(missing) else np.asarray(missing, bool)
         # own[k, l] and H[b, k, e] = <shape k, x_(b, perm[b, e])> / d3 over the identity's inputs
@@ -483,6 +484,12 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     report.evaluations = evaluations
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def to_input_order(shapes: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """[d2, d3, ...] tensor in a labelling -> the input labelling: slot (i, perm[i, e]) = shapes[i, e]."""
+    index = perm.reshape(perm.shape + (1,) * (shapes.dim() - 2)).expand_as(shapes)
+    return torch.empty_like(shapes).scatter_(1, index, shapes)
 
 
 def restored_fraction(found: torch.Tensor, true_permutation: torch.Tensor,

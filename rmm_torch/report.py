@@ -246,10 +246,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("runs", nargs="+", help="run dirs (each with metrics.json); e.g. multirun/<date>/<time>/*")
     ap.add_argument("--out", default="report", help="folder for the figures (default: ./report)")
     args = ap.parse_args(argv)
-    from pathlib import Path as _Path
-
     # a shell glob over a multirun folder also yields Hydra's multirun.yaml: only folders are runs
-    runs = [r for r in args.runs if _Path(r).is_dir() or not _Path(r).exists()]
+    runs = [r for r in args.runs if Path(r).is_dir() or not Path(r).exists()]
     try:
         if not runs:
             raise DataError(f"none of {', '.join(args.runs)} is a run dir")

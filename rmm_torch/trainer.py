@@ -38,7 +38,7 @@ from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
 from .errors import DataError
 from .model import MultilinearModel
-from .relabel import PassReport, RelabelSettings, centred_gram, relabel_pass
+from .relabel import PassReport, RelabelSettings, centred_gram, relabel_pass, to_input_order
 from .scans import DataTerm, PreparedScan, Similarity, icp, landmark_alignment, overlap
 
 log = logging.getLogger(__name__)
@@ -118,12 +118,13 @@ class RMMConfig:
     log_dir: Optional[str] = None
     checkpoint: Optional[str] = None
     relabel: bool = False
-    relabel_neighbours: str = "current"
-    relabel_margin: float = 0.01
-    relabel_missing_margin: float = 0.5
-    relabel_min_identities: int = 5
-    relabel_levels: int = 10
-    relabel_candidates: int = 200
+    # flat copies of RelabelSettings for Hydra; the defaults are RelabelSettings' own
+    relabel_neighbours: str = RelabelSettings.neighbours
+    relabel_margin: float = RelabelSettings.margin_factor
+    relabel_missing_margin: float = RelabelSettings.missing_margin_factor
+    relabel_min_identities: int = RelabelSettings.min_identities
+    relabel_levels: int = RelabelSettings.levels
+    relabel_candidates: int = RelabelSettings.candidates
     vertex_correspondence: bool = False
 
     @classmethod
@@ -186,9 +187,7 @@ class RMMResult:
 
     def in_input_order(self) -> torch.Tensor:
         """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e]."""
-        out = torch.empty_like(self.shapes)
-        out.scatter_(1, self.permutation[:, :, None, None].expand_as(self.shapes), self.shapes)
-        return out
+        return to_input_order(self.shapes, self.permutation)
 
 
 class DataTensor(nn.Module):
@@ -234,8 +233,9 @@ class RMMTrainer:
         cfg = self.config
         t0 = time.perf_counter()
         db = db.to(torch.float64)
-        resume = checkpoint.load(resume_from, cfg, db) if resume_from is not None else None
-        fingerprint = checkpoint.database_fingerprint(db) if cfg.checkpoint else None
+        # hashing reads every registered shape: once, for writing and for checking alike
+        fingerprint = checkpoint.database_fingerprint(db) if cfg.checkpoint or resume_from is not None else None
+        resume = checkpoint.load(resume_from, cfg, fingerprint, db.source) if resume_from is not None else None
         if db.corrupt.any() and not cfg.use_scans:
             log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
                      int(db.corrupt.sum()))
@@ -306,9 +306,7 @@ class RMMTrainer:
         passes: List[PassReport] = []
         for it in range(max(cfg.outer_iterations, 1)):
             # the current estimate in the input labelling: relabelling re-indexes input slots
-            in_input = torch.empty_like(current)
-            in_input.scatter_(1, perm[:, :, None, None].expand_as(current), current)
-            gram = centred_gram(in_input.reshape(d2, d3, -1).to(torch.float64))
+            gram = centred_gram(to_input_order(current, perm).reshape(d2, d3, -1).to(torch.float64))
             rep = relabel_pass(gram, perm, d2, d3, seed=cfg.seed * 1000003 + it, settings=settings,
                                registered=db.registered)
             passes.append(rep)
@@ -318,7 +316,7 @@ class RMMTrainer:
             changed = rep.changed
             log.info("relabelling pass %d: %d identities relabelled (%s), %d candidates in %.2f s "
                      "(%.1f us each), margin %.3g", it + 1, len(changed),
-                     ", ".join(db.names[i][0].rsplit("_", 1)[0] for i in changed[:8]) + ("…" if len(changed) > 8 else ""),
+                     ", ".join(db.identity_name(i) for i in changed[:8]) + ("…" if len(changed) > 8 else ""),
                      rep.evaluations, rep.seconds, 1e6 * rep.seconds_per_candidate, rep.margin)
             if writer is not None:
                 writer.add_scalar("relabel/identities_changed", len(changed), it + 1)

@@ -78,7 +78,7 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
     if result.relabelling:
         metrics["relabelling"] = [{
             "skipped": rep.skipped, "margin": rep.margin, "candidates": rep.evaluations, "seconds": rep.seconds,
-            "changed": {db.names[c.identity][0].rsplit("_", 1)[0]: {
+            "changed": {db.identity_name(c.identity): {
                 "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
             for rep in result.relabelling]
         metrics["permutation"] = perm.tolist()
@@ -108,6 +108,7 @@ def log_meshes(writer, result, db, truth, count: int = 3) -> None:
     """A few completed shapes as TensorBoard meshes, coloured by per-vertex error (truth known) or
     by how far the result moved them from the AVS estimate (dark: 0, yellow: the 99th percentile)."""
     import matplotlib
+    import numpy as np
 
     from .. import baselines
 
@@ -119,7 +120,7 @@ def log_meshes(writer, result, db, truth, count: int = 3) -> None:
     cmap = matplotlib.colormaps["viridis"]
     for i, e in unknown:
         d = (estimate[i, e] - reference[i, e]).norm(dim=-1).numpy()
-        colours = (255 * cmap(d / max(float(torch.tensor(d).quantile(0.99)), 1e-9))[:, :3]).astype("uint8")
+        colours = (255 * cmap(d / max(float(np.quantile(d, 0.99)), 1e-9))[:, :3]).astype("uint8")
         what = "error" if truth is not None else "change"
         writer.add_mesh(f"completed/{db.slot_name(i, e).rsplit('.', 1)[0]}_{what}", vertices=estimate[i, e][None].float(),
                         colors=torch.from_numpy(colours)[None], faces=db.faces[None].int())
