@@ -26,7 +26,8 @@ RESUMABLE = ("log_dir", "checkpoint", "outer_iterations", "device")
 
 
 def database_fingerprint(db) -> str:
-    """sha256 of what the result depends on: sizes, masks, registered shapes, scans, landmarks."""
+    """sha256 of what the result depends on: sizes, masks, registered shapes, scans, landmarks,
+    texture coordinates and boundaries."""
     h = hashlib.sha256()
     h.update(repr(tuple(db.shapes.shape)).encode())
     h.update(db.registered.numpy().tobytes())
@@ -35,8 +36,9 @@ def database_fingerprint(db) -> str:
     for (i, e), scan in sorted(db.scans.items()):
         h.update(f"{i},{e},{scan.name}".encode())
         h.update(scan.vertices.double().contiguous().numpy().tobytes())
-    if db.landmark_indices is not None:
-        h.update(db.landmark_indices.numpy().tobytes())
+    for extra in (db.landmark_indices, db.texcoords, db.outer_boundary, db.inner_boundary):
+        if extra is not None:
+            h.update(extra.contiguous().numpy().tobytes())
     return h.hexdigest()
 
 

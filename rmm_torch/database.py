@@ -10,6 +10,8 @@ Values of ``shapes`` in unregistered slots are never read by any algorithm.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -105,6 +107,9 @@ class FaceDatabase:
         texcoords: [n, 2] texture coordinates of the template (optional).
         names: d2 x d3 nested list of file names (default ``Id_{i+1}_Exp{e+1}.off``).
         source: where the database came from, used in messages.
+        outer_boundary, inner_boundary: long template vertex ids of the outer boundary and of the
+            holes (mouth), used by vertex-correspondence optimisation (optional; derived from the
+            mesh topology when absent).
     """
 
     shapes: torch.Tensor
@@ -115,6 +120,8 @@ class FaceDatabase:
     texcoords: Optional[torch.Tensor] = None
     names: Optional[List[List[str]]] = None
     source: str = "database"
+    outer_boundary: Optional[torch.Tensor] = None
+    inner_boundary: Optional[torch.Tensor] = None
 
     def __post_init__(self):
         src = self.source
@@ -167,6 +174,14 @@ class FaceDatabase:
                 raise DataError(f"{src}: texcoords must be [{n}, 2], got {tuple(self.texcoords.shape)}")
             if not torch.isfinite(self.texcoords).all():
                 raise DataError(f"{src}: texcoords contain NaN or inf")
+        for attr in ("outer_boundary", "inner_boundary"):
+            value = getattr(self, attr)
+            if value is not None:
+                value = _as_tensor(value, torch.long, f"{src}: {attr}").reshape(-1)
+                bad = (value < 0) | (value >= n)
+                if bad.any():
+                    raise DataError(f"{src}: {attr} indices {value[bad][:5].tolist()} are outside 0..{n - 1}")
+                setattr(self, attr, value)
         self._check_coverage()
         self._check_units()
 
@@ -272,8 +287,7 @@ class FaceDatabase:
 
     # ------------------------------------------------------------------ conversions
     def to(self, dtype=torch.float64) -> "FaceDatabase":
-        return FaceDatabase(self.shapes.to(dtype), self.registered, self.faces, dict(self.scans),
-                            self.landmark_indices, self.texcoords, self.names, self.source)
+        return dataclasses.replace(self, shapes=self.shapes.to(dtype), scans=dict(self.scans))
 
     def with_registered(self, registered: torch.Tensor, source: Optional[str] = None) -> "FaceDatabase":
         """A copy in which only ``registered`` (a subset of the current registered slots) stay registered;
@@ -283,8 +297,8 @@ class FaceDatabase:
             raise DataError(f"{self.source}: with_registered can only hide registered slots")
         shapes = self.shapes.clone()
         shapes[~registered] = float("nan")
-        return FaceDatabase(shapes, registered, self.faces, dict(self.scans), self.landmark_indices,
-                            self.texcoords, self.names, source or self.source)
+        return dataclasses.replace(self, shapes=shapes, registered=registered, scans=dict(self.scans),
+                                   source=source or self.source)
 
 
     def relabelled(self, permutation: torch.Tensor) -> "FaceDatabase":
@@ -299,8 +313,7 @@ class FaceDatabase:
         names = [[self.names[i][int(perm[i, e])] for e in range(d3)] for i in range(d2)]
         position = perm.argsort(1)  # position[i, u]: where input expression u goes
         scans = {(i, int(position[i, u])): scan for (i, u), scan in self.scans.items()}
-        return FaceDatabase(shapes, registered, self.faces, scans, self.landmark_indices, self.texcoords,
-                            names, self.source)
+        return dataclasses.replace(self, shapes=shapes, registered=registered, scans=scans, names=names)
 
 
 def _pattern(names: Sequence[str]) -> str:

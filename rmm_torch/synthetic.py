@@ -47,6 +47,7 @@ class SyntheticDatabase:
     true_permutation: torch.Tensor  # [d2, d3]: database slot (i, e) holds true expression true_permutation[i, e]
     source: str
     valid: Dict[Tuple[int, int], torch.Tensor] = field(default_factory=dict)  # corrupt slot -> bool [n] valid region
+    drifted: Optional[torch.Tensor] = None  # bool [d2, d3]: registered shapes with simulated correspondence drift
 
 
 def builtin_face_model(grid: int = 24, identity_modes: int = 12) -> FaceModelSource:
@@ -194,10 +195,12 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
 def make_database(source: Optional[FaceModelSource] = None, identities: int = 10, expressions: int = 5,
                   missing_rate: float = 0.0, permuted_rate: float = 0.0, seed: int = 0,
                   identity_dependence: float = 1.0, performance_noise: float = 0.0,
-                  corrupt_rate: float = 0.0) -> SyntheticDatabase:
+                  corrupt_rate: float = 0.0, drifted_rate: float = 0.0, drift_mm: float = 3.0) -> SyntheticDatabase:
     """A database with known truth: ``missing_rate`` of the slots hidden, ``corrupt_rate`` of them
     replaced by simulated scans (:func:`simulate_scan`; every identity and expression keeps a
-    registered shape), ``permuted_rate`` of the identities with randomly permuted expression labels.
+    registered shape), ``permuted_rate`` of the identities with randomly permuted expression labels,
+    ``drifted_rate`` of the registered shapes slid over their own surface by up to ``drift_mm``
+    (:func:`simulate_drift`; ``truth`` keeps the true correspondence, ``drifted`` marks them).
     ``valid`` holds each corrupt slot's valid region."""
     source = source or builtin_face_model()
     rng = np.random.default_rng(seed + 7919)
@@ -224,11 +227,40 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
         scan, mask = simulate_scan(labelled[i, e], source.faces, source.landmark_indices, rng,
                                    name=f"Id_{i + 1}_Exp{e + 1}_scan.off")
         scans[(int(i), int(e))], valid[(int(i), int(e))] = scan, torch.from_numpy(mask)
+    drifted = np.zeros_like(unknown)
+    n_drift = int(round(drifted_rate * int((~unknown).sum())))
+    if n_drift:
+        drifted.flat[rng.choice(np.flatnonzero(~unknown), size=n_drift, replace=False)] = True
+        shapes[drifted] = simulate_drift(shapes[drifted], source.texcoords, source.faces, rng, drift_mm)
     db = FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(~unknown), torch.from_numpy(source.faces),
                       scans=scans, landmark_indices=torch.from_numpy(source.landmark_indices),
                       texcoords=torch.from_numpy(source.texcoords), names=names,
                       source=f"synthetic[{source.name}, {identities}x{expressions}, seed {seed}]")
-    return SyntheticDatabase(db, torch.from_numpy(labelled), torch.from_numpy(perm), source.name, valid)
+    return SyntheticDatabase(db, torch.from_numpy(labelled), torch.from_numpy(perm), source.name, valid,
+                             torch.from_numpy(drifted))
+
+
+def simulate_drift(shapes: np.ndarray, texcoords: np.ndarray, faces: np.ndarray, rng: np.random.Generator,
+                   drift_mm: float = 3.0) -> np.ndarray:
+    """Shapes [S, n, 3] whose vertices slid over their own surface: vertex k moves to
+    Phi(p_k + delta_k), Phi the shape's thin-plate spline over the texture coordinates p and delta a
+    smooth random field (:func:`rmm_torch.correspondence.drift_field`) scaled so the largest
+    3D displacement is about ``drift_mm``, zero at the mesh boundaries. Same surface, wrong
+    correspondence."""
+    from .correspondence import SplineBasis, boundary_loops, drift_field, mm_per_texture_unit
+
+    p = torch.from_numpy(np.asarray(texcoords, dtype=np.float64))
+    basis = SplineBasis(p)
+    fixed = np.zeros(p.shape[0], bool)
+    for loop in boundary_loops(faces, p.shape[0]):
+        fixed[loop] = True
+    out = np.empty_like(shapes)
+    for k, shape in enumerate(shapes):
+        y = torch.from_numpy(shape)
+        unit = drift_mm / mm_per_texture_unit(y, p, torch.from_numpy(np.asarray(faces)))
+        delta = torch.from_numpy(drift_field(p.numpy(), rng, unit, fixed))
+        out[k] = basis.fit(y).evaluate(p + delta).numpy()
+    return out
 
 
 def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:

@@ -19,8 +19,10 @@ With ``relabel``, relabelling passes (:mod:`rmm_torch.relabel`) run between step
 the labels settle, and the initial estimate is redone in each new labelling; the paper interleaves
 one pass with every outer iteration instead, but there the estimate of a missing shape would not
 follow its identity's corrected labels until the shape-wise pass reaches it.
-Vertex-correspondence optimisation is not implemented in this version: asking for
-``vertex_correspondence`` raises ``NotImplementedError``.
+With ``vertex_correspondence`` (and texture coordinates in the database), registered slots join
+the shape-wise pass: each is re-parametrised through its thin-plate spline in texture space
+(:mod:`rmm_torch.correspondence`), sliding its vertices over its own surface to minimise
+E_C + w_R E_R^0; the result's registered shapes are then the re-parametrised ones.
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ from torch import nn
 
 from . import baselines, checkpoint
 from .completion import Estimator, SelfValidator, ValidationReport, complete
+from .correspondence import CorrespondenceProblem, CorrespondenceSettings, optimise_correspondence
 from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
 from .errors import DataError
@@ -91,7 +94,15 @@ class RMMConfig:
             (see :class:`rmm_torch.relabel.RelabelSettings`).
         relabel_min_identities: below this many identities no relabelling is attempted (warning).
         relabel_levels, relabel_candidates: N_t and N_s of threshold accepting.
-        vertex_correspondence: not available in this version (must be False).
+        vertex_correspondence: optimise the vertex correspondence of the registered shapes
+            (needs the database's texture coordinates; without them a warning and no step).
+        w_reg_correspondence: w_R of E_R^0 in that step (original code 20, paper 0.5).
+        correspondence_sub_runs, correspondence_sub_run_evals: L-BFGS sub-runs per registered
+            shape visit and evaluations per sub-run (original 5 x 10), rigid re-alignment between.
+        correspondence_neighbours: exactly summed control points per vertex of the local spline.
+        correspondence_trust_mm: re-expansion distance of the local spline (mm).
+        correspondence_reference: ``input`` (E_R relative to the input shape's bi-Laplacian, default)
+            or ``none`` (the original's E_R^0); see :class:`rmm_torch.correspondence.CorrespondenceSettings`.
     """
 
     completion: str = "auto"
@@ -126,6 +137,12 @@ class RMMConfig:
     relabel_levels: int = RelabelSettings.levels
     relabel_candidates: int = RelabelSettings.candidates
     vertex_correspondence: bool = False
+    w_reg_correspondence: float = CorrespondenceSettings.w_reg
+    correspondence_sub_runs: int = CorrespondenceSettings.sub_runs
+    correspondence_sub_run_evals: int = CorrespondenceSettings.sub_run_evals
+    correspondence_neighbours: int = CorrespondenceSettings.neighbours
+    correspondence_trust_mm: float = CorrespondenceSettings.trust_mm
+    correspondence_reference: str = CorrespondenceSettings.reference
 
     @classmethod
     def paper(cls, **overrides) -> "RMMConfig":
@@ -145,8 +162,14 @@ class RMMConfig:
         if self.outer_iterations < 0 or self.lbfgs_max_eval < 1:
             raise ValueError("outer_iterations must be >= 0 and lbfgs_max_eval >= 1")
         self.relabel_settings().validate()
-        if self.vertex_correspondence:
-            raise NotImplementedError("vertex-correspondence optimisation is not available in this version")
+        self.correspondence_settings().validate()
+
+    def correspondence_settings(self) -> CorrespondenceSettings:
+        return CorrespondenceSettings(w_reg=self.w_reg_correspondence, sub_runs=self.correspondence_sub_runs,
+                                      sub_run_evals=self.correspondence_sub_run_evals,
+                                      neighbours=self.correspondence_neighbours,
+                                      history=self.lbfgs_history, trust_mm=self.correspondence_trust_mm,
+                                      reference=self.correspondence_reference)
 
     def relabel_settings(self) -> RelabelSettings:
         return RelabelSettings(levels=self.relabel_levels, candidates=self.relabel_candidates,
@@ -253,12 +276,21 @@ class RMMTrainer:
         refine = cfg.completion == "rmm" or cfg.refine_missing
         slots = [tuple(s) for s in (~db.registered).nonzero().tolist()
                  if (refine and not db.corrupt[s[0], s[1]]) or tuple(s) in scans]
+        correspondence = cfg.vertex_correspondence and cfg.outer_iterations > 0
+        if correspondence and db.texcoords is None:
+            log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
+                        "registered shapes are kept as they are", db.source)
+            correspondence = False
+        if correspondence:
+            slots += [tuple(s) for s in db.registered.nonzero().tolist()]
         shapes = initial
         data_energy: Dict[Tuple[int, int], float] = {}
         if cfg.outer_iterations > 0 and slots:
-            shapes = self._shape_wise(db, initial, slots, scans, history, writer, data_energy, resume, fingerprint)
+            shapes = self._shape_wise(db, initial, slots, scans, history, writer, data_energy, resume, fingerprint,
+                                      correspondence)
         shapes = shapes.to(cfg.device, torch.float64)  # results in float64 whatever the optimisation dtype
-        shapes[db.registered.to(cfg.device)] = db.shapes.to(cfg.device)[db.registered.to(cfg.device)]
+        if not correspondence:
+            shapes[db.registered.to(cfg.device)] = db.shapes.to(cfg.device)[db.registered.to(cfg.device)]
         model = MultilinearModel.from_tensor(shapes.to(torch.float64).cpu(), db.faces)
         if writer is not None:
             if report is not None:
@@ -372,16 +404,30 @@ class RMMTrainer:
 
     def _shape_wise(self, db: FaceDatabase, initial: torch.Tensor, slots: List[Tuple[int, int]], scans: dict,
                     history: List[dict], writer, data_energy: Dict[Tuple[int, int], float],
-                    resume: Optional[dict] = None, fingerprint: Optional[str] = None) -> torch.Tensor:
+                    resume: Optional[dict] = None, fingerprint: Optional[str] = None,
+                    correspondence: bool = False) -> torch.Tensor:
         """Algorithm 1 on ``slots``: E_C + w_R E_R^1 (+ w_D E_D for corrupt slots with a scan),
-        the initial estimate as E_R's reference; from ``resume`` (a loaded checkpoint) onwards."""
+        the initial estimate as E_R's reference; registered slots in ``slots`` (with
+        ``correspondence``) get the vertex-correspondence step; from ``resume`` (a loaded
+        checkpoint) onwards."""
         cfg = self.config
         dev, dt = torch.device(cfg.device), cfg.torch_dtype
         d2, d3, n, _ = db.shapes.shape
         data = DataTensor(initial.to(dev, dt), db.registered.to(dev), db.corrupt.to(dev))
         operator = bilaplacian_operator(db.faces, n, dtype=dt, device=dev)
         reference = initial.to(dev, dt).reshape(d2, d3, n, 3)
-        ref_lap = {s: torch.sparse.mm(operator, reference[s[0], s[1]]) for s in slots}
+        ref_lap = {s: torch.sparse.mm(operator, reference[s[0], s[1]]) for s in slots if not db.registered[s]}
+        problem, registered_state = None, {}
+        if correspondence:
+            if dt != torch.float64 or dev.type != "cpu":
+                raise ValueError("vertex_correspondence runs on the CPU in float64 (set device=cpu, dtype=float64)")
+            t_setup = time.perf_counter()
+            problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[db.registered][0],
+                                            db.outer_boundary, db.inner_boundary, cfg.correspondence_settings(),
+                                            f"{db.source}: texcoords")
+            log.info("vertex correspondence: spline basis of %d control points factorised in %.1f s "
+                     "(%.1f mm per texture unit; %d outer-boundary, %d fixed inner-boundary vertices)",
+                     n, time.perf_counter() - t_setup, problem.mm_per_unit, len(problem.outer), len(problem.inner))
         unknown_index = {tuple(s): k for k, s in enumerate(data.unknown_slots.tolist())}
         cache = GramCache(data.tensor().detach())
         smooth = Smoothness(operator)
@@ -396,13 +442,39 @@ class RMMTrainer:
             gen.set_state(resume["generator"])
             history.extend(resume["history"])
             data_energy.update({tuple(int(v) for v in k.split(",")): float(x) for k, x in resume["data_energy"].items()})
+            if "fixed" in resume:
+                with torch.no_grad():
+                    data.fixed.copy_(resume["fixed"].to(dev, dt))
+            for key, st in resume.get("correspondence", {}).items():
+                i, e = (int(v) for v in key.split(","))
+                state = problem.shape(db.shapes[i, e].reshape(-1, 3), operator)
+                state.z, state.R, state.t = st["z"].clone(), st["R"].clone(), st["t"].clone()
+                state.local.load_state_dict(st["local"])
+                registered_state[(i, e)] = state
             log.info("resuming after outer iteration %d of %d", start, cfg.outer_iterations)
         for it in range(start, cfg.outer_iterations):
             t_it = time.perf_counter()
             order = torch.randperm(len(slots), generator=gen).tolist()
             e_r_total, e_d = 0.0, {}
+            corr_gain, corr_visits = 0.0, 0
             for k in order:
                 i, e = slots[k]
+                if db.registered[i, e]:
+                    state = registered_state.get((i, e))
+                    if state is None:
+                        state = registered_state[(i, e)] = problem.shape(db.shapes[i, e].reshape(-1, 3), operator)
+                    k_slot = cache.slot(i, e)
+                    excluded = ((cache.S - cache.X[k_slot]) / (cache.X.shape[0] - 1) + cache.reference).view(n, 3)
+                    info = optimise_correspondence(state, problem, ShapeCompactness(cache, i, e, cfg.delta, cfg.delta),
+                                                   smooth, excluded, cfg.energy_scale == "gradient")
+                    v = state.vertices(problem.param)
+                    state.local.release()
+                    cache.update(i, e, v.reshape(-1))
+                    with torch.no_grad():
+                        data.fixed[i, e] = v.reshape(-1)
+                    corr_gain += info["energy_before"] - info["energy_after"]
+                    corr_visits += 1
+                    continue
                 term = None
                 if (i, e) in scans:
                     prepared, transform = scans[(i, e)]
@@ -426,18 +498,24 @@ class RMMTrainer:
                    "seconds": time.perf_counter() - t_it}
             if e_d:
                 rec["E_D_mean"] = sum(e_d.values()) / len(e_d)
+            if corr_visits:
+                rec["correspondence_gain_mean"] = corr_gain / corr_visits
+                rec["correspondence_shapes"] = corr_visits
             history.append(rec)
             log.info("outer iteration %d/%d: E_C %.5f, mean E_R %.4g%s (%.1f s)", it + 1, cfg.outer_iterations,
                      e_c, rec["E_R_mean"], f", mean E_D {rec['E_D_mean']:.4g}" if e_d else "", rec["seconds"])
             if writer is not None:
-                for key in ("E_C", "E_R_mean", "E_D_mean"):
+                for key in ("E_C", "E_R_mean", "E_D_mean", "correspondence_gain_mean"):
                     if key in rec:
                         writer.add_scalar(f"energy/{key}", rec[key], it + 1)
             if cfg.checkpoint:
                 checkpoint.save(cfg.checkpoint, {
                     "iteration": it + 1, "settings": checkpoint.settings_of(cfg), "fingerprint": fingerprint,
                     **{key: getattr(cache, key).cpu() for key in ("X", "G", "A", "B", "S", "R")},
-                    "unknown": data.unknown.detach().cpu(), "transforms": checkpoint.transforms_to_state(scans),
+                    "unknown": data.unknown.detach().cpu(), "fixed": data.fixed.detach().cpu(),
+                    "correspondence": {f"{i},{e}": {"z": st.z, "R": st.R, "t": st.t, "local": st.local.state_dict()}
+                                       for (i, e), st in registered_state.items()},
+                    "transforms": checkpoint.transforms_to_state(scans),
                     "generator": gen.get_state(), "history": history,
                     "data_energy": {f"{i},{e}": v for (i, e), v in data_energy.items()}})
         return data.tensor().detach().reshape(d2, d3, n, 3)

@@ -18,7 +18,7 @@ def compose_cfg(overrides):
 
 
 def test_every_experiment_is_there():
-    assert set(EXPERIMENTS) >= {"missing", "corrupt", "relabel", "full"}
+    assert set(EXPERIMENTS) >= {"missing", "corrupt", "relabel", "full", "correspondence"}
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
@@ -36,6 +36,9 @@ def test_experiment_composes_and_runs(name, tmp_path):
         lines = (tmp_path / "FileCollection.txt").read_text().splitlines()[2:]
         perm = saved["permutation"]
         assert lines == [f"Id_{i + 1}_Exp{perm[i][e] + 1}.off" for e in range(4) for i in range(8)]
+    if cfg.trainer.vertex_correspondence:
+        corr = saved["correspondence_error_mm"]
+        assert corr["mean_after"] < corr["mean_before"] + 0.3 and len(corr["after"]) == 32
     if cfg.data.corrupt_rate > 0:
         assert saved["database"].count("corrupt") and "corrupt_scans" in saved
     if cfg.data.missing_rate > 0 or cfg.data.corrupt_rate > 0:

@@ -75,8 +75,8 @@ def test_self_validation_never_reads_hidden_shapes():
 def test_config_rejects_unavailable_features():
     import pytest
 
-    with pytest.raises(NotImplementedError):
-        RMMTrainer(RMMConfig(vertex_correspondence=True))
+    with pytest.raises(ValueError):
+        RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence_neighbours=1))
     with pytest.raises(ValueError):
         RMMTrainer(RMMConfig(relabel=True, relabel_neighbours="sideways"))
     with pytest.raises(ValueError):

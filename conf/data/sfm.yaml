@@ -8,4 +8,6 @@ identity_dependence: 1.0
 performance_noise: 0.25
 permuted_rate: 0.0
 corrupt_rate: 0.0
+drifted_rate: 0.0
+drift_mm: 3.0
 seed: 0

@@ -46,7 +46,8 @@ def load_data(data: DictConfig):
     syn = make_database(source, data.identities, data.expressions, missing_rate=data.missing_rate,
                         seed=data.seed, identity_dependence=data.identity_dependence,
                         performance_noise=data.performance_noise,
-                        permuted_rate=data.get("permuted_rate", 0.0), corrupt_rate=data.get("corrupt_rate", 0.0))
+                        permuted_rate=data.get("permuted_rate", 0.0), corrupt_rate=data.get("corrupt_rate", 0.0),
+                        drifted_rate=data.get("drifted_rate", 0.0), drift_mm=data.get("drift_mm", 3.0))
     return syn.database, syn.truth
 
 
@@ -82,6 +83,21 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
                 "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
             for rep in result.relabelling]
         metrics["permutation"] = perm.tolist()
+    if truth is not None and not torch.equal(result.shapes[db.registered.nonzero(as_tuple=True)],
+                                             db.shapes[db.registered.nonzero(as_tuple=True)]):
+        # vertex correspondence moved registered shapes: distance to the true corresponding vertex,
+        # after a rigid alignment of each result to its input shape, before and after
+        from ..scans import fit_similarity
+
+        estimate = result.in_input_order()
+        before, after = [], []
+        for i, e in db.registered.nonzero().tolist():
+            v = fit_similarity(estimate[i, e], db.shapes[i, e], scale=False).apply(estimate[i, e])
+            before.append(float((db.shapes[i, e] - truth[i, e]).norm(dim=1).mean()))
+            after.append(float((v - truth[i, e]).norm(dim=1).mean()))
+        metrics["correspondence_error_mm"] = {"before": before, "after": after,
+                                              "mean_before": sum(before) / len(before),
+                                              "mean_after": sum(after) / len(after)}
     if truth is not None and (~db.registered).any():  # the truth is in the input labelling
         from ..report import error_cdf
 

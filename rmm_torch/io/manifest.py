@@ -107,13 +107,16 @@ def load_manifest(path, landmark_indices: Optional[str] = None, texcoords: Optio
 
 def save_npz(db: FaceDatabase, path) -> None:
     """Save a database as ``.npz`` (keys: shapes, registered, faces, names, optional landmark_indices,
-    texcoords, and per scan ``scan_{i}_{e}_vertices|faces|landmarks``)."""
+    texcoords, outer_boundary, inner_boundary, and per scan ``scan_{i}_{e}_vertices|faces|landmarks``)."""
     arrays = {"shapes": db.shapes.numpy(), "registered": db.registered.numpy(), "faces": db.faces.numpy(),
               "names": np.array(db.names, dtype=object).astype(str)}
     if db.landmark_indices is not None:
         arrays["landmark_indices"] = db.landmark_indices.numpy()
     if db.texcoords is not None:
         arrays["texcoords"] = db.texcoords.numpy()
+    for attr in ("outer_boundary", "inner_boundary"):
+        if getattr(db, attr) is not None:
+            arrays[attr] = getattr(db, attr).numpy()
     for (i, e), s in db.scans.items():
         arrays[f"scan_{i}_{e}_vertices"] = s.vertices.numpy()
         if s.faces is not None:
@@ -149,4 +152,5 @@ def load_npz(path) -> FaceDatabase:
                                            name=f"{path.name}:{pre[:-1]}")
     names = arr["names"].tolist() if "names" in arr else None
     return FaceDatabase(arr["shapes"], arr["registered"], arr["faces"], scans, arr.get("landmark_indices"),
-                        arr.get("texcoords"), names, source=str(path))
+                        arr.get("texcoords"), names, source=str(path), outer_boundary=arr.get("outer_boundary"),
+                        inner_boundary=arr.get("inner_boundary"))

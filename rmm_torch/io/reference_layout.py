@@ -8,6 +8,8 @@
   13 canonical names of :data:`rmm_torch.database.LANDMARK_NAMES`; absent names become NaN rows.
 * ``LmksAll_Indices.txt``: 0-based template vertex ids of the 13 landmarks, canonical order.
 * ``TextureCoordinates.txt``: n lines ``u v`` in template vertex order.
+* ``OuterBoundaryIndices.txt`` / ``InnerBoundaryIndices.txt``: 0-based template vertex ids of the
+  outer boundary and of the mouth (optional; used by vertex-correspondence optimisation).
 """
 from __future__ import annotations
 
@@ -131,7 +133,9 @@ def read_corrupt_collection(path) -> List[Tuple[str, str, str]]:
 def load_reference_layout(folder, collection: str = "FileCollection.txt",
                           corrupt_collection: Optional[str] = "CorrFileCollection.txt",
                           landmarks: Optional[str] = "LmksAll_Indices.txt",
-                          texcoords: Optional[str] = "TextureCoordinates.txt") -> FaceDatabase:
+                          texcoords: Optional[str] = "TextureCoordinates.txt",
+                          outer_boundary: Optional[str] = "OuterBoundaryIndices.txt",
+                          inner_boundary: Optional[str] = "InnerBoundaryIndices.txt") -> FaceDatabase:
     """Read a database in the original tool's folder layout (see module docstring).
 
     Optional files (corrupt collection, landmarks, texture coordinates) may be absent; the
@@ -209,9 +213,17 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
     if texcoords and (folder / texcoords).is_file():
         tex = read_texcoords(folder / texcoords, n)
 
+    boundaries = {}
+    for attr, file in (("outer_boundary", outer_boundary), ("inner_boundary", inner_boundary)):
+        if file and (folder / file).is_file():
+            idx = read_index_file(folder / file)
+            if idx.size and (idx >= n).any():
+                raise DataError(f"{folder / file}: vertex index {int(idx.max())} is outside 0..{n - 1}")
+            boundaries[attr] = torch.from_numpy(idx)
+
     return FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(registered), torch.from_numpy(faces),
                         scans, None if lmk_idx is None else torch.from_numpy(lmk_idx),
-                        None if tex is None else torch.from_numpy(tex), names, source=str(folder))
+                        None if tex is None else torch.from_numpy(tex), names, source=str(folder), **boundaries)
 
 
 def write_file_collection(path, names: Sequence[Sequence[str]], permutation=None) -> None:

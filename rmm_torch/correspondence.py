@@ -1,0 +1,555 @@
+"""Vertex-correspondence optimisation: thin-plate-spline re-parametrisation of registered shapes
+(paper section 4.2, rmm-spec section 6).
+
+Each registered shape s gets a thin-plate spline Phi_s : R^2 -> R^3 from the template's texture
+coordinates p [n, 2] (shared by all shapes) to its vertices (kernel phi(r) = r^2 ln r, exact
+interpolation). Vertex k then sits at Phi_s(alpha_k); moving alpha_k slides the vertex over the
+shape's own surface, changing its correspondence but not its geometry. RMM minimises
+E_C + w_R E_R over alpha, E_R relative to the input's bi-Laplacian by default (the original's
+E_R^0 is an option; see :class:`CorrespondenceSettings` for why).
+
+Cost (n vertices, K near control points):
+
+* :class:`SplineBasis`: the (n+3)^2 interpolation system depends only on p, so it is LU-factorised
+  **once per database** (2/3 (n+3)^3 flops: 1.4 s measured at n = 3448 on 2 cores; n^3 scaling) and
+  each shape's spline is two triangular solves, O(n^2). The original solves the whole system per shape.
+* :class:`LocalSpline`: an evaluation of all n vertices with its gradient costs O(n K), not O(n^2)
+  (n = 3448: 2.5 ms against 304 ms dense, ``scripts/bench_correspondence.py``). Vertex k's sum over
+  control points is split into its K nearest control points, summed exactly (this holds the
+  kernel's log singularity), and the far rest, a smooth function of alpha_k, replaced by its
+  second-order Taylor expansion at a centre c_k (one O(n) far-field sum per vertex). After every
+  L-BFGS sub-run the vertices that slid farther than ``trust_mm`` from their centre are re-expanded
+  at their new parameters, so they are exact; the others carry the third-order error (measured on
+  the Surrey model: median 1e-3 mm at 0.5 mm of sliding, so about 1e-5 mm within the default 0.1 mm).
+  A sub-run's result is kept only if the energy went down.
+* :class:`Reparametrisation`: the box constraints of rmm-spec 6.3 as a smooth bounded map of free
+  variables (torch's L-BFGS has no bounds).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import List, Optional, Tuple
+
+import numpy as np
+import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .errors import DataError
+
+#: kernel cut-off: phi(r) = 0 for r < 1e-6 (as the original)
+KERNEL_EPS = 1e-6
+
+
+# ---------------------------------------------------------------------------------- boundaries
+def boundary_loops(faces, n: int) -> List[np.ndarray]:
+    """Vertex sets of the mesh-boundary components (edges used by exactly one triangle),
+    largest first: for a face template the first is the outer boundary, the others are holes
+    (mouth, eyes)."""
+    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, count = np.unique(e, axis=0, return_counts=True)
+    edges = uniq[count == 1]
+    if len(edges) == 0:
+        return []
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    on = np.unique(edges)
+    loops = [on[label[on] == lab] for lab in np.unique(label[on])]
+    return sorted(loops, key=len, reverse=True)
+
+
+# ---------------------------------------------------------------------------------- kernel
+def _kernel_terms(d: torch.Tensor, order: int):
+    """phi and its derivatives for offsets d [..., 2] = alpha - p_i.
+
+    With s = |d|^2: phi = s ln s / 2, grad = (ln s + 1) d, hess = (ln s + 1) I + 2 d d^T / s.
+    Returns phi [...], and for order >= 1 the factor (ln s + 1) [...] (zeroed below the cut-off, where
+    the gradient's limit d ln s -> 0), for order 2 also 2/s (zeroed there too)."""
+    s = (d * d).sum(-1)
+    keep = s > KERNEL_EPS * KERNEL_EPS
+    safe = torch.where(keep, s, torch.ones_like(s))
+    log_s = torch.log(safe)
+    phi = torch.where(keep, 0.5 * s * log_s, torch.zeros_like(s))
+    if order == 0:
+        return phi, None, None
+    factor = torch.where(keep, log_s + 1.0, torch.zeros_like(s))
+    if order == 1:
+        return phi, factor, None
+    return phi, factor, torch.where(keep, 2.0 / safe, torch.zeros_like(s))
+
+
+# ---------------------------------------------------------------------------------- splines
+@dataclass
+class ThinPlateSpline:
+    """Phi(alpha) = offset + alpha @ linear + sum_i phi(|alpha - p_i|) weights_i.
+
+    control [n, 2] (p), weights [n, 3], offset [3], linear [2, 3].
+    """
+
+    control: torch.Tensor
+    weights: torch.Tensor
+    offset: torch.Tensor
+    linear: torch.Tensor
+
+    def _blocks(self, alpha: torch.Tensor, chunk: int):
+        """Yield (rows, d_u, d_v, s) for row chunks of ``alpha`` [m, 2]: offsets to every control
+        point as two [b, n] planes (built by broadcasting, no [b, n, 2] tensor) and s = |d|^2."""
+        for r0 in range(0, alpha.shape[0], chunk):
+            a = alpha[r0:r0 + chunk]
+            du = a[:, :1] - self.control[:, 0]
+            dv = a[:, 1:] - self.control[:, 1]
+            yield slice(r0, r0 + a.shape[0]), du, dv, du * du + dv * dv
+
+    def evaluate(self, alpha: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
+        """Dense O(m n) evaluation: [m, 2] -> [m, 3]."""
+        out = torch.empty(alpha.shape[0], self.weights.shape[1], dtype=torch.float64)
+        for rows, du, dv, s in self._blocks(alpha, chunk):
+            keep = s > KERNEL_EPS * KERNEL_EPS
+            phi = torch.where(keep, 0.5 * s * torch.log(torch.where(keep, s, 1.0)), 0.0)
+            out[rows] = self.offset + alpha[rows] @ self.linear + phi @ self.weights
+        return out
+
+    def jacobian(self, alpha: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
+        """Dense O(m n) per-point Jacobian d Phi / d alpha: [m, 2] -> [m, 3, 2]."""
+        out = torch.empty(alpha.shape[0], 3, 2, dtype=torch.float64)
+        for rows, du, dv, s in self._blocks(alpha, chunk):
+            keep = s > KERNEL_EPS * KERNEL_EPS
+            factor = torch.where(keep, torch.log(torch.where(keep, s, 1.0)) + 1.0, 0.0)
+            out[rows, :, 0] = (factor * du) @ self.weights
+            out[rows, :, 1] = (factor * dv) @ self.weights
+        return out + self.linear.T
+
+    def far_expansion(self, centres: torch.Tensor, near: torch.Tensor, chunk: int = 512):
+        """Value [m, 3], gradient [m, 3, 2] and Hessian [m, 3, 2, 2] at ``centres`` [m, 2] of the
+        kernel sum without the control points ``near`` [m, K] (the affine part excluded). O(m n)
+        with three [b, n] @ [n, 3 k] products per chunk.
+
+        phi = s ln s / 2, grad = (ln s + 1) d, hess = (ln s + 1) I + 2 d d^T / s (d = alpha - p_i)."""
+        m = centres.shape[0]
+        value = torch.empty(m, 3, dtype=torch.float64)
+        grad = torch.empty(m, 3, 2, dtype=torch.float64)
+        hess = torch.empty(m, 3, 2, 2, dtype=torch.float64)
+        W = self.weights
+        for rows, du, dv, s in self._blocks(centres, chunk):
+            far = s > KERNEL_EPS * KERNEL_EPS
+            far.scatter_(1, near[rows], False)
+            log_s = torch.log(torch.where(far, s, 1.0))
+            factor = torch.where(far, log_s + 1.0, 0.0)
+            two_over_s = torch.where(far, 2.0 / torch.where(far, s, 1.0), 0.0)
+            value[rows] = torch.where(far, 0.5 * s * log_s, 0.0) @ W
+            grad[rows, :, 0] = (factor * du) @ W
+            grad[rows, :, 1] = (factor * dv) @ W
+            q = two_over_s * du
+            huu = (q * du) @ W
+            huv = (q * dv) @ W
+            hvv = (two_over_s * dv * dv) @ W
+            fw = factor @ W
+            hess[rows, :, 0, 0] = huu + fw
+            hess[rows, :, 0, 1] = huv
+            hess[rows, :, 1, 0] = huv
+            hess[rows, :, 1, 1] = hvv + fw
+        return value, grad, hess
+
+
+class SplineBasis:
+    """The interpolation system of n shared control points, LU-factorised once.
+
+    [[K, P], [P^T, 0]] [W; a] = [Y; 0] with K_ij = phi(|p_i - p_j|), P = [1, p]. Raises
+    :class:`DataError` (naming ``what``) on duplicate control points or a singular system.
+    """
+
+    def __init__(self, control: torch.Tensor, what: str = "texcoords"):
+        control = control.to(torch.float64)
+        n = control.shape[0]
+        self.control = control
+        tree = cKDTree(control.numpy())
+        pairs = tree.query_pairs(KERNEL_EPS, output_type="ndarray")
+        if len(pairs):
+            raise DataError(f"{what}: vertices {pairs[0].tolist()} (and {len(pairs) - 1} more pairs) have the "
+                            "same texture coordinates; a thin-plate spline needs distinct control points")
+        if n < 4 or float(torch.linalg.svdvals(control - control.mean(0))[1]) < 1e-9:
+            raise DataError(f"{what}: the texture coordinates are collinear; they cannot parametrise a surface")
+        system = torch.zeros(n + 3, n + 3, dtype=torch.float64)
+        zero = ThinPlateSpline(control, torch.eye(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64),
+                               torch.zeros(2, n, dtype=torch.float64))
+        system[:n, :n] = zero.evaluate(control)  # K, through the kernel sum with identity weights
+        P = torch.cat([torch.ones(n, 1, dtype=torch.float64), control], 1)
+        system[:n, n:] = P
+        system[n:, :n] = P.T
+        self.lu, self.pivots, info = torch.linalg.lu_factor_ex(system)
+        if int(info) != 0:
+            raise DataError(f"{what}: the thin-plate-spline system is singular")
+        self.tree = tree
+
+    def fit(self, targets: torch.Tensor) -> ThinPlateSpline:
+        """The spline through ``targets`` [n, 3] (O(n^2))."""
+        n = self.control.shape[0]
+        rhs = torch.zeros(n + 3, 3, dtype=torch.float64)
+        rhs[:n] = targets.to(torch.float64)
+        sol = torch.linalg.lu_solve(self.lu, self.pivots, rhs)
+        return ThinPlateSpline(self.control, sol[:n].clone(), sol[n].clone(), sol[n + 1:].clone())
+
+
+class LocalSpline:
+    """O(n K) evaluation of one spline at n moving parameters (see the module docstring).
+
+    The ``neighbours`` K nearest control points of each vertex's centre are summed exactly; the
+    rest is a second-order Taylor expansion at the centre. ``recentre(alpha)`` moves every centre to
+    the current alpha (one dense far-field pass, O(n^2)); at its centre a vertex is exact.
+    """
+
+    def __init__(self, spline: ThinPlateSpline, tree: cKDTree, neighbours: int = 32):
+        self.spline = spline
+        self.tree = tree
+        n = spline.control.shape[0]
+        self.K = min(neighbours, n)
+        self.recentred = 0
+        self.recentre(spline.control)
+
+    def recentre(self, alpha: torch.Tensor, trust: Optional[float] = None) -> int:
+        """Expand the vertices at alpha [n, 2] (near set: the K control points nearest to alpha):
+        all of them, or with ``trust`` (texture units) only those that moved farther than that from
+        their centre, O(n) each. Returns how many were expanded."""
+        alpha = alpha.detach()
+        n = alpha.shape[0]
+        if trust is None or not hasattr(self, "centres"):
+            which = torch.arange(n)
+            self.centres = alpha.clone()
+            self.near = torch.zeros(n, self.K, dtype=torch.long)
+            self.far_value = torch.zeros(n, 3, dtype=torch.float64)
+            self.far_grad = torch.zeros(n, 3, 2, dtype=torch.float64)
+            self.far_hess = torch.zeros(n, 3, 2, 2, dtype=torch.float64)
+        else:
+            which = ((alpha - self.centres).norm(dim=1) > trust).nonzero().flatten()
+            if len(which) == 0:
+                return 0
+            # copies: a snapshot() taken before must stay valid
+            for k in ("centres", "near", "far_value", "far_grad", "far_hess"):
+                setattr(self, k, getattr(self, k).clone())
+        centres = alpha[which]
+        _, idx = self.tree.query(centres.numpy(), k=self.K)
+        idx = torch.from_numpy(np.asarray(idx, dtype=np.int64).reshape(-1, self.K))
+        self.centres[which] = centres
+        self.near[which] = idx
+        v, g, h = self.spline.far_expansion(centres, idx)
+        self.far_value[which], self.far_grad[which], self.far_hess[which] = v, g, h
+        self.release()
+        self.recentred += len(which)
+        return len(which)
+
+    _STATE = ("centres", "near", "far_value", "far_grad", "far_hess")
+
+    def release(self) -> None:
+        """Drop the gathered near-field arrays (rebuilt on the next evaluation): between visits a
+        slot keeps only O(n K) indices and the O(n) expansions."""
+        self.__dict__.pop("near_points", None)
+        self.__dict__.pop("near_weights", None)
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self._STATE}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in self._STATE:
+            setattr(self, k, state[k].clone())
+        self.release()
+
+    def snapshot(self) -> tuple:
+        return tuple(getattr(self, k) for k in self._STATE)
+
+    def restore(self, snapshot: tuple) -> None:
+        for k, v in zip(self._STATE, snapshot):
+            setattr(self, k, v)
+        self.release()
+
+    def value_and_vjp(self, alpha: torch.Tensor):
+        """v [n, 3] at alpha [n, 2], and a function g [n, 3] -> dot(g, dv/dalpha) [n, 2]."""
+        if "near_points" not in self.__dict__:
+            self.near_points = self.spline.control[self.near]  # [n, K, 2]
+            self.near_weights = self.spline.weights[self.near]  # [n, K, 3]
+        d = alpha[:, None, :] - self.near_points
+        s = (d * d).sum(-1)
+        keep = s > KERNEL_EPS * KERNEL_EPS
+        log_s = torch.log(torch.where(keep, s, 1.0))
+        phi = torch.where(keep, 0.5 * s * log_s, 0.0)
+        factor = torch.where(keep, log_s + 1.0, 0.0)
+        h = alpha - self.centres
+        hess_h = torch.einsum("ncuv,nv->ncu", self.far_hess, h)
+        v = (self.spline.offset + alpha @ self.spline.linear + torch.einsum("nk,nkc->nc", phi, self.near_weights)
+             + self.far_value + torch.einsum("ncu,nu->nc", self.far_grad + 0.5 * hess_h, h))
+
+        def vjp(g: torch.Tensor) -> torch.Tensor:
+            wg = torch.einsum("nkc,nc->nk", self.near_weights, g)
+            near = torch.einsum("nk,nku->nu", factor * wg, d)
+            jac_far = self.far_grad + hess_h
+            return g @ self.spline.linear.T + near + torch.einsum("ncu,nc->nu", jac_far, g)
+
+        return v, vjp
+
+    def __call__(self, alpha: torch.Tensor) -> torch.Tensor:
+        return self.value_and_vjp(alpha)[0]
+
+
+# ---------------------------------------------------------------------------------- constraints
+class Reparametrisation:
+    """Free variables z [n, 2] (in mm, see ``mm_per_unit``) -> parameter offsets delta [n, 2] within
+    the box constraints of rmm-spec 6.3, smoothly:
+
+    per axis delta = b tanh(z u / b) with u = 1 / mm_per_unit and b the bound on that side (upper
+    bound for z >= 0, lower for z < 0), so delta ~ z u near 0 (the unconstrained problem where the
+    bounds are far) and can never leave the open box; fixed vertices (bound 0) have delta = 0.
+    Bounds: ordinary vertices keep alpha in [domain_min, domain_max], outer-boundary vertices
+    |delta_u|, |delta_v| <= outer_slack (and inside the domain), inner-boundary vertices are fixed.
+    Then, as the original, a delta longer than ``max_offset`` is scaled to that length.
+    """
+
+    def __init__(self, control: torch.Tensor, outer: Optional[torch.Tensor], inner: Optional[torch.Tensor],
+                 mm_per_unit: float, domain: Tuple[float, float] = (-0.2, 1.2), outer_slack: float = 0.1,
+                 max_offset: float = 1.0):
+        lower = (domain[0] - control).clamp_max(0.0)
+        upper = (domain[1] - control).clamp_min(0.0)
+        if outer is not None and len(outer):
+            lower[outer] = lower[outer].clamp_min(-outer_slack)
+            upper[outer] = upper[outer].clamp_max(outer_slack)
+        if inner is not None and len(inner):
+            lower[inner] = 0.0
+            upper[inner] = 0.0
+        self.lower, self.upper = -lower, upper  # both >= 0
+        self.unit = 1.0 / mm_per_unit
+        self.max_offset = max_offset
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        b = torch.where(z >= 0, self.upper, self.lower)
+        safe = torch.where(b > 0, b, torch.ones_like(b))
+        delta = torch.where(b > 0, safe * torch.tanh(z * self.unit / safe), torch.zeros_like(z))
+        length = delta.norm(dim=1, keepdim=True)
+        return delta * (self.max_offset / length.clamp_min(self.max_offset))
+
+    @property
+    def fixed(self) -> torch.Tensor:
+        """bool [n]: vertices that cannot move."""
+        return (self.lower == 0).all(1) & (self.upper == 0).all(1)
+
+
+def mm_per_texture_unit(vertices: torch.Tensor, texcoords: torch.Tensor, faces: torch.Tensor) -> float:
+    """Median ratio of 3D to texture-space edge length: parameters are optimised in mm so that
+    L-BFGS steps and the energy scale are those of the vertex-space problems."""
+    f = faces.long()
+    e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    tex = (texcoords[e[:, 0]] - texcoords[e[:, 1]]).norm(dim=1)
+    geo = (vertices[e[:, 0]] - vertices[e[:, 1]]).norm(dim=1)
+    ok = tex > 1e-12
+    if not ok.any():
+        raise DataError("texcoords: all template edges have zero length in texture space")
+    return float((geo[ok] / tex[ok]).median())
+
+
+def rigid_fit(source: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """R [3, 3], t [3] minimising |R source + t - target|^2 over [n, 3] point sets (no scale)."""
+    from .scans import fit_similarity
+
+    sim = fit_similarity(source, target, scale=False)
+    return sim.R, sim.t
+
+
+@dataclass
+class CorrespondenceSettings:
+    """Vertex-correspondence step (rmm-spec 6.2 / 6.3).
+
+    w_reg: w_R of E_R^0 (original code 20, paper 0.5). sub_runs x sub_run_evals: L-BFGS sub-runs
+    per shape visit, with a rigid re-alignment to the mean of the other shapes after each (original
+    5 x 10). neighbours: K of :class:`LocalSpline`. domain, outer_slack, max_offset: the box and
+    length constraints. history: L-BFGS memory (original 5). trust_mm: after each sub-run the
+    vertices that slid farther than this (mm) from their expansion centre are re-expanded (exact
+    there); the others carry the expansion's third-order error (see :class:`LocalSpline`).
+    reference: ``input`` (default) makes E_R penalise the change of the bi-Laplacian from the input
+    shape's, |U^2(v) - R U^2(y)|^2 / n (mu = 1 with the input as reference, R the shape's rotation);
+    ``none`` is the original's E_R^0 = |U^2(v)|^2 / n. Why the default: E_R^0 is not zero at the
+    input, and with w_R = 20 it outweighs E_C (builtin face: 25 against 19), so minimising it slides
+    every shape, correct or not, towards a sampling that flattens the bi-Laplacian (measured: the
+    undrifted shapes moved 1.4 mm and the drifted ones got worse, 0.80 -> 1.76 mm). Relative to the
+    input, E_R is zero for an untouched shape and E_C alone decides whether sliding pays.
+    """
+
+    w_reg: float = 20.0
+    sub_runs: int = 5
+    sub_run_evals: int = 10
+    neighbours: int = 16
+    domain: Tuple[float, float] = (-0.2, 1.2)
+    outer_slack: float = 0.1
+    max_offset: float = 1.0
+    history: int = 5
+    trust_mm: float = 0.1
+    reference: str = "input"
+
+    def validate(self) -> None:
+        if self.sub_runs < 1 or self.sub_run_evals < 1 or self.neighbours < 3:
+            raise ValueError("correspondence sub_runs and sub_run_evals must be >= 1, neighbours >= 3")
+        if self.reference not in ("input", "none"):
+            raise ValueError(f"correspondence reference must be 'input' or 'none', got '{self.reference}'")
+        if not self.domain[0] < 0.0 < 1.0 < self.domain[1]:
+            raise ValueError(f"correspondence domain must contain [0, 1], got {self.domain}")
+
+
+class RegisteredShape:
+    """State of one registered slot: its spline, the free variables z [n, 2] (mm), the rigid pose
+    (v = R Phi(p + delta(z)) + t) and the local evaluator. At z = 0, R = I, t = 0 it reproduces the
+    input shape (to the spline's interpolation accuracy, ~1e-9 mm)."""
+
+    def __init__(self, spline: ThinPlateSpline, tree: cKDTree, neighbours: int,
+                 reference_laplacian: Optional[torch.Tensor] = None):
+        self.spline = spline
+        self.reference_laplacian = reference_laplacian  # [n, 3] U^2 of the input, or None (E_R^0)
+        self.local = LocalSpline(spline, tree, neighbours)
+        n = spline.control.shape[0]
+        self.z = torch.zeros(n, 2, dtype=torch.float64)
+        self.R = torch.eye(3, dtype=torch.float64)
+        self.t = torch.zeros(3, dtype=torch.float64)
+
+    def vertices(self, param: "Reparametrisation") -> torch.Tensor:
+        """[n, 3] current geometry."""
+        return self.local(self.spline.control + param(self.z)) @ self.R.T + self.t
+
+
+class CorrespondenceProblem:
+    """Everything shared by the registered slots of one database: the spline basis (factorised
+    once), the constraint map and the settings."""
+
+    def __init__(self, texcoords: torch.Tensor, faces: torch.Tensor, reference: torch.Tensor,
+                 outer: Optional[torch.Tensor], inner: Optional[torch.Tensor], settings: CorrespondenceSettings,
+                 what: str = "texcoords"):
+        settings.validate()
+        n = texcoords.shape[0]
+        if outer is None or inner is None:
+            loops = boundary_loops(faces, n)
+            if outer is None:
+                outer = torch.from_numpy(loops[0]) if loops else torch.zeros(0, dtype=torch.long)
+            if inner is None:
+                inner = torch.from_numpy(np.concatenate(loops[1:])) if len(loops) > 1 else torch.zeros(0, dtype=torch.long)
+        self.settings = settings
+        self.basis = SplineBasis(texcoords, what)
+        self.mm_per_unit = mm_per_texture_unit(reference, texcoords.to(torch.float64), faces)
+        self.param = Reparametrisation(self.basis.control, outer, inner, self.mm_per_unit, settings.domain,
+                                       settings.outer_slack, settings.max_offset)
+        self.outer, self.inner = outer, inner
+        self.trust = settings.trust_mm / self.mm_per_unit
+
+    def shape(self, vertices: torch.Tensor, operator: Optional[torch.Tensor] = None) -> RegisteredShape:
+        """The state of a registered shape [n, 3]; ``operator`` (sparse bi-Laplacian) is needed for
+        ``reference="input"``."""
+        ref = None
+        if self.settings.reference == "input":
+            if operator is None:
+                raise ValueError("reference='input' needs the bi-Laplacian operator")
+            ref = operator @ vertices.to(torch.float64)
+        return RegisteredShape(self.basis.fit(vertices), self.basis.tree, self.settings.neighbours, ref)
+
+
+def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProblem, compactness_term,
+                            smoothness_term, excluded_mean: torch.Tensor, energy_scale: bool = True) -> dict:
+    """One visit of a registered shape: ``sub_runs`` L-BFGS sub-runs of E_C + w_R E_R^0 over z,
+    each followed by re-expansion of the local spline where the parameters moved, acceptance only
+    if the energy went down, and a rigid re-alignment (rotation + translation) of the shape to
+    ``excluded_mean`` [n, 3] (mean of the other shapes). Unlike the original, the re-alignment is
+    also kept only if it lowers the energy: a Procrustes fit to the mean of the others is not an
+    E_C step, and on the built-in database it raised E from 19.02 to 19.31 in one visit, undoing
+    the sub-runs' gain.
+
+    ``compactness_term``: object with ``value_and_grad(v [3n]) -> (float, [3n])`` (E_C with the other
+    shapes fixed); ``smoothness_term``: :class:`rmm_torch.energies.Smoothness`. Updates ``state`` in
+    place; returns {"energy_before", "energy_after", "accepted" (sub-runs kept), "realigned"
+    (re-alignments kept), "evaluations"}. The energy never goes up.
+    """
+    cfg = problem.settings
+    param, control = problem.param, problem.basis.control
+    n = control.shape[0]
+    evaluations = [0]
+    target = [None]
+
+    def energy(z: torch.Tensor, with_grad: bool = True):
+        zt = z.detach().clone().requires_grad_(with_grad)
+        alpha = control + param(zt)
+        phi, vjp = state.local.value_and_vjp(alpha.detach())
+        v = phi @ state.R.T + state.t
+        ec, gc = compactness_term.value_and_grad(v.reshape(-1))
+        er, gr = smoothness_term.value_and_grad(v, target[0])
+        value = ec + cfg.w_reg * er
+        evaluations[0] += 1
+        if not with_grad:
+            return value, None
+        g_phi = (gc.view(n, 3) + cfg.w_reg * gr.view(n, 3)) @ state.R
+        alpha.backward(vjp(g_phi))
+        return value, zt.grad
+
+    def set_target():
+        if state.reference_laplacian is not None:  # the reference turns with the shape
+            target[0] = state.reference_laplacian @ state.R.T
+
+    set_target()
+    before = energy(state.z, False)[0]
+    current = before
+    accepted = realigned = 0
+    for _ in range(cfg.sub_runs):
+        z = state.z.clone().requires_grad_(True)
+        scale = 1.0
+        if energy_scale:
+            scale = float(energy(state.z)[1].abs().max().clamp_min(1e-300))
+        best = {"value": current, "z": state.z.clone()}
+        opt = torch.optim.LBFGS([z], lr=1.0, max_iter=cfg.sub_run_evals, max_eval=cfg.sub_run_evals,
+                                history_size=cfg.history, line_search_fn="strong_wolfe",
+                                tolerance_grad=0.0, tolerance_change=0.0)
+
+        def closure():
+            value, grad = energy(z)
+            z.grad = grad / scale
+            if value < best["value"]:
+                best["value"], best["z"] = value, z.detach().clone()
+            return value / scale
+
+        opt.step(closure)
+        # the sub-run saw the local model; re-expand at its result and check with the exact geometry
+        previous = state.local.snapshot()
+        state.local.recentre(control + param(best["z"]), problem.trust)
+        value = energy(best["z"], False)[0]
+        if value < current:
+            state.z, current = best["z"], value
+            accepted += 1
+        else:
+            state.local.restore(previous)
+        v = state.vertices(param)
+        R, t = rigid_fit(v, excluded_mean)
+        pose = state.R, state.t
+        state.R, state.t = R @ state.R, R @ state.t + t
+        set_target()
+        aligned = energy(state.z, False)[0]
+        if aligned < current:
+            current, realigned = aligned, realigned + 1
+        else:  # the alignment is a move like the others: kept only if E goes down
+            state.R, state.t = pose
+            set_target()
+    return {"energy_before": before, "energy_after": current, "accepted": accepted, "realigned": realigned,
+            "evaluations": evaluations[0]}
+
+
+def drift_field(texcoords: np.ndarray, rng: np.random.Generator, amplitude: float, fixed: np.ndarray,
+                bumps: int = 6, width: float = 0.15, falloff: float = 0.08) -> np.ndarray:
+    """A smooth random 2D displacement field [n, 2] in texture units: ``bumps`` Gaussian bumps of
+    random direction and width ``width``, scaled so the largest displacement is ``amplitude``, and
+    faded to zero within ``falloff`` (texture units) of the ``fixed`` vertices (bool [n], e.g. the
+    mesh boundary), so drifted vertices stay inside the surface."""
+    p = texcoords
+    lo, hi = p.min(0), p.max(0)
+    field = np.zeros_like(p)
+    for _ in range(bumps):
+        c = lo + rng.random(2) * (hi - lo)
+        angle = rng.random() * 2 * math.pi
+        g = np.exp(-((p - c) ** 2).sum(1) / (2 * width ** 2))
+        field += g[:, None] * np.array([math.cos(angle), math.sin(angle)]) * rng.uniform(0.5, 1.0)
+    if fixed.any():
+        dist = cKDTree(p[fixed]).query(p)[0]
+        x = np.clip(dist / falloff, 0, 1)
+        field *= (x * x * (3 - 2 * x))[:, None]
+    peak = np.linalg.norm(field, axis=1).max()
+    return field * (amplitude / peak if peak > 0 else 0.0)
