@@ -3,7 +3,8 @@ resume a killed run with exactly the result of an uninterrupted one.
 
 A checkpoint holds only tensors, numbers and strings (``torch.load(weights_only=True)`` reads it):
 the Gram cache of the current tensor (X, G, A, B, S, R, bit-for-bit, so the resumed run does not
-re-accumulate them differently), the unknown shapes, the corrupt slots' transforms, the state of the
+re-accumulate them differently), the unknown shapes, the corrupt slots' transforms, with vertex
+correspondence the registered shapes and each one's parameters, pose and spline expansion, the state of the
 shape-order generator, the per-iteration history, plus the settings and a fingerprint of the
 database, which must match on resume.
 """

@@ -20,7 +20,8 @@ Cost (n vertices, K near control points):
   second-order Taylor expansion at a centre c_k (one O(n) far-field sum per vertex). After every
   L-BFGS sub-run the vertices that slid farther than ``trust_mm`` from their centre are re-expanded
   at their new parameters, so they are exact; the others carry the third-order error (measured on
-  the Surrey model: median 1e-3 mm at 0.5 mm of sliding, so about 1e-5 mm within the default 0.1 mm).
+  the Surrey-model mean, n = 3448: median 3e-6 mm, max 3e-4 mm at 0.1 mm of sliding, the default;
+  median 3e-4 mm, max 0.03 mm at 0.5 mm).
   A sub-run's result is kept only if the energy went down.
 * :class:`Reparametrisation`: the box constraints of rmm-spec 6.3 as a smooth bounded map of free
   variables (torch's L-BFGS has no bounds).
@@ -38,6 +39,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import DataError
+from .lbfgs import minimise
+from .scans import fit_similarity
 
 #: kernel cut-off: phi(r) = 0 for r < 1e-6 (as the original)
 KERNEL_EPS = 1e-6
@@ -62,23 +65,13 @@ def boundary_loops(faces, n: int) -> List[np.ndarray]:
 
 
 # ---------------------------------------------------------------------------------- kernel
-def _kernel_terms(d: torch.Tensor, order: int):
-    """phi and its derivatives for offsets d [..., 2] = alpha - p_i.
-
-    With s = |d|^2: phi = s ln s / 2, grad = (ln s + 1) d, hess = (ln s + 1) I + 2 d d^T / s.
-    Returns phi [...], and for order >= 1 the factor (ln s + 1) [...] (zeroed below the cut-off, where
-    the gradient's limit d ln s -> 0), for order 2 also 2/s (zeroed there too)."""
-    s = (d * d).sum(-1)
-    keep = s > KERNEL_EPS * KERNEL_EPS
-    safe = torch.where(keep, s, torch.ones_like(s))
-    log_s = torch.log(safe)
-    phi = torch.where(keep, 0.5 * s * log_s, torch.zeros_like(s))
-    if order == 0:
-        return phi, None, None
-    factor = torch.where(keep, log_s + 1.0, torch.zeros_like(s))
-    if order == 1:
-        return phi, factor, None
-    return phi, factor, torch.where(keep, 2.0 / safe, torch.zeros_like(s))
+def _masked_log(s: torch.Tensor, keep: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """ln s for squared distances s, and the mask ``keep`` (default: s above the kernel cut-off)
+    outside which phi = s ln s / 2 and the gradient factor ln s + 1 are taken as 0 (the gradient's
+    limit d ln s -> 0 there)."""
+    if keep is None:
+        keep = s > KERNEL_EPS * KERNEL_EPS
+    return torch.log(torch.where(keep, s, 1.0)), keep
 
 
 # ---------------------------------------------------------------------------------- splines
@@ -107,8 +100,8 @@ class ThinPlateSpline:
         """Dense O(m n) evaluation: [m, 2] -> [m, 3]."""
         out = torch.empty(alpha.shape[0], self.weights.shape[1], dtype=torch.float64)
         for rows, du, dv, s in self._blocks(alpha, chunk):
-            keep = s > KERNEL_EPS * KERNEL_EPS
-            phi = torch.where(keep, 0.5 * s * torch.log(torch.where(keep, s, 1.0)), 0.0)
+            log_s, keep = _masked_log(s)
+            phi = torch.where(keep, 0.5 * s * log_s, 0.0)
             out[rows] = self.offset + alpha[rows] @ self.linear + phi @ self.weights
         return out
 
@@ -116,8 +109,8 @@ class ThinPlateSpline:
         """Dense O(m n) per-point Jacobian d Phi / d alpha: [m, 2] -> [m, 3, 2]."""
         out = torch.empty(alpha.shape[0], 3, 2, dtype=torch.float64)
         for rows, du, dv, s in self._blocks(alpha, chunk):
-            keep = s > KERNEL_EPS * KERNEL_EPS
-            factor = torch.where(keep, torch.log(torch.where(keep, s, 1.0)) + 1.0, 0.0)
+            log_s, keep = _masked_log(s)
+            factor = torch.where(keep, log_s + 1.0, 0.0)
             out[rows, :, 0] = (factor * du) @ self.weights
             out[rows, :, 1] = (factor * dv) @ self.weights
         return out + self.linear.T
@@ -136,7 +129,7 @@ class ThinPlateSpline:
         for rows, du, dv, s in self._blocks(centres, chunk):
             far = s > KERNEL_EPS * KERNEL_EPS
             far.scatter_(1, near[rows], False)
-            log_s = torch.log(torch.where(far, s, 1.0))
+            log_s, _ = _masked_log(s, far)
             factor = torch.where(far, log_s + 1.0, 0.0)
             two_over_s = torch.where(far, 2.0 / torch.where(far, s, 1.0), 0.0)
             value[rows] = torch.where(far, 0.5 * s * log_s, 0.0) @ W
@@ -206,7 +199,6 @@ class LocalSpline:
         self.tree = tree
         n = spline.control.shape[0]
         self.K = min(neighbours, n)
-        self.recentred = 0
         self.recentre(spline.control)
 
     def recentre(self, alpha: torch.Tensor, trust: Optional[float] = None) -> int:
@@ -226,7 +218,7 @@ class LocalSpline:
             which = ((alpha - self.centres).norm(dim=1) > trust).nonzero().flatten()
             if len(which) == 0:
                 return 0
-            # copies: a snapshot() taken before must stay valid
+            # copies: a state_dict() taken before must stay valid
             for k in ("centres", "near", "far_value", "far_grad", "far_hess"):
                 setattr(self, k, getattr(self, k).clone())
         centres = alpha[which]
@@ -237,7 +229,6 @@ class LocalSpline:
         v, g, h = self.spline.far_expansion(centres, idx)
         self.far_value[which], self.far_grad[which], self.far_hess[which] = v, g, h
         self.release()
-        self.recentred += len(which)
         return len(which)
 
     _STATE = ("centres", "near", "far_value", "far_grad", "far_hess")
@@ -249,19 +240,12 @@ class LocalSpline:
         self.__dict__.pop("near_weights", None)
 
     def state_dict(self) -> dict:
+        """The expansion state (references; :meth:`recentre` never writes into them)."""
         return {k: getattr(self, k) for k in self._STATE}
 
     def load_state_dict(self, state: dict) -> None:
         for k in self._STATE:
             setattr(self, k, state[k].clone())
-        self.release()
-
-    def snapshot(self) -> tuple:
-        return tuple(getattr(self, k) for k in self._STATE)
-
-    def restore(self, snapshot: tuple) -> None:
-        for k, v in zip(self._STATE, snapshot):
-            setattr(self, k, v)
         self.release()
 
     def value_and_vjp(self, alpha: torch.Tensor):
@@ -271,8 +255,7 @@ class LocalSpline:
             self.near_weights = self.spline.weights[self.near]  # [n, K, 3]
         d = alpha[:, None, :] - self.near_points
         s = (d * d).sum(-1)
-        keep = s > KERNEL_EPS * KERNEL_EPS
-        log_s = torch.log(torch.where(keep, s, 1.0))
+        log_s, keep = _masked_log(s)
         phi = torch.where(keep, 0.5 * s * log_s, 0.0)
         factor = torch.where(keep, log_s + 1.0, 0.0)
         h = alpha - self.centres
@@ -346,14 +329,6 @@ def mm_per_texture_unit(vertices: torch.Tensor, texcoords: torch.Tensor, faces: 
     return float((geo[ok] / tex[ok]).median())
 
 
-def rigid_fit(source: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """R [3, 3], t [3] minimising |R source + t - target|^2 over [n, 3] point sets (no scale)."""
-    from .scans import fit_similarity
-
-    sim = fit_similarity(source, target, scale=False)
-    return sim.R, sim.t
-
-
 @dataclass
 class CorrespondenceSettings:
     """Vertex-correspondence step (rmm-spec 6.2 / 6.3).
@@ -369,7 +344,7 @@ class CorrespondenceSettings:
     ``none`` is the original's E_R^0 = |U^2(v)|^2 / n. Why the default: E_R^0 is not zero at the
     input, and with w_R = 20 it outweighs E_C (builtin face: 25 against 19), so minimising it slides
     every shape, correct or not, towards a sampling that flattens the bi-Laplacian (measured: the
-    undrifted shapes moved 1.4 mm and the drifted ones got worse, 0.80 -> 1.76 mm). Relative to the
+    undrifted shapes moved 1.4 mm and the drifted ones got worse, 0.80 -> 1.77 mm). Relative to the
     input, E_R is zero for an untouched shape and E_C alone decides whether sliding pays.
     """
 
@@ -492,36 +467,24 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
     current = before
     accepted = realigned = 0
     for _ in range(cfg.sub_runs):
-        z = state.z.clone().requires_grad_(True)
-        scale = 1.0
+        scale, initial = 1.0, None
         if energy_scale:
-            scale = float(energy(state.z)[1].abs().max().clamp_min(1e-300))
-        best = {"value": current, "z": state.z.clone()}
-        opt = torch.optim.LBFGS([z], lr=1.0, max_iter=cfg.sub_run_evals, max_eval=cfg.sub_run_evals,
-                                history_size=cfg.history, line_search_fn="strong_wolfe",
-                                tolerance_grad=0.0, tolerance_change=0.0)
-
-        def closure():
-            value, grad = energy(z)
-            z.grad = grad / scale
-            if value < best["value"]:
-                best["value"], best["z"] = value, z.detach().clone()
-            return value / scale
-
-        opt.step(closure)
+            initial = energy(state.z)
+            scale = float(initial[1].abs().max().clamp_min(1e-300))
+        best_z, _ = minimise(energy, state.z, cfg.sub_run_evals, cfg.history, scale, initial, best_value=current)
         # the sub-run saw the local model; re-expand at its result and check with the exact geometry
-        previous = state.local.snapshot()
-        state.local.recentre(control + param(best["z"]), problem.trust)
-        value = energy(best["z"], False)[0]
+        previous = state.local.state_dict()
+        state.local.recentre(control + param(best_z), problem.trust)
+        value = energy(best_z, False)[0]
         if value < current:
-            state.z, current = best["z"], value
+            state.z, current = best_z, value
             accepted += 1
         else:
-            state.local.restore(previous)
+            state.local.load_state_dict(previous)
         v = state.vertices(param)
-        R, t = rigid_fit(v, excluded_mean)
+        rigid = fit_similarity(v, excluded_mean, scale=False)
         pose = state.R, state.t
-        state.R, state.t = R @ state.R, R @ state.t + t
+        state.R, state.t = rigid.R @ state.R, rigid.R @ state.t + rigid.t
         set_target()
         aligned = energy(state.z, False)[0]
         if aligned < current:

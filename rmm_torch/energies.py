@@ -77,6 +77,11 @@ class GramCache:
         """Current shape (i, e) as [d1] in original coordinates."""
         return self.X[self.slot(i, e)] + self.reference
 
+    def excluded_mean(self, i: int, e: int) -> torch.Tensor:
+        """[d1] mean of all shapes but (i, e) (original coordinates), O(d1)."""
+        k = self.slot(i, e)
+        return (self.S - self.X[k]) / (self.X.shape[0] - 1) + self.reference
+
     def update(self, i: int, e: int, y: torch.Tensor) -> None:
         """Write shape (i, e) = y [d1] (original coordinates)."""
         k = self.slot(i, e)

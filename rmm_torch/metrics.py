@@ -45,6 +45,25 @@ def completion_errors(estimate: torch.Tensor, truth: torch.Tensor, slots: torch.
             "count": int(slots.sum())}
 
 
+def correspondence_errors(estimate: torch.Tensor, inputs: torch.Tensor, truth: torch.Tensor,
+                          slots: torch.Tensor) -> Dict[str, list]:
+    """Vertex-correspondence errors of the ``slots`` (bool [d2, d3]) of [d2, d3, n, 3] tensors.
+
+    Each estimate is first aligned rigidly (no scale) to its input shape. Per slot, slot order:
+    ``before``/``after``: mean distance of the input / the estimate to the true corresponding
+    vertex; ``moved``: mean distance of the estimate from its input (mm).
+    """
+    from .scans import fit_similarity
+
+    out = {"before": [], "after": [], "moved": []}
+    for i, e in slots.nonzero().tolist():
+        v = fit_similarity(estimate[i, e], inputs[i, e], scale=False).apply(estimate[i, e])
+        out["before"].append(float((inputs[i, e] - truth[i, e]).norm(dim=1).mean()))
+        out["after"].append(float((v - truth[i, e]).norm(dim=1).mean()))
+        out["moved"].append(float((v - inputs[i, e]).norm(dim=1).mean()))
+    return out
+
+
 def compactness_curve(shapes: torch.Tensor) -> Dict[str, list]:
     """Cumulative explained variance C(k) per mode of a complete tensor [d2, d3, n, 3]."""
     d2, d3 = shapes.shape[:2]

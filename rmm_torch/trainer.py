@@ -40,6 +40,7 @@ from .correspondence import CorrespondenceProblem, CorrespondenceSettings, optim
 from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
 from .errors import DataError
+from .lbfgs import minimise
 from .model import MultilinearModel
 from .relabel import PassReport, RelabelSettings, centred_gram, relabel_pass, to_input_order
 from .scans import DataTerm, PreparedScan, Similarity, icp, landmark_alignment, overlap
@@ -163,6 +164,8 @@ class RMMConfig:
             raise ValueError("outer_iterations must be >= 0 and lbfgs_max_eval >= 1")
         self.relabel_settings().validate()
         self.correspondence_settings().validate()
+        if self.vertex_correspondence and (self.dtype != "float64" or self.device != "cpu"):
+            raise ValueError("vertex_correspondence runs on the CPU in float64 (set device=cpu, dtype=float64)")
 
     def correspondence_settings(self) -> CorrespondenceSettings:
         return CorrespondenceSettings(w_reg=self.w_reg_correspondence, sub_runs=self.correspondence_sub_runs,
@@ -214,9 +217,11 @@ class RMMResult:
 
 
 class DataTensor(nn.Module):
-    """The data tensor: fixed registered shapes plus the unknown shapes as parameters.
+    """The data tensor: registered shapes plus the unknown shapes as parameters.
 
-    Buffers ``fixed`` [d2, d3, d1], ``registered`` / ``corrupt`` bool [d2, d3]; parameter
+    Buffers ``fixed`` [d2, d3, d1] (the registered shapes: constant, except that the
+    vertex-correspondence step writes their re-parametrised geometry), ``registered`` /
+    ``corrupt`` bool [d2, d3]; parameter
     ``unknown`` [K, d1] for the K unregistered slots (``unknown_slots`` [K, 2], slot order).
     """
 
@@ -419,8 +424,6 @@ class RMMTrainer:
         ref_lap = {s: torch.sparse.mm(operator, reference[s[0], s[1]]) for s in slots if not db.registered[s]}
         problem, registered_state = None, {}
         if correspondence:
-            if dt != torch.float64 or dev.type != "cpu":
-                raise ValueError("vertex_correspondence runs on the CPU in float64 (set device=cpu, dtype=float64)")
             t_setup = time.perf_counter()
             problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[db.registered][0],
                                             db.outer_boundary, db.inner_boundary, cfg.correspondence_settings(),
@@ -463,10 +466,9 @@ class RMMTrainer:
                     state = registered_state.get((i, e))
                     if state is None:
                         state = registered_state[(i, e)] = problem.shape(db.shapes[i, e].reshape(-1, 3), operator)
-                    k_slot = cache.slot(i, e)
-                    excluded = ((cache.S - cache.X[k_slot]) / (cache.X.shape[0] - 1) + cache.reference).view(n, 3)
                     info = optimise_correspondence(state, problem, ShapeCompactness(cache, i, e, cfg.delta, cfg.delta),
-                                                   smooth, excluded, cfg.energy_scale == "gradient")
+                                                   smooth, cache.excluded_mean(i, e).view(n, 3),
+                                                   cfg.energy_scale == "gradient")
                     v = state.vertices(problem.param)
                     state.local.release()
                     cache.update(i, e, v.reshape(-1))
@@ -512,9 +514,11 @@ class RMMTrainer:
                 checkpoint.save(cfg.checkpoint, {
                     "iteration": it + 1, "settings": checkpoint.settings_of(cfg), "fingerprint": fingerprint,
                     **{key: getattr(cache, key).cpu() for key in ("X", "G", "A", "B", "S", "R")},
-                    "unknown": data.unknown.detach().cpu(), "fixed": data.fixed.detach().cpu(),
-                    "correspondence": {f"{i},{e}": {"z": st.z, "R": st.R, "t": st.t, "local": st.local.state_dict()}
-                                       for (i, e), st in registered_state.items()},
+                    "unknown": data.unknown.detach().cpu(),
+                    # re-parametrised registered shapes: only when the correspondence step moves them
+                    **({"fixed": data.fixed.detach().cpu(), "correspondence": {
+                        f"{i},{e}": {"z": st.z, "R": st.R, "t": st.t, "local": st.local.state_dict()}
+                        for (i, e), st in registered_state.items()}} if correspondence else {}),
                     "transforms": checkpoint.transforms_to_state(scans),
                     "generator": gen.get_state(), "history": history,
                     "data_energy": {f"{i},{e}": v for (i, e), v in data_energy.items()}})
@@ -535,7 +539,6 @@ class RMMTrainer:
         cfg = self.config
         fc = ShapeCompactness(cache, i, e, cfg.delta, cfg.delta)
         start = cache.shape(i, e).reshape(-1, 3).clone()
-        y = start.clone().requires_grad_(True)
 
         w_c, w_r, w_d = cfg.w_compactness, cfg.w_reg, cfg.w_data
 
@@ -552,22 +555,9 @@ class RMMTrainer:
                 grad.add_(gd, alpha=w_d)
             return value, grad
 
-        scale = 1.0
+        scale, initial = 1.0, None
         if cfg.energy_scale == "gradient":
-            scale = float(energy(start)[1].abs().max().clamp_min(1e-300))
-        opt = torch.optim.LBFGS([y], lr=1.0, max_iter=cfg.lbfgs_max_eval, max_eval=cfg.lbfgs_max_eval,
-                                history_size=cfg.lbfgs_history, line_search_fn="strong_wolfe",
-                                tolerance_grad=0.0, tolerance_change=0.0)
-        best = {"value": float("inf"), "y": start}
-
-        def closure():
-            # LBFGS only needs float(loss): a Python float avoids a tensor per evaluation
-            value, grad = energy(y.detach())
-            y.grad = grad.div_(scale) if scale != 1.0 else grad
-            if value < best["value"]:
-                best["value"], best["y"] = value, y.detach().clone()
-            return value / scale
-
-        opt.step(closure)
-        out = best["y"]
+            initial = energy(start)
+            scale = float(initial[1].abs().max().clamp_min(1e-300))
+        out, _ = minimise(energy, start, cfg.lbfgs_max_eval, cfg.lbfgs_history, scale, initial)
         return out.reshape(-1), smooth.value_and_grad(out, ref_lap)[0]

@@ -31,6 +31,7 @@ from scipy.spatial import cKDTree
 
 from rmm_torch import RMMConfig, RMMTrainer
 from rmm_torch.correspondence import LocalSpline, SplineBasis
+from rmm_torch.metrics import correspondence_errors
 from rmm_torch.scans import fit_similarity
 from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
 
@@ -113,16 +114,12 @@ def main(argv=None):
     faces = db.faces.numpy()
     rows = {}
     for name, mask in (("drifted", syn.drifted), ("undrifted", db.registered & ~syn.drifted)):
-        before, after, moved, surf = [], [], [], []
-        for i, e in mask.nonzero().tolist():
-            v = fit_similarity(result.shapes[i, e], db.shapes[i, e], scale=False).apply(result.shapes[i, e])
-            before.append(float((db.shapes[i, e] - syn.truth[i, e]).norm(dim=1).mean()))
-            after.append(float((v - syn.truth[i, e]).norm(dim=1).mean()))
-            moved.append(float((v - db.shapes[i, e]).norm(dim=1).mean()))
-            surf.append(surface_distance(v.numpy(), db.shapes[i, e].numpy(), faces))
-        surf = np.concatenate(surf)
-        rows[name] = {"shapes": len(before), "error_before_mm": float(np.mean(before)),
-                      "error_after_mm": float(np.mean(after)), "moved_mm": float(np.mean(moved)),
+        corr = correspondence_errors(result.shapes, db.shapes, syn.truth, mask)
+        surf = np.concatenate([
+            surface_distance(fit_similarity(result.shapes[i, e], db.shapes[i, e], scale=False).apply(
+                result.shapes[i, e]).numpy(), db.shapes[i, e].numpy(), faces) for i, e in mask.nonzero().tolist()])
+        rows[name] = {"shapes": len(corr["before"]), "error_before_mm": float(np.mean(corr["before"])),
+                      "error_after_mm": float(np.mean(corr["after"])), "moved_mm": float(np.mean(corr["moved"])),
                       "surface_mean_mm": float(surf.mean()), "surface_max_mm": float(surf.max())}
     d = rows["drifted"]
     report = {"args": vars(args), "cost": cost, "seconds": seconds, "seconds_per_visit": seconds / max(visits, 1),

@@ -10,7 +10,7 @@ from rmm_torch import DataError, RMMConfig, RMMTrainer
 from rmm_torch.correspondence import (CorrespondenceProblem, CorrespondenceSettings, LocalSpline, Reparametrisation,
                                       SplineBasis, boundary_loops, optimise_correspondence)
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
-from rmm_torch.scans import fit_similarity
+from rmm_torch.metrics import correspondence_errors
 from rmm_torch.synthetic import builtin_face_model, make_database
 
 
@@ -106,16 +106,12 @@ def _drifted(seed=3, drift=3.0):
 
 
 def _errors(shapes, syn):
-    """Mean distance to the true corresponding vertex, and movement from the input, after rigid
-    alignment to the input shape, for drifted and undrifted registered shapes."""
+    """(mean error to the true corresponding vertex, mean movement from the input) of the drifted
+    and of the undrifted registered shapes."""
     db, out = syn.database, {}
     for name, mask in (("drifted", syn.drifted), ("undrifted", db.registered & ~syn.drifted)):
-        err, moved = [], []
-        for i, e in mask.nonzero().tolist():
-            v = fit_similarity(shapes[i, e], db.shapes[i, e], scale=False).apply(shapes[i, e])
-            err.append(float((v - syn.truth[i, e]).norm(dim=1).mean()))
-            moved.append(float((v - db.shapes[i, e]).norm(dim=1).mean()))
-        out[name] = (float(np.mean(err)), float(np.mean(moved)))
+        corr = correspondence_errors(shapes, db.shapes, syn.truth, mask)
+        out[name] = (float(np.mean(corr["after"])), float(np.mean(corr["moved"])))
     return out
 
 
@@ -135,9 +131,8 @@ def test_one_visit_lowers_the_energy_and_keeps_constraints():
     i, e = syn.drifted.nonzero()[0].tolist()
     state = problem.shape(db.shapes[i, e], operator)
     cache = GramCache(db.shapes.reshape(10, 5, -1))
-    k = cache.slot(i, e)
-    excluded = ((cache.S - cache.X[k]) / (cache.X.shape[0] - 1) + cache.reference).view(n, 3)
-    info = optimise_correspondence(state, problem, ShapeCompactness(cache, i, e), Smoothness(operator), excluded)
+    info = optimise_correspondence(state, problem, ShapeCompactness(cache, i, e), Smoothness(operator),
+                                   cache.excluded_mean(i, e).view(n, 3))
     assert info["energy_after"] < info["energy_before"]
     delta = problem.param(state.z)
     assert (delta[problem.outer].abs() <= 0.1).all()
@@ -160,14 +155,11 @@ def test_trainer_reduces_planted_drift_in_a_low_rank_database():
                       texcoords=torch.from_numpy(src.texcoords))
     result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=2)).fit(db)
 
-    def error(i, e):
-        v = fit_similarity(result.shapes[i, e], db.shapes[i, e], scale=False).apply(result.shapes[i, e])
-        return float((v - torch.from_numpy(truth[i, e])).norm(dim=1).mean())
-
-    before = float((db.shapes[1, 2] - torch.from_numpy(truth[1, 2])).norm(dim=1).mean())
+    corr = correspondence_errors(result.shapes, db.shapes, torch.from_numpy(truth), db.registered)
+    before, after = corr["before"][1 * d3 + 2], corr["after"]
     assert before > 0.5
-    assert error(1, 2) < 0.7 * before
-    undrifted = [error(i, e) for i in range(d2) for e in range(d3) if (i, e) != (1, 2)]
+    assert after[1 * d3 + 2] < 0.7 * before
+    undrifted = [a for k, a in enumerate(after) if k != 1 * d3 + 2]
     assert max(undrifted) < 0.3
     assert len(result.history) == 2 and result.history[0]["correspondence_shapes"] == d2 * d3
 

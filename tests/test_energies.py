@@ -59,6 +59,8 @@ def test_cache_update_tracks_full_recompute():
     assert abs(float(compactness(cache.data()) - compactness(X2))) < 1e-12
     fast = ShapeCompactness(cache, 3, 0)
     assert abs(float(fast(X2[3, 0]) - compactness(X2))) < 1e-10
+    others = torch.cat([X2.reshape(-1, X2.shape[2])[:3 * X2.shape[1]], X2.reshape(-1, X2.shape[2])[3 * X2.shape[1] + 1:]])
+    assert torch.allclose(cache.excluded_mean(3, 0), others.mean(0))
 
 
 def test_gradcheck_energies():

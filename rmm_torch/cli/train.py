@@ -53,8 +53,8 @@ def load_data(data: DictConfig):
 
 def evaluate(result, db, truth, samples: int, seed: int) -> dict:
     """metrics.json content: model quality always; errors against the truth when known."""
-    from ..metrics import compactness_curve, components_for, completion_errors, generalization_curve, \
-        specificity_curve
+    from ..metrics import compactness_curve, components_for, completion_errors, correspondence_errors, \
+        generalization_curve, specificity_curve
 
     shapes = result.shapes
     d2, d3 = shapes.shape[:2]
@@ -83,25 +83,16 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
                 "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
             for rep in result.relabelling]
         metrics["permutation"] = perm.tolist()
-    if truth is not None and not torch.equal(result.shapes[db.registered.nonzero(as_tuple=True)],
-                                             db.shapes[db.registered.nonzero(as_tuple=True)]):
-        # vertex correspondence moved registered shapes: distance to the true corresponding vertex,
-        # after a rigid alignment of each result to its input shape, before and after
-        from ..scans import fit_similarity
-
-        estimate = result.in_input_order()
-        before, after = [], []
-        for i, e in db.registered.nonzero().tolist():
-            v = fit_similarity(estimate[i, e], db.shapes[i, e], scale=False).apply(estimate[i, e])
-            before.append(float((db.shapes[i, e] - truth[i, e]).norm(dim=1).mean()))
-            after.append(float((v - truth[i, e]).norm(dim=1).mean()))
-        metrics["correspondence_error_mm"] = {"before": before, "after": after,
-                                              "mean_before": sum(before) / len(before),
-                                              "mean_after": sum(after) / len(after)}
-    if truth is not None and (~db.registered).any():  # the truth is in the input labelling
+    estimate = result.in_input_order()  # the truth is in the input labelling
+    if truth is not None and not torch.equal(estimate[db.registered], db.shapes[db.registered]):
+        # vertex correspondence moved registered shapes
+        corr = correspondence_errors(estimate, db.shapes, truth, db.registered)
+        metrics["correspondence_error_mm"] = {"before": corr["before"], "after": corr["after"],
+                                              "mean_before": sum(corr["before"]) / len(corr["before"]),
+                                              "mean_after": sum(corr["after"]) / len(corr["after"])}
+    if truth is not None and (~db.registered).any():
         from ..report import error_cdf
 
-        estimate = result.in_input_order()
         metrics["completion_error_mm"] = completion_errors(estimate, truth, ~db.registered)
         unknown = ~db.registered
         metrics["completion_error_cdf"] = error_cdf((estimate[unknown] - truth[unknown]).norm(dim=-1).numpy())
