@@ -207,6 +207,45 @@ def complete(db: FaceDatabase, estimator: Estimator, gram: Optional[torch.Tensor
     return out
 
 
+def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1e-9
+                      ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Where completed shapes are uncertain: principal directions of what the least-squares
+    additive fit leaves unexplained in the registered shapes (the identity x expression
+    interaction, predictable or not), with their variances.
+
+    R = (I - H) X_obs with H the additive fit's hat matrix; from the Gram matrix R R^T
+    (O(N_obs^2 d1)), directions u_k = R^T v_k / s_k and variances s_k^2 / dof, dof = N_obs minus
+    the additive fit's rank (the residuals' degrees of freedom, so the variances are unbiased).
+    Used as the Gaussian prior of a scan fit (:func:`rmm_torch.scans.fit_subspace`).
+
+    Returns:
+        (basis [K, n, 3] orthonormal over the 3n coordinates, variances [K] in mm^2), K <= ``components``,
+        only directions holding more than ``rel_tol`` of the registered shapes' total variation (the
+        rest is rounding); K = 0 when nothing is left (e.g. exactly additive data).
+    """
+    d2, d3, n, _ = db.shapes.shape
+    registered = db.registered.reshape(-1)
+    obs = db.shapes.reshape(d2 * d3, -1)[registered].to(torch.float64)
+    obs = obs - obs.mean(0)
+    design = torch.zeros(d2 * d3, 1 + d2 + d3, dtype=torch.float64)
+    ii, ee = torch.meshgrid(torch.arange(d2), torch.arange(d3), indexing="ij")
+    rows = torch.arange(d2 * d3)
+    design[:, 0] = 1.0
+    design[rows, 1 + ii.reshape(-1)] = 1.0
+    design[rows, 1 + d2 + ee.reshape(-1)] = 1.0
+    A = design[registered]
+    hat = A @ torch.linalg.pinv(A)
+    dof = max(int(registered.sum()) - int(torch.linalg.matrix_rank(A)), 1)
+    residual_projector = torch.eye(hat.shape[0], dtype=torch.float64) - hat
+    gram = obs @ obs.T
+    vals, vecs = sorted_eigh(residual_projector @ gram @ residual_projector)
+    keep = vals > rel_tol * float(gram.trace())
+    keep[components:] = False
+    vals, vecs = vals[keep], vecs[:, keep]
+    basis = (residual_projector @ vecs).T @ obs / vals.sqrt()[:, None]
+    return basis.reshape(-1, n, 3), vals / dof
+
+
 # ---------------------------------------------------------------------------------- self-validation
 def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float = 0.05, seed: int = 0
                      ) -> List[torch.Tensor]:

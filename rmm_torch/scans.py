@@ -230,3 +230,88 @@ class DataTerm:
         n = v.shape[0]
         grad = (2.0 / n * c[:, None] * r).reshape(vertices.shape)
         return float((r * r).sum()) / n, grad.to(device, dtype)
+
+
+# ---------------------------------------------------------------------------------- subspace fit
+@dataclass
+class SubspaceFit:
+    """Result of :func:`fit_subspace`: ``shape`` [n, 3] (model coordinates), the refined
+    model -> scan ``transform``, ``coefficients`` [K], the estimated point-to-plane noise
+    ``sigma`` (mm), the ``inlier_share`` of template vertices within rho of the scan, and the
+    mean vertex ``movement`` (mm) from the base shape."""
+
+    shape: torch.Tensor
+    transform: Similarity
+    coefficients: torch.Tensor
+    sigma: float
+    inlier_share: float
+    movement: float
+
+
+def fit_subspace(scan: PreparedScan, base: torch.Tensor, basis: torch.Tensor, variances: torch.Tensor,
+                 transform: Similarity, iterations: int = 10, rho: float = RHO,
+                 icp_iterations: int = 3, tangential_weight: float = 0.0,
+                 landmark_indices: Optional[torch.Tensor] = None, landmark_sigma: float = 1.0) -> SubspaceFit:
+    """MAP fit of x = base + sum_k c_k basis_k, c ~ N(0, diag(variances)), to a scan.
+
+    Each of ``iterations`` rounds: ``icp_iterations`` rigid ICP steps of the transform at the
+    current shape, then nearest scan vertices (pairs farther than ``rho`` dropped, as E_D's
+    truncation and ICP do), point-to-plane residuals r_k = m_k . (T(x_k) - q_k), which are linear
+    in c, and the exact ridge solve of sum_k r_k^2 / sigma^2 + sum_j c_j^2 / variances_j with the
+    noise sigma re-estimated robustly (1.4826 x median |r|, at least 0.01 mm) from the residuals.
+    Point-to-plane data fix only the surface-normal part of each vertex: the prior's directions
+    couple vertices, so the tangential part follows from the shape (a point-to-plane fit of free
+    vertices would let them slide). ``tangential_weight`` w > 0 adds w times the squared tangential
+    part of each pair's offset (w = 1: point-to-point), which pulls a start far from the scan (several
+    mm, e.g. a model's mean face) in faster, at the price of the nearest scan point's sampling bias.
+    With ``landmark_indices`` [L] (template vertex ids of the scan's landmarks, absent ones NaN in
+    the scan) each present landmark adds |T(x_l) - p_l|^2 / ``landmark_sigma``^2: the only
+    tangential evidence a point-to-plane fit has.
+    Cost per round: one kd-tree query O(n log m) plus O(n K^2).
+
+    Args:
+        base: [n, 3] the start shape (model coordinates); basis: [K, n, 3]; variances: [K] (mm^2).
+        transform: model -> scan, e.g. from :func:`landmark_alignment` and :func:`icp`.
+    """
+    base = base.detach().to("cpu", torch.float64).reshape(-1, 3)
+    n, K = base.shape[0], basis.shape[0]
+    B = basis.detach().to("cpu", torch.float64).reshape(K, n, 3).permute(1, 2, 0)  # [n, 3, K]
+    inv_var = 1.0 / variances.detach().to("cpu", torch.float64).clamp_min(1e-12)
+    c = torch.zeros(K, dtype=torch.float64)
+    sigma, share = float("nan"), 0.0
+    x = base
+    for _ in range(max(iterations, 1)):
+        if icp_iterations > 0:
+            transform, _ = icp(scan, x, transform, icp_iterations, rho)
+        y = transform.apply(x)
+        d, idx = scan.nearest(y)
+        keep = torch.from_numpy(np.flatnonzero(d.numpy() <= rho))
+        share = keep.numel() / n
+        if keep.numel() < max(3, K // 4):
+            break
+        near = idx.index_select(0, keep)
+        q, m = scan.vertices.index_select(0, near), scan.normals.index_select(0, near)
+        # offset d = s R (base + B c) + t - q = J c + d0 (scan frame); r = m . d is its normal part
+        J = transform.s * torch.einsum("ab,kbj->kaj", transform.R, B.index_select(0, keep))
+        d0 = transform.apply(base.index_select(0, keep)) - q
+        A = torch.einsum("ka,kaj->kj", m, J)
+        b = (d0 * m).sum(1)
+        r = A @ c + b
+        sigma = max(1.4826 * float(r.abs().median()), 0.01)
+        H, g = A.T @ A, A.T @ b
+        if tangential_weight > 0:  # m m^T + w (I - m m^T) = (1 - w) m m^T + w I
+            H = (1 - tangential_weight) * H + tangential_weight * torch.einsum("kaj,kal->jl", J, J)
+            g = (1 - tangential_weight) * g + tangential_weight * torch.einsum("kaj,ka->j", J, d0)
+        H, g = H / sigma ** 2, g / sigma ** 2
+        if landmark_indices is not None and scan.landmarks is not None:
+            present = torch.isfinite(scan.landmarks).all(1)
+            ids = landmark_indices[present]
+            Jl = transform.s * torch.einsum("ab,kbj->kaj", transform.R, B.index_select(0, ids))
+            dl = transform.apply(base.index_select(0, ids)) - scan.landmarks[present].to(torch.float64)
+            H = H + torch.einsum("kaj,kal->jl", Jl, Jl) / landmark_sigma ** 2
+            g = g + torch.einsum("kaj,ka->j", Jl, dl) / landmark_sigma ** 2
+        c = torch.linalg.solve(H + torch.diag(inv_var), -g)
+        x = base + (B @ c)
+    movement = float((x - base).norm(dim=1).mean())
+    return SubspaceFit(x, transform, c, sigma, share, movement)
+

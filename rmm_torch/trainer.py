@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from . import baselines, checkpoint
-from .completion import Estimator, SelfValidator, ValidationReport, complete
+from .completion import Estimator, SelfValidator, ValidationReport, complete, residual_subspace
 from .correspondence import CorrespondenceProblem, CorrespondenceSettings, optimise_correspondence
 from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
@@ -43,7 +43,7 @@ from .errors import DataError
 from .lbfgs import minimise
 from .model import MultilinearModel
 from .relabel import PassReport, RelabelSettings, centred_gram, relabel_pass, to_input_order
-from .scans import DataTerm, PreparedScan, Similarity, icp, landmark_alignment, overlap
+from .scans import DataTerm, PreparedScan, Similarity, fit_subspace, icp, landmark_alignment, overlap
 
 log = logging.getLogger(__name__)
 
@@ -69,10 +69,22 @@ class RMMConfig:
         use_scans: use the corrupt slots' scans (E_D); False completes those slots like missing ones.
         rho: E_D truncation radius and ICP rejection distance (mm).
         scan_scale: fit a scale in the landmark alignment of the scans (a similarity, as the paper
-            and original); False fits a rigid transform (model and scans both in mm).
+            and original; ``paper()`` sets it); False (default) fits a rigid transform, for model and
+            scans both in mm: ICP refines no scale, and a scale from noisy landmarks is off by 1-3%
+            (measured), i.e. 1-3 mm across a face.
         icp_iterations: fixed ICP count before each corrupt-shape optimisation (original: 20).
         min_overlap: a scan whose share of template vertices within ``rho`` (after alignment) is
             below this is not used (warning; the slot is completed as missing).
+        scan_fit: before the shape-wise pass, fit each corrupt slot's initial estimate to its scan in
+            the subspace where completions are uncertain, with that subspace's variances as the
+            prior (:func:`rmm_torch.completion.residual_subspace`, :func:`rmm_torch.scans.fit_subspace`);
+            the fit becomes the slot's start and E_R reference. Not in the paper (``paper()`` turns it off):
+            point-to-plane E_D only informs the surface-normal part of a vertex's error, which on
+            Surrey-model data is a third of it (see the README), and the prior recovers the rest.
+        scan_fit_components, scan_fit_iterations: its subspace size and its rounds (ICP + solve).
+        refine_corrupt: after the subspace fit, also run the shape-wise E_C + w_D E_D + w_R E_R pass on
+            the corrupt slots (always when ``scan_fit`` is off). Off by default: measured on Surrey-model
+            data it drags the fit away (see the README).
         delta: delta_2 = delta_3 of E_C.
         lbfgs_max_eval: function evaluations per shape (original: 50).
         lbfgs_history: L-BFGS memory (original: 5).
@@ -115,9 +127,13 @@ class RMMConfig:
     w_data: float = 0.002
     use_scans: bool = True
     rho: float = 5.0
-    scan_scale: bool = True
+    scan_scale: bool = False
     icp_iterations: int = 20
     min_overlap: float = 0.2
+    scan_fit: bool = True
+    scan_fit_components: int = 50
+    scan_fit_iterations: int = 10
+    refine_corrupt: bool = False
     delta: float = 0.01
     lbfgs_max_eval: int = 50
     lbfgs_history: int = 5
@@ -149,7 +165,7 @@ class RMMConfig:
     def paper(cls, **overrides) -> "RMMConfig":
         """The original tool's completion: AVS initialisation, 10 shape-wise L-BFGS passes of
         E_C + 20 E_R^1 with 50 evaluations per shape, raw energy scale."""
-        base = dict(completion="rmm", refine_missing=True, energy_scale="none")
+        base = dict(completion="rmm", refine_missing=True, energy_scale="none", scan_fit=False, scan_scale=True)
         base.update(overrides)
         return cls(**base)
 
@@ -162,6 +178,8 @@ class RMMConfig:
             raise ValueError(f"energy_scale must be 'gradient' or 'none', got '{self.energy_scale}'")
         if self.outer_iterations < 0 or self.lbfgs_max_eval < 1:
             raise ValueError("outer_iterations must be >= 0 and lbfgs_max_eval >= 1")
+        if self.scan_fit_components < 1 or self.scan_fit_iterations < 1:
+            raise ValueError("scan_fit_components and scan_fit_iterations must be >= 1")
         self.relabel_settings().validate()
         self.correspondence_settings().validate()
         if self.vertex_correspondence and (self.dtype != "float64" or self.device != "cpu"):
@@ -199,6 +217,8 @@ class RMMResult:
     transforms: per used corrupt slot (i, e) of the result's labelling, the final model -> scan similarity.
     data_energy: per used corrupt slot (result's labelling), E_D (without w_D, mm^2) of the final shape.
     relabelling: one report per relabelling pass (:class:`rmm_torch.relabel.PassReport`).
+    scan_fits: per fitted corrupt slot (result's labelling), the subspace fit's ``sigma_mm``,
+        ``inlier_share``, ``movement_mm`` (mean vertex move from the initial estimate) and ``components``.
     """
 
     shapes: torch.Tensor
@@ -210,6 +230,7 @@ class RMMResult:
     transforms: Dict[Tuple[int, int], Similarity] = field(default_factory=dict)  # model -> scan, per corrupt slot
     data_energy: Dict[Tuple[int, int], float] = field(default_factory=dict)
     relabelling: List[PassReport] = field(default_factory=list)
+    scan_fits: Dict[Tuple[int, int], dict] = field(default_factory=dict)
 
     def in_input_order(self) -> torch.Tensor:
         """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e]."""
@@ -277,10 +298,16 @@ class RMMTrainer:
             if any(rep.changed for rep in passes) and (~db.registered).any():
                 # the estimator (and its self-validation) chosen under the old labels: choose again
                 initial, estimator, report = self._initial_estimate(db)
-        scans = self._prepare_scans(db, initial) if cfg.use_scans and db.corrupt.any() else {}
+        scans, scan_fits = {}, {}
+        data_energy: Dict[Tuple[int, int], float] = {}
+        if cfg.use_scans and db.corrupt.any():
+            scans = self._prepare_scans(db, initial)
+            if cfg.scan_fit and scans:
+                initial, scan_fits = self._fit_scans(db, initial, scans, data_energy)
         refine = cfg.completion == "rmm" or cfg.refine_missing
+        refine_scans = cfg.refine_corrupt or not cfg.scan_fit
         slots = [tuple(s) for s in (~db.registered).nonzero().tolist()
-                 if (refine and not db.corrupt[s[0], s[1]]) or tuple(s) in scans]
+                 if (refine and not db.corrupt[s[0], s[1]]) or (refine_scans and tuple(s) in scans)]
         correspondence = cfg.vertex_correspondence and cfg.outer_iterations > 0
         if correspondence and db.texcoords is None:
             log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
@@ -289,7 +316,6 @@ class RMMTrainer:
         if correspondence:
             slots += [tuple(s) for s in db.registered.nonzero().tolist()]
         shapes = initial
-        data_energy: Dict[Tuple[int, int], float] = {}
         if cfg.outer_iterations > 0 and slots:
             shapes = self._shape_wise(db, initial, slots, scans, history, writer, data_energy, resume, fingerprint,
                                       correspondence)
@@ -304,7 +330,7 @@ class RMMTrainer:
             writer.close()
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimator)
         return RMMResult(shapes.cpu(), perm, model, history, report, estimator,
-                         {k: v[1] for k, v in scans.items()}, data_energy, passes)
+                         {k: v[1] for k, v in scans.items()}, data_energy, passes, scan_fits)
 
     # ------------------------------------------------------------------ steps
     def _initial_estimate(self, db: FaceDatabase) -> Tuple[torch.Tensor, str, Optional[ValidationReport]]:
@@ -406,6 +432,31 @@ class RMMTrainer:
                 continue
             out[(i, e)] = [prepared, transform]
         return out
+
+    def _fit_scans(self, db: FaceDatabase, initial: torch.Tensor, scans: Dict[Tuple[int, int], list],
+                   data_energy: Dict[Tuple[int, int], float]):
+        """The subspace fit of every used corrupt slot (``scan_fit``): returns the initial tensor with
+        those slots replaced by their fits (their transforms are updated in ``scans``, their E_D written
+        to ``data_energy``) and the fit reports."""
+        cfg = self.config
+        basis, variances = residual_subspace(db, cfg.scan_fit_components)
+        if basis.shape[0] == 0:
+            log.warning("%s: the registered shapes leave no residual subspace (too few of them); "
+                        "corrupt slots are not fitted before the shape-wise pass", db.source)
+            return initial, {}
+        initial = initial.clone()
+        reports = {}
+        for (i, e), entry in sorted(scans.items()):
+            fit = fit_subspace(entry[0], initial[i, e], basis, variances, entry[1], cfg.scan_fit_iterations, cfg.rho)
+            entry[1] = fit.transform
+            initial[i, e] = fit.shape.to(initial.dtype)
+            data_energy[(i, e)] = DataTerm(entry[0], fit.transform, cfg.rho).value_and_grad(fit.shape)[0]
+            reports[(i, e)] = {"sigma_mm": fit.sigma, "inlier_share": fit.inlier_share,
+                               "movement_mm": fit.movement, "components": int(basis.shape[0])}
+            log.info("%s: subspace fit to %s (%d components): moved %.2f mm on average, noise %.2f mm, "
+                     "%.0f%% of the template within %.1f mm", db.slot_name(i, e), entry[0].name, basis.shape[0],
+                     fit.movement, fit.sigma, 100 * fit.inlier_share, cfg.rho)
+        return initial, reports
 
     def _shape_wise(self, db: FaceDatabase, initial: torch.Tensor, slots: List[Tuple[int, int]], scans: dict,
                     history: List[dict], writer, data_energy: Dict[Tuple[int, int], float],

@@ -8,13 +8,18 @@ misalignment, noisy landmarks absent where occluded). Methods, each scored by th
 per-vertex error in the scans' valid regions (mm):
 
     avs        AVS (scans ignored)
-    ignored    rmm_torch's default completion with the scans ignored (RMMConfig(use_scans=False))
-    default    rmm_torch's default: that completion, then the shape-wise corrupt pass
-               (ICP + E_C + w_D E_D + w_R E_R per corrupt slot)
-    rmm        the paper: AVS, then the shape-wise pass (RMMConfig.paper())
+    halrtc_mm  HaLRTC with corrupt slots as missing, a 95%-variance multilinear model fitted to
+               each scan (paper section 5.2; rmm_torch.baselines.halrtc_mm)
+    ignored    rmm_torch's default completion with the scans ignored (RMMConfig(use_scans=False)):
+               the best completion of the same slots as if they were missing
+    default    rmm_torch's default: that completion, rigid landmark alignment + ICP, and the
+               subspace fit of each corrupt slot to its scan (RMMConfig())
+    refined    the default followed by the shape-wise corrupt pass (ICP + E_C + w_D E_D + w_R E_R
+               per corrupt slot; RMMConfig(refine_corrupt=True))
+    rmm        the paper: AVS, similarity alignment, then the shape-wise pass (RMMConfig.paper())
 
-HaLRTC+MM (issue #4) is not implemented yet. Writes corrupt.csv, corrupt.png (median vs rate) and
-corrupt_cumulative.png (cumulative per-vertex error at the first rate, paper Fig. 7).
+Writes corrupt.csv, corrupt.png (median vs rate, paper Fig. 8) and corrupt_cumulative.png
+(cumulative per-vertex error at the first rate of each set, paper Fig. 7).
 """
 from __future__ import annotations
 
@@ -30,7 +35,7 @@ from rmm_torch import RMMConfig, RMMTrainer, baselines
 from rmm_torch.metrics import valid_region_mask, vertex_distances
 from rmm_torch.synthetic import load_sfm, make_database
 
-METHODS = ("avs", "ignored", "default", "rmm")
+METHODS = ("avs", "halrtc_mm", "ignored", "default", "refined", "rmm")
 
 
 def run(name, db, seed, iterations):
@@ -39,8 +44,12 @@ def run(name, db, seed, iterations):
         shapes = baselines.avs(db)
     elif name == "ignored":
         shapes = RMMTrainer(RMMConfig(use_scans=False, seed=seed)).fit(db).shapes
+    elif name == "halrtc_mm":
+        shapes = baselines.halrtc_mm(db)
     elif name == "default":
         shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations)).fit(db).shapes
+    elif name == "refined":
+        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations, refine_corrupt=True)).fit(db).shapes
     elif name == "rmm":
         shapes = RMMTrainer(RMMConfig.paper(seed=seed, outer_iterations=iterations)).fit(db).shapes
     else:

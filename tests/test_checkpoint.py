@@ -74,3 +74,17 @@ def test_cli_resume_without_checkpoint_is_a_one_line_error(tmp_path):
     proc = subprocess.run(RMM_TRAIN + ["resume=true", f"hydra.run.dir={tmp_path / 'run'}"], capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 2 and "no checkpoint to resume from" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_resume_with_vertex_correspondence_equals_uninterrupted_run(tmp_path):
+    """The re-parametrisation state (z, R, t, local spline expansions, re-parametrised registered
+    shapes) travels through the checkpoint."""
+    syn = make_database(None, 5, 3, missing_rate=0.1, drifted_rate=0.3, seed=4)
+    cfg = dict(vertex_correspondence=True, correspondence_sub_runs=2, correspondence_sub_run_evals=5)
+    full = RMMTrainer(paper(outer_iterations=2, **cfg)).fit(syn.database)
+    ckpt = tmp_path / "c.pt"
+    part = RMMTrainer(paper(outer_iterations=1, checkpoint=str(ckpt), **cfg)).fit(syn.database)
+    assert not torch.equal(part.shapes, full.shapes)
+    resumed = RMMTrainer(paper(outer_iterations=2, **cfg)).fit(syn.database, resume_from=ckpt)
+    assert torch.equal(resumed.shapes, full.shapes)
+    assert not torch.equal(full.shapes[syn.database.registered], syn.database.shapes[syn.database.registered])

@@ -1,3 +1,4 @@
+import dataclasses
 import logging
 
 import numpy as np
@@ -105,11 +106,37 @@ def test_corrupt_slot_reconstructed_much_better_than_avs_and_than_ignoring_the_s
     result = RMMTrainer(RMMConfig(**cfg)).fit(db)
     used = valid_region_errors(result.shapes, syn.truth, syn.valid)["median"]
     assert used < 0.5 * avs
-    # Not asserted: that the scans beat ignoring them. Here the scan-free completion is already near exact
-    # and the noisy scans make the slots worse (measured in scripts/bench_corrupt.py on Surrey data too).
-    assert ignored < avs
+    assert used < 0.6 * ignored  # the scans pay for themselves (measured 0.015 against 0.046 mm)
     assert set(result.transforms) == set(db.scans) and all(np.isfinite(list(result.data_energy.values())))
+    assert set(result.scan_fits) == set(db.scans)
+    assert all(f["inlier_share"] > 0.5 and f["components"] >= 1 for f in result.scan_fits.values())
     assert torch.equal(result.shapes[db.registered], db.shapes[db.registered])
+    # the paper's corrupt branch (E_C + w_D E_D + w_R E_R after the fit) runs when asked for
+    refined = RMMTrainer(RMMConfig(refine_corrupt=True, **cfg)).fit(db)
+    assert refined.history and "E_D_mean" in refined.history[-1]
+    assert not torch.equal(refined.shapes[db.corrupt], result.shapes[db.corrupt])
+
+
+def test_halrtc_mm_fits_the_scans_surface_and_keeps_the_rest():
+    from scipy.spatial import cKDTree
+
+    syn = make_database(None, 8, 4, corrupt_rate=0.1, seed=6, missing_rate=0.05)
+    db = syn.database
+    plain = baselines.halrtc(db)
+    fitted = baselines.halrtc_mm(db)
+    assert torch.equal(fitted[db.registered], db.shapes[db.registered])
+    missing = ~db.registered & ~db.corrupt
+    assert missing.any() and torch.equal(fitted[missing], plain[missing])
+    for (i, e) in db.scans:
+        surface = cKDTree(dense_scan_of(syn.truth[i, e].numpy(), db.faces.numpy(), density=8.0).vertices.numpy())
+        valid = syn.valid[(i, e)].numpy()
+        d_fit = surface.query(fitted[i, e].numpy()[valid])[0]
+        d_plain = surface.query(plain[i, e].numpy()[valid])[0]
+        # closer to the scanned surface (by 7-40% here: a 95% model of 8 x 4 faces cannot follow it all the way)
+        assert np.median(d_fit) < 0.95 * np.median(d_plain)
+    no_landmarks = dataclasses.replace(db, landmark_indices=None)
+    with pytest.raises(DataError, match="landmark indices"):
+        baselines.halrtc_mm(no_landmarks)
 
 
 def test_scan_without_overlap_warns_and_falls_back(caplog):
@@ -133,3 +160,52 @@ def test_rigid_scan_alignment_keeps_unit_scale():
     syn = make_database(None, 6, 4, corrupt_rate=0.1, seed=2)
     rigid = RMMTrainer(RMMConfig(scan_scale=False, outer_iterations=1, lbfgs_max_eval=3)).fit(syn.database)
     assert rigid.transforms and all(abs(t.s - 1.0) < 1e-12 for t in rigid.transforms.values())
+
+
+def test_residual_subspace_finds_a_planted_interaction_direction():
+    from rmm_torch.completion import residual_subspace
+    from rmm_torch.database import FaceDatabase
+
+    g = torch.Generator().manual_seed(4)
+    d2, d3, n = 7, 5, 30
+    a, b = torch.randn(d2, 1, n, 3, generator=g, dtype=torch.float64), torch.randn(1, d3, n, 3, generator=g, dtype=torch.float64)
+    w = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    w = w / w.norm()
+    u, v = torch.randn(d2, generator=g, dtype=torch.float64), torch.randn(d3, generator=g, dtype=torch.float64)
+    shapes = 100 + 10 * a + 10 * b + 3 * u[:, None, None, None] * v[None, :, None, None] * w
+    registered = torch.ones(d2, d3, dtype=torch.bool)
+    registered[2, 3] = registered[5, 0] = False
+    faces = torch.tensor([[0, 1, 2]])
+    db = FaceDatabase(torch.where(registered[:, :, None, None], shapes, torch.nan), registered, faces)
+    basis, variances = residual_subspace(db)
+    assert basis.shape == (1, n, 3)  # additive data plus one interaction direction: nothing else is left
+    assert abs(float((basis[0] * w).sum())) > 1 - 1e-9
+    additive_only = FaceDatabase(torch.where(registered[:, :, None, None], 100 + 10 * a + 10 * b, torch.nan),
+                                 registered, faces)
+    assert residual_subspace(additive_only)[0].shape[0] == 0
+
+
+def test_subspace_fit_recovers_known_coefficients_and_tangential_position():
+    from rmm_torch.scans import fit_subspace
+
+    src = builtin_face_model()
+    n = src.mean.shape[0]
+    base = torch.from_numpy(src.mean)
+    Q, _ = torch.linalg.qr(torch.from_numpy(src.blendshapes[:3]).reshape(3, -1).T)  # 3 orthonormal directions
+    basis = Q.T.reshape(3, n, 3)
+    c_true = torch.tensor([40.0, -25.0, 30.0], dtype=torch.float64)
+    truth = base + torch.einsum("kvc,k->vc", basis, c_true)
+    R = torch.from_numpy(_random_rotation(np.random.default_rng(5), 2.0))
+    motion = Similarity(1.0, R, torch.tensor([1.0, 2.0, -1.0], dtype=torch.float64))
+    scan = PreparedScan(dense_scan_of(truth.numpy(), src.faces, density=6.0, motion=motion))
+    start_error = float((base - truth).norm(dim=1).mean())
+    fit = fit_subspace(scan, base, basis, torch.full((3,), 50.0 ** 2, dtype=torch.float64), Similarity.identity(),
+                       iterations=40)  # ICP-like: linear convergence from a start up to 8 mm off
+    error = (fit.shape - truth).norm(dim=1)
+    assert start_error > 1.0
+    assert float(error.mean()) < 0.04 * start_error  # tangential parts included: the vertices, not only the surface
+    assert torch.allclose(fit.coefficients, c_true, atol=0.05 * float(c_true.abs().max()))
+    assert fit.inlier_share > 0.95 and fit.sigma < 0.5
+    # the prior pulls towards zero: with a tiny prior variance the fit stays at the base
+    tight = fit_subspace(scan, base, basis, torch.full((3,), 1e-8, dtype=torch.float64), Similarity.identity(), 5)
+    assert float(tight.coefficients.abs().max()) < 1e-3

@@ -81,6 +81,8 @@ def test_config_rejects_unavailable_features():
         RMMTrainer(RMMConfig(relabel=True, relabel_neighbours="sideways"))
     with pytest.raises(ValueError):
         RMMTrainer(RMMConfig(completion="magic"))
+    with pytest.raises(ValueError, match="scan_fit"):
+        RMMTrainer(RMMConfig(scan_fit_components=0))
 
 
 def test_float32_optimisation_runs_and_returns_float64():

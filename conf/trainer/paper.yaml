@@ -5,3 +5,5 @@ defaults:
 completion: rmm
 refine_missing: true
 energy_scale: none
+scan_fit: false
+scan_scale: true
