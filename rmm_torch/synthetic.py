@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Optional, Tuple
@@ -338,5 +339,23 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
     scan = Scan(torch.from_numpy(move(out)), None, torch.from_numpy(landmarks), name)
     return scan, valid
 
+
+def with_simulated_scan(db: FaceDatabase, i: int, e: int, rng: np.random.Generator,
+                        **scan_options) -> Tuple[FaceDatabase, np.ndarray]:
+    """Self-validation of corrupt-scan reconstruction on real data: the database with registered
+    slot (i, e) turned into a corrupt slot whose scan is simulated from its own shape
+    (:func:`simulate_scan`, ``scan_options`` passed on). Returns (database, valid [n] bool); the
+    removed shape is ``db.shapes[i, e]``. Needs the template landmark indices."""
+    if not bool(db.registered[i, e]):
+        raise ValueError(f"{db.slot_name(i, e)} is not registered")
+    if db.landmark_indices is None:
+        raise ValueError(f"{db.source}: simulating a scan needs template landmark indices")
+    scan, valid = simulate_scan(db.shapes[i, e].numpy(), db.faces.numpy(), db.landmark_indices.numpy(), rng,
+                                name=f"{db.slot_name(i, e)} (simulated scan)", **scan_options)
+    registered = db.registered.clone()
+    registered[i, e] = False
+    shapes = db.shapes.clone()
+    shapes[i, e] = float("nan")
+    return dataclasses.replace(db, shapes=shapes, registered=registered, scans={**db.scans, (i, e): scan}), valid
 
 assert len(_IBUG_CANONICAL) == len(LANDMARK_NAMES)

@@ -209,3 +209,18 @@ def test_subspace_fit_recovers_known_coefficients_and_tangential_position():
     # the prior pulls towards zero: with a tiny prior variance the fit stays at the base
     tight = fit_subspace(scan, base, basis, torch.full((3,), 1e-8, dtype=torch.float64), Similarity.identity(), 5)
     assert float(tight.coefficients.abs().max()) < 1e-3
+
+
+def test_with_simulated_scan_turns_a_registered_slot_into_a_corrupt_one():
+    from rmm_torch.synthetic import with_simulated_scan
+
+    db = make_database(None, 5, 3, missing_rate=0.1, seed=7).database
+    i, e = db.registered.nonzero()[0].tolist()
+    trial, valid = with_simulated_scan(db, i, e, np.random.default_rng(0))
+    assert not trial.registered[i, e] and trial.corrupt[i, e] and (i, e) in trial.scans
+    assert torch.isnan(trial.shapes[i, e]).all() and torch.equal(db.shapes[i, e], db.shapes[i, e])
+    assert valid.dtype == bool and valid.shape == (db.shapes.shape[2],) and valid.mean() > 0.3
+    assert db.registered[i, e] and (i, e) not in db.scans  # the input database is untouched
+    missing = (~db.registered).nonzero()[0].tolist()
+    with pytest.raises(ValueError, match="not registered"):
+        with_simulated_scan(db, *missing, np.random.default_rng(0))
