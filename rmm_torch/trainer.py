@@ -83,8 +83,9 @@ class RMMConfig:
             Surrey-model data is a third of it (see the README), and the prior recovers the rest.
         scan_fit_components, scan_fit_iterations: its subspace size and its rounds (ICP + solve).
         refine_corrupt: after the subspace fit, also run the shape-wise E_C + w_D E_D + w_R E_R pass on
-            the corrupt slots (always when ``scan_fit`` is off). Off by default: measured on Surrey-model
-            data it drags the fit away (see the README).
+            the corrupt slots (they always get it when they were not fitted: ``scan_fit`` off, or no
+            residual subspace). Off by default: measured on Surrey-model data it drags the fit away
+            (see the README).
         delta: delta_2 = delta_3 of E_C.
         lbfgs_max_eval: function evaluations per shape (original: 50).
         lbfgs_history: L-BFGS memory (original: 5).
@@ -164,7 +165,8 @@ class RMMConfig:
     @classmethod
     def paper(cls, **overrides) -> "RMMConfig":
         """The original tool's completion: AVS initialisation, 10 shape-wise L-BFGS passes of
-        E_C + 20 E_R^1 with 50 evaluations per shape, raw energy scale."""
+        E_C + 20 E_R^1 (+ 0.002 E_D for corrupt slots, after a landmark similarity and ICP, no
+        subspace fit) with 50 evaluations per shape, raw energy scale."""
         base = dict(completion="rmm", refine_missing=True, energy_scale="none", scan_fit=False, scan_scale=True)
         base.update(overrides)
         return cls(**base)
@@ -305,9 +307,10 @@ class RMMTrainer:
             if cfg.scan_fit and scans:
                 initial, scan_fits = self._fit_scans(db, initial, scans, data_energy)
         refine = cfg.completion == "rmm" or cfg.refine_missing
-        refine_scans = cfg.refine_corrupt or not cfg.scan_fit
+        # scans go through the shape-wise pass when asked for, or when nothing else used them
         slots = [tuple(s) for s in (~db.registered).nonzero().tolist()
-                 if (refine and not db.corrupt[s[0], s[1]]) or (refine_scans and tuple(s) in scans)]
+                 if (refine and not db.corrupt[s[0], s[1]])
+                 or (tuple(s) in scans and (cfg.refine_corrupt or tuple(s) not in scan_fits))]
         correspondence = cfg.vertex_correspondence and cfg.outer_iterations > 0
         if correspondence and db.texcoords is None:
             log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
@@ -441,8 +444,9 @@ class RMMTrainer:
         cfg = self.config
         basis, variances = residual_subspace(db, cfg.scan_fit_components)
         if basis.shape[0] == 0:
-            log.warning("%s: the registered shapes leave no residual subspace (too few of them); "
-                        "corrupt slots are not fitted before the shape-wise pass", db.source)
+            log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
+                        "additive); the corrupt slots go through the shape-wise E_C + E_D + E_R pass instead",
+                        db.source)
             return initial, {}
         initial = initial.clone()
         reports = {}

@@ -224,3 +224,11 @@ def test_with_simulated_scan_turns_a_registered_slot_into_a_corrupt_one():
     missing = (~db.registered).nonzero()[0].tolist()
     with pytest.raises(ValueError, match="not registered"):
         with_simulated_scan(db, *missing, np.random.default_rng(0))
+
+
+def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(caplog):
+    syn = make_database(None, 6, 4, corrupt_rate=0.1, seed=2, identity_dependence=0.0)  # exactly additive
+    with caplog.at_level(logging.WARNING):
+        result = RMMTrainer(RMMConfig(completion="additive", outer_iterations=1, lbfgs_max_eval=5)).fit(syn.database)
+    assert "no residual subspace" in caplog.text
+    assert not result.scan_fits and result.history and "E_D_mean" in result.history[0]
