@@ -88,6 +88,18 @@ def two_way_weights(registered: torch.Tensor, names=None) -> torch.Tensor:
     return W
 
 
+def additive_design(d2: int, d3: int) -> torch.Tensor:
+    """Design matrix [d2 d3, 1 + d2 + d3] of the additive model x_ie = mu + a_i + b_e (slot
+    k = i * d3 + e; columns: mu, a_1..a_d2, b_1..b_d3), float64."""
+    design = torch.zeros(d2 * d3, 1 + d2 + d3, dtype=torch.float64)
+    ii, ee = torch.meshgrid(torch.arange(d2), torch.arange(d3), indexing="ij")
+    rows = torch.arange(d2 * d3)
+    design[:, 0] = 1.0
+    design[rows, 1 + ii.reshape(-1)] = 1.0
+    design[rows, 1 + d2 + ee.reshape(-1)] = 1.0
+    return design
+
+
 def additive_weights(registered: torch.Tensor, names=None) -> torch.Tensor:
     """Least-squares additive fit x_ie ~ mu + a_i + b_e over all registered shapes jointly.
 
@@ -96,13 +108,7 @@ def additive_weights(registered: torch.Tensor, names=None) -> torch.Tensor:
     and expression e (always true for a cell whose row and column are observed and connected).
     """
     registered = registered.to(torch.bool)
-    d2, d3 = registered.shape
-    design = torch.zeros(d2 * d3, 1 + d2 + d3, dtype=torch.float64)
-    ii, ee = torch.meshgrid(torch.arange(d2), torch.arange(d3), indexing="ij")
-    rows = torch.arange(d2 * d3)
-    design[:, 0] = 1.0
-    design[rows, 1 + ii.reshape(-1)] = 1.0
-    design[rows, 1 + d2 + ee.reshape(-1)] = 1.0
+    design = additive_design(*registered.shape)
     obs = registered.reshape(-1)
     W = design @ torch.linalg.pinv(design[obs])
     W[obs] = _unit_rows(registered)[obs]

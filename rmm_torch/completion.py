@@ -36,7 +36,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
-from .baselines import additive_weights, avs_weights, two_way_weights
+from .baselines import additive_design, additive_weights, avs_weights, two_way_weights
 from .database import FaceDatabase
 from .model import sorted_eigh
 
@@ -227,13 +227,7 @@ def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1
     registered = db.registered.reshape(-1)
     obs = db.shapes.reshape(d2 * d3, -1)[registered].to(torch.float64)
     obs = obs - obs.mean(0)
-    design = torch.zeros(d2 * d3, 1 + d2 + d3, dtype=torch.float64)
-    ii, ee = torch.meshgrid(torch.arange(d2), torch.arange(d3), indexing="ij")
-    rows = torch.arange(d2 * d3)
-    design[:, 0] = 1.0
-    design[rows, 1 + ii.reshape(-1)] = 1.0
-    design[rows, 1 + d2 + ee.reshape(-1)] = 1.0
-    A = design[registered]
+    A = additive_design(d2, d3)[registered]
     hat = A @ torch.linalg.pinv(A)
     dof = max(int(registered.sum()) - int(torch.linalg.matrix_rank(A)), 1)
     residual_projector = torch.eye(hat.shape[0], dtype=torch.float64) - hat

@@ -35,6 +35,8 @@ from typing import List, Optional
 import numpy as np
 import torch
 
+from .baselines import additive_design
+
 log = logging.getLogger(__name__)
 
 NEIGHBOURS = ("current", "best")
@@ -377,10 +379,7 @@ def virtual_shapes(gram: np.ndarray, perm: np.ndarray, registered: np.ndarray, i
     everything follows from the centred Gram ``gram`` [N, N] without touching coordinates."""
     d2, d3 = perm.shape
     observed = np.take_along_axis(registered, perm, 1).reshape(-1)  # positions holding data
-    design = np.zeros((d2 * d3, 1 + d2 + d3))
-    design[:, 0] = 1.0
-    design[np.arange(d2 * d3), 1 + np.repeat(np.arange(d2), d3)] = 1.0
-    design[np.arange(d2 * d3), 1 + d2 + np.tile(np.arange(d3), d2)] = 1.0
+    design = additive_design(d2, d3).numpy()
     weights = design[i * d3:(i + 1) * d3] @ np.linalg.pinv(design[observed])  # [d3, N_obs]
     inputs = (np.arange(d2)[:, None] * d3 + perm).reshape(-1)[observed]
     VG = weights @ gram[inputs]

@@ -279,6 +279,12 @@ def fit_subspace(scan: PreparedScan, base: torch.Tensor, basis: torch.Tensor, va
     inv_var = 1.0 / variances.detach().to("cpu", torch.float64).clamp_min(1e-12)
     c = torch.zeros(K, dtype=torch.float64)
     sigma, share = float("nan"), 0.0
+    landmarks = None
+    if landmark_indices is not None and scan.landmarks is not None:
+        present = torch.isfinite(scan.landmarks).all(1)
+        ids = landmark_indices[present]
+        landmarks = scan.landmarks[present].to(torch.float64)
+        B_landmarks, base_landmarks = B.index_select(0, ids), base.index_select(0, ids)
     x = base
     for _ in range(max(iterations, 1)):
         if icp_iterations > 0:
@@ -303,11 +309,9 @@ def fit_subspace(scan: PreparedScan, base: torch.Tensor, basis: torch.Tensor, va
             H = (1 - tangential_weight) * H + tangential_weight * torch.einsum("kaj,kal->jl", J, J)
             g = (1 - tangential_weight) * g + tangential_weight * torch.einsum("kaj,ka->j", J, d0)
         H, g = H / sigma ** 2, g / sigma ** 2
-        if landmark_indices is not None and scan.landmarks is not None:
-            present = torch.isfinite(scan.landmarks).all(1)
-            ids = landmark_indices[present]
-            Jl = transform.s * torch.einsum("ab,kbj->kaj", transform.R, B.index_select(0, ids))
-            dl = transform.apply(base.index_select(0, ids)) - scan.landmarks[present].to(torch.float64)
+        if landmarks is not None:
+            Jl = transform.s * torch.einsum("ab,kbj->kaj", transform.R, B_landmarks)
+            dl = transform.apply(base_landmarks) - landmarks
             H = H + torch.einsum("kaj,kal->jl", Jl, Jl) / landmark_sigma ** 2
             g = g + torch.einsum("kaj,ka->j", Jl, dl) / landmark_sigma ** 2
         c = torch.linalg.solve(H + torch.diag(inv_var), -g)

@@ -5,12 +5,15 @@ Pipeline of :meth:`RMMTrainer.fit`:
 1. **Initial estimate** of every unregistered slot. Default (``completion="auto"``): the
    self-validated additive + multilinear-interaction estimator (:mod:`rmm_torch.completion`);
    ``"rmm"`` reproduces the paper: AVS (eq. 8) followed by the shape-wise pass below.
-2. **Scans** of corrupt slots: normals and kd-tree once, a landmark similarity transform from the
-   initial estimate's template landmarks to the scan's (:mod:`rmm_torch.scans`).
+2. **Scans** of corrupt slots (when ``use_scans``; :mod:`rmm_torch.scans`): normals and kd-tree
+   once, a landmark alignment (rigid; a similarity with ``scan_scale``) from the initial
+   estimate's template landmarks to the scan's, ICP, the overlap check; then, with ``scan_fit``,
+   the subspace fit of the slot's estimate to its scan, which replaces the initial estimate.
 3. **Shape-wise pass** (paper Algorithm 1), ``outer_iterations`` times in a fresh seeded random
    order, each shape written back at once:
-   - corrupt slots (always, when ``use_scans``): ICP refinement of the slot's transform, then
-     min E_C + w_D E_D + w_R E_R^1 over its 3n coordinates with ``torch.optim.LBFGS``;
+   - corrupt slots with ``refine_corrupt`` (or not fitted in step 2, e.g. ``paper()``): ICP
+     refinement of the slot's transform, then min E_C + w_D E_D + w_R E_R^1 over its 3n
+     coordinates with ``torch.optim.LBFGS``;
    - missing slots when ``refine_missing`` (or ``completion="rmm"``): min E_C + w_R E_R^1.
    E_R's reference is the initial estimate.
 4. **Model**: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).

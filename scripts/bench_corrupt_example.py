@@ -29,8 +29,14 @@ METHODS = ("ignored", "default", "halrtc_mm", "rmm")
 def reconstruct(name, db, i, e, iterations):
     if name == "halrtc_mm":
         return baselines.halrtc_mm(db)[i, e]
-    cfg = {"ignored": lambda: RMMConfig(use_scans=False), "default": RMMConfig,
-           "rmm": lambda: RMMConfig.paper(outer_iterations=iterations)}[name]()
+    if name == "ignored":
+        cfg = RMMConfig(use_scans=False)
+    elif name == "default":
+        cfg = RMMConfig()
+    elif name == "rmm":
+        cfg = RMMConfig.paper(outer_iterations=iterations)
+    else:
+        raise ValueError(f"unknown method '{name}'")
     return RMMTrainer(cfg).fit(db).shapes[i, e]
 
 

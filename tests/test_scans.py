@@ -216,9 +216,10 @@ def test_with_simulated_scan_turns_a_registered_slot_into_a_corrupt_one():
 
     db = make_database(None, 5, 3, missing_rate=0.1, seed=7).database
     i, e = db.registered.nonzero()[0].tolist()
+    shape = db.shapes[i, e].clone()
     trial, valid = with_simulated_scan(db, i, e, np.random.default_rng(0))
     assert not trial.registered[i, e] and trial.corrupt[i, e] and (i, e) in trial.scans
-    assert torch.isnan(trial.shapes[i, e]).all() and torch.equal(db.shapes[i, e], db.shapes[i, e])
+    assert torch.isnan(trial.shapes[i, e]).all() and torch.equal(db.shapes[i, e], shape)
     assert valid.dtype == bool and valid.shape == (db.shapes.shape[2],) and valid.mean() > 0.3
     assert db.registered[i, e] and (i, e) not in db.scans  # the input database is untouched
     missing = (~db.registered).nonzero()[0].tolist()
