@@ -39,7 +39,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import DataError
-from .lbfgs import minimise
+from .lbfgs import IMPLEMENTATIONS, minimise
 from .scans import fit_similarity
 
 #: kernel cut-off: phi(r) = 0 for r < 1e-6 (as the original)
@@ -356,12 +356,15 @@ class CorrespondenceSettings:
     outer_slack: float = 0.1
     max_offset: float = 1.0
     history: int = 5
+    lbfgs: str = "lean"
     trust_mm: float = 0.1
     reference: str = "input"
 
     def validate(self) -> None:
         if self.sub_runs < 1 or self.sub_run_evals < 1 or self.neighbours < 3:
             raise ValueError("correspondence sub_runs and sub_run_evals must be >= 1, neighbours >= 3")
+        if self.lbfgs not in IMPLEMENTATIONS:
+            raise ValueError(f"L-BFGS implementation must be one of {IMPLEMENTATIONS}, got '{self.lbfgs}'")
         if self.reference not in ("input", "none"):
             raise ValueError(f"correspondence reference must be 'input' or 'none', got '{self.reference}'")
         if not self.domain[0] < 0.0 < 1.0 < self.domain[1]:
@@ -471,7 +474,8 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
         if energy_scale:
             initial = energy(state.z)
             scale = float(initial[1].abs().max().clamp_min(1e-300))
-        best_z, _ = minimise(energy, state.z, cfg.sub_run_evals, cfg.history, scale, initial, best_value=current)
+        best_z, _ = minimise(energy, state.z, cfg.sub_run_evals, cfg.history, scale, initial, best_value=current,
+                             implementation=cfg.lbfgs)
         # the sub-run saw the local model; re-expand at its result and check with the exact geometry
         previous = state.local.state_dict()
         state.local.recentre(control + param(best_z), problem.trust)

@@ -43,7 +43,7 @@ from .correspondence import CorrespondenceProblem, CorrespondenceSettings, optim
 from .database import FaceDatabase
 from .energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness
 from .errors import DataError
-from .lbfgs import minimise
+from .lbfgs import IMPLEMENTATIONS, minimise
 from .model import MultilinearModel
 from .relabel import PassReport, RelabelSettings, centred_gram, relabel_pass, to_input_order
 from .scans import DataTerm, PreparedScan, Similarity, fit_subspace, icp, landmark_alignment, overlap
@@ -92,6 +92,8 @@ class RMMConfig:
         delta: delta_2 = delta_3 of E_C.
         lbfgs_max_eval: function evaluations per shape (original: 50).
         lbfgs_history: L-BFGS memory (original: 5).
+        lbfgs_impl: ``lean`` (default) or ``torch`` (``torch.optim.LBFGS``): the same iterates, bit
+            for bit; lean spends about half the time of its own per evaluation (:mod:`rmm_torch.lbfgs`).
         energy_scale: ``gradient`` rescales each shape's objective so its initial gradient has unit
             max-norm (L-BFGS's first step and line search then work in mm, see
             :meth:`RMMTrainer._optimise_shape`); ``none`` uses the raw energy.
@@ -141,6 +143,7 @@ class RMMConfig:
     delta: float = 0.01
     lbfgs_max_eval: int = 50
     lbfgs_history: int = 5
+    lbfgs_impl: str = "lean"
     energy_scale: str = "gradient"
     validation_folds: int = 5
     validation_fraction: float = 0.05
@@ -181,6 +184,8 @@ class RMMConfig:
             raise ValueError("completion='interaction' needs ranks=[r2, r3]")
         if self.energy_scale not in ("gradient", "none"):
             raise ValueError(f"energy_scale must be 'gradient' or 'none', got '{self.energy_scale}'")
+        if self.lbfgs_impl not in IMPLEMENTATIONS:
+            raise ValueError(f"lbfgs_impl must be one of {IMPLEMENTATIONS}, got '{self.lbfgs_impl}'")
         if self.outer_iterations < 0 or self.lbfgs_max_eval < 1:
             raise ValueError("outer_iterations must be >= 0 and lbfgs_max_eval >= 1")
         if self.scan_fit_components < 1 or self.scan_fit_iterations < 1:
@@ -194,7 +199,7 @@ class RMMConfig:
         return CorrespondenceSettings(w_reg=self.w_reg_correspondence, sub_runs=self.correspondence_sub_runs,
                                       sub_run_evals=self.correspondence_sub_run_evals,
                                       neighbours=self.correspondence_neighbours,
-                                      history=self.lbfgs_history, trust_mm=self.correspondence_trust_mm,
+                                      history=self.lbfgs_history, lbfgs=self.lbfgs_impl, trust_mm=self.correspondence_trust_mm,
                                       reference=self.correspondence_reference)
 
     def relabel_settings(self) -> RelabelSettings:
@@ -617,5 +622,6 @@ class RMMTrainer:
         if cfg.energy_scale == "gradient":
             initial = energy(start)
             scale = float(initial[1].abs().max().clamp_min(1e-300))
-        out, _ = minimise(energy, start, cfg.lbfgs_max_eval, cfg.lbfgs_history, scale, initial)
+        out, _ = minimise(energy, start, cfg.lbfgs_max_eval, cfg.lbfgs_history, scale, initial,
+                          implementation=cfg.lbfgs_impl)
         return out.reshape(-1), smooth.value_and_grad(out, ref_lap)[0]
