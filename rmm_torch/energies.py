@@ -91,10 +91,12 @@ class GramCache:
         self.A[i] += diff
         self.B[e] += diff
         self.S += diff
-        both = self.X @ torch.stack([new, self.S], 1)  # one pass over X for the Gram row and R
-        self.G[k, :] = both[:, 0]
-        self.G[:, k] = both[:, 0]
-        self.R = both[:, 1].contiguous()
+        row = self.X @ new  # the only pass over X
+        # R_l = <x_l, S>: S moved by diff, and <x_l, diff> = new Gram row - old one (l != k)
+        self.R += row - self.G[k]
+        self.G[k, :] = row
+        self.G[:, k] = row
+        self.R[k] = torch.dot(new, self.S)
 
     def data(self) -> torch.Tensor:
         """[d2, d3, d1] current tensor (original coordinates)."""

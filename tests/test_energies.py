@@ -61,6 +61,15 @@ def test_cache_update_tracks_full_recompute():
     assert abs(float(fast(X2[3, 0]) - compactness(X2))) < 1e-10
     others = torch.cat([X2.reshape(-1, X2.shape[2])[:3 * X2.shape[1]], X2.reshape(-1, X2.shape[2])[3 * X2.shape[1] + 1:]])
     assert torch.allclose(cache.excluded_mean(3, 0), others.mean(0))
+    # many updates: the incrementally kept Gram matrix and row sums match a direct computation
+    g = torch.Generator().manual_seed(3)
+    for k in range(40):
+        i, e = k % X.shape[0], (3 * k) % X.shape[1]
+        X2[i, e] = X2[i, e] + torch.randn(X.shape[2], generator=g, dtype=X.dtype)
+        cache.update(i, e, X2[i, e])
+    Xr = (X2 - cache.reference).reshape(-1, X.shape[2])
+    assert torch.allclose(cache.G, Xr @ Xr.T, rtol=1e-12, atol=1e-9)
+    assert torch.allclose(cache.R, Xr @ Xr.sum(0), rtol=1e-12, atol=1e-9)
 
 
 def test_gradcheck_energies():
