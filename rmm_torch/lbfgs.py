@@ -7,9 +7,11 @@ Two implementations of the same algorithm, chosen by ``implementation``:
   strong-Wolfe line search (``torch.optim.lbfgs._strong_wolfe``). It evaluates exactly the points
   ``torch.optim.LBFGS`` evaluates (tested bit for bit), but keeps the scalars of the two-loop
   recursion as Python floats and does not copy parameters in and out of an optimizer around
-  every evaluation. Why: at 3n = 10,344 variables ``torch.optim.LBFGS`` costs about 0.5 ms of its
-  own per evaluation (measured with a trivial closure), as much as E_C itself; the lean driver
-  about 0.25 ms. The paper-mode completion makes 44,000 evaluations (50 x 7, 25 % missing).
+  every evaluation. Why: at 3n = 10,344 variables and with a trivial closure,
+  ``torch.optim.LBFGS`` costs 0.53-0.67 ms of its own per evaluation, about as much as E_C; the
+  lean driver costs 0.29 ms. The paper-mode completion makes 44,000 evaluations (50 x 7, 25 %
+  missing); in paired runs it is about 10% faster with the lean driver (less than the overhead
+  difference suggests: in situ the energies' memory traffic dominates).
 
 Falls back to ``torch.optim.LBFGS`` when torch no longer provides ``_strong_wolfe``.
 """

@@ -93,7 +93,8 @@ class RMMConfig:
         lbfgs_max_eval: function evaluations per shape (original: 50).
         lbfgs_history: L-BFGS memory (original: 5).
         lbfgs_impl: ``lean`` (default) or ``torch`` (``torch.optim.LBFGS``): the same iterates, bit
-            for bit; lean spends about half the time of its own per evaluation (:mod:`rmm_torch.lbfgs`).
+            for bit; lean has about half the optimizer overhead per evaluation, which makes the
+            paper-mode pass about 10% faster (:mod:`rmm_torch.lbfgs`).
         energy_scale: ``gradient`` rescales each shape's objective so its initial gradient has unit
             max-norm (L-BFGS's first step and line search then work in mm, see
             :meth:`RMMTrainer._optimise_shape`); ``none`` uses the raw energy.
@@ -199,8 +200,8 @@ class RMMConfig:
         return CorrespondenceSettings(w_reg=self.w_reg_correspondence, sub_runs=self.correspondence_sub_runs,
                                       sub_run_evals=self.correspondence_sub_run_evals,
                                       neighbours=self.correspondence_neighbours,
-                                      history=self.lbfgs_history, lbfgs=self.lbfgs_impl, trust_mm=self.correspondence_trust_mm,
-                                      reference=self.correspondence_reference)
+                                      history=self.lbfgs_history, lbfgs=self.lbfgs_impl,
+                                      trust_mm=self.correspondence_trust_mm, reference=self.correspondence_reference)
 
     def relabel_settings(self) -> RelabelSettings:
         return RelabelSettings(levels=self.relabel_levels, candidates=self.relabel_candidates,
