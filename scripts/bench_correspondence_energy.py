@@ -1,0 +1,96 @@
+"""Does the correspondence energy point at the true correspondence? Two checks on the drift set of
+``bench_correspondence.py``.
+
+    python scripts/bench_correspondence_energy.py --sfm ../shared/data/sfm_face_3448.npz
+
+1. **E_C alone** (w_R = 0): ``--shapes`` drifted and as many undrifted registered shapes are
+   re-parametrised one at a time (``--sub-runs`` x 10 evaluations, the others fixed) to minimise
+   E_C only. If E_C's minimum were the true correspondence, drifted shapes would move towards it
+   and undrifted ones would stay.
+2. **What the other shapes know**: the leave-one-out prediction of every registered shape from all
+   the others with the self-validated completion estimator, and its mean distance to the true
+   shape. A correspondence error below that is hard to reach from the database alone.
+
+Prints a table of mean correspondence errors (mm, mean over vertices of the distance to the true
+corresponding vertex). ``--sfm`` absent: the built-in face.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+
+import torch
+
+from rmm_torch.completion import SelfValidator, registered_gram
+from rmm_torch.correspondence import CorrespondenceProblem, CorrespondenceSettings, optimise_correspondence
+from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
+from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
+
+
+def error(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).reshape(-1, 3).norm(dim=1).mean())
+
+
+def leave_one_out(db, estimator) -> torch.Tensor:
+    """[d2, d3, n, 3] each registered shape predicted from all the others."""
+    d2, d3 = db.registered.shape
+    obs, gram = registered_gram(db)
+    mean = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)].mean(0)
+    index = torch.full((d2 * d3,), -1, dtype=torch.long)
+    index[db.registered.reshape(-1)] = torch.arange(obs.shape[0])
+    out = torch.full_like(db.shapes, float("nan")).reshape(d2 * d3, -1)
+    for k in db.registered.reshape(-1).nonzero().squeeze(1).tolist():
+        keep = db.registered.clone().reshape(-1)
+        keep[k] = False
+        kept = index[keep]
+        W = estimator.weights(keep.view(d2, d3), gram[kept][:, kept])
+        out[k] = W[k] @ obs[kept] + mean
+    return out.view_as(db.shapes)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sfm", default=None)
+    ap.add_argument("--identities", type=int, default=20)
+    ap.add_argument("--expressions", type=int, default=7)
+    ap.add_argument("--drifted", type=float, default=0.3)
+    ap.add_argument("--drift-mm", type=float, default=3.0)
+    ap.add_argument("--performance-noise", type=float, default=0.25)
+    ap.add_argument("--shapes", type=int, default=4, help="drifted (and undrifted) shapes optimised with E_C alone")
+    ap.add_argument("--sub-runs", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    source = load_sfm(args.sfm) if args.sfm else builtin_face_model()
+    syn = make_database(source, args.identities, args.expressions, drifted_rate=args.drifted, drift_mm=args.drift_mm,
+                        seed=args.seed, performance_noise=args.performance_noise)
+    db, truth, drifted = syn.database, syn.truth, syn.drifted
+    d2, d3, n = args.identities, args.expressions, db.num_vertices
+    print(f"# {syn.source}: {d2}x{d3}, {100 * args.drifted:.0f}% drifted by up to {args.drift_mm} mm, "
+          f"performance noise {args.performance_noise}")
+
+    operator = bilaplacian_operator(db.faces, n)
+    settings = CorrespondenceSettings(w_reg=0.0, sub_runs=args.sub_runs)
+    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None, settings)
+    cache = GramCache(db.shapes.reshape(d2, d3, -1))
+    print("\n| shape | kind | error before | error after (E_C alone) | E_C before | E_C after |\n|---|---|---|---|---|---|")
+    chosen = drifted.nonzero().tolist()[:args.shapes] + (~drifted).nonzero().tolist()[:args.shapes]
+    for i, e in chosen:
+        state = problem.shape(db.shapes[i, e], operator)
+        info = optimise_correspondence(state, problem, ShapeCompactness(cache, i, e), Smoothness(operator),
+                                       cache.excluded_mean(i, e).view(n, 3))
+        after = state.vertices(problem.param)
+        kind = "drifted" if drifted[i, e] else "undrifted"
+        print(f"| {db.slot_name(i, e)} | {kind} | {error(db.shapes[i, e], truth[i, e]):.3f} | "
+              f"{error(after, truth[i, e]):.3f} | {info['energy_before']:.5f} | {info['energy_after']:.5f} |")
+
+    estimator = SelfValidator(db, seed=args.seed).choose().chosen
+    predicted = leave_one_out(db, estimator)
+    errs = (predicted - truth).norm(dim=-1).mean(-1)
+    before = (db.shapes - truth).norm(dim=-1).mean(-1)
+    print(f"\nleave-one-out prediction with {estimator}, mean error (mm): drifted {float(errs[drifted].mean()):.3f}, "
+          f"undrifted {float(errs[~drifted].mean()):.3f}; the drift itself: {float(before[drifted].mean()):.3f}")
+
+
+if __name__ == "__main__":
+    main()
