@@ -299,6 +299,7 @@ class SelfValidator:
         d2, d3, n, _ = db.shapes.shape
         self.n = n
         self.obs_flat, self.gram = registered_gram(db)
+        self.mean = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)].mean(0)  # obs_flat's offset
         self.obs_index = torch.full((d2, d3), -1, dtype=torch.long)
         self.obs_index[db.registered] = torch.arange(int(db.registered.sum()))
         self.folds = validation_folds(db.registered, folds, fraction, seed)
@@ -329,13 +330,18 @@ class SelfValidator:
         self._cache[est] = err
         return err
 
+    def predict_hidden(self, est: Estimator, hide: torch.Tensor) -> torch.Tensor:
+        """[H, d1] the registered shapes in ``hide`` (bool [d2, d3], slot order) completed by ``est``
+        from the other registered shapes, centred like ``obs_flat`` (add ``mean`` for coordinates)."""
+        Wh, kept_idx, _ = self._fold_weights(est, hide)
+        return Wh @ self.obs_flat[kept_idx]
+
     def vertex_errors(self, est: Estimator) -> torch.Tensor:
         """Per-vertex distances (mm) of all hidden shapes completed by ``est`` [H, n]."""
         out = []
         for hide in self.folds:
-            Wh, kept_idx, hid_idx = self._fold_weights(est, hide)
-            pred = Wh @ self.obs_flat[kept_idx]
-            out.append((pred - self.obs_flat[hid_idx]).view(len(hid_idx), -1, 3).norm(dim=-1))
+            pred = self.predict_hidden(est, hide)
+            out.append((pred - self.obs_flat[self.obs_index[hide]]).view(pred.shape[0], -1, 3).norm(dim=-1))
         return torch.cat(out) if out else torch.zeros(0, self.n)
 
     def choose(self, candidates: Optional[Sequence[Estimator]] = None, max_rank: int = 24) -> ValidationReport:

@@ -38,6 +38,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .energies import boundary_edges
 from .errors import DataError
 from .lbfgs import IMPLEMENTATIONS, minimise
 from .scans import fit_similarity
@@ -51,10 +52,7 @@ def boundary_loops(faces, n: int) -> List[np.ndarray]:
     """Vertex sets of the mesh-boundary components (edges used by exactly one triangle),
     largest first: for a face template the first is the outer boundary, the others are holes
     (mouth, eyes)."""
-    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, count = np.unique(e, axis=0, return_counts=True)
-    edges = uniq[count == 1]
+    edges = boundary_edges(faces)
     if len(edges) == 0:
         return []
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))

@@ -10,10 +10,8 @@ Values of ``shapes`` in unregistered slots are never read by any algorithm.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -287,7 +285,7 @@ class FaceDatabase:
 
     # ------------------------------------------------------------------ conversions
     def to(self, dtype=torch.float64) -> "FaceDatabase":
-        return dataclasses.replace(self, shapes=self.shapes.to(dtype), scans=dict(self.scans))
+        return replace(self, shapes=self.shapes.to(dtype), scans=dict(self.scans))
 
     def with_registered(self, registered: torch.Tensor, source: Optional[str] = None) -> "FaceDatabase":
         """A copy in which only ``registered`` (a subset of the current registered slots) stay registered;
@@ -297,7 +295,7 @@ class FaceDatabase:
             raise DataError(f"{self.source}: with_registered can only hide registered slots")
         shapes = self.shapes.clone()
         shapes[~registered] = float("nan")
-        return dataclasses.replace(self, shapes=shapes, registered=registered, scans=dict(self.scans),
+        return replace(self, shapes=shapes, registered=registered, scans=dict(self.scans),
                                    source=source or self.source)
 
 
@@ -313,7 +311,7 @@ class FaceDatabase:
         names = [[self.names[i][int(perm[i, e])] for e in range(d3)] for i in range(d2)]
         position = perm.argsort(1)  # position[i, u]: where input expression u goes
         scans = {(i, int(position[i, u])): scan for (i, u), scan in self.scans.items()}
-        return dataclasses.replace(self, shapes=shapes, registered=registered, scans=scans, names=names)
+        return replace(self, shapes=shapes, registered=registered, scans=scans, names=names)
 
 
 def _pattern(names: Sequence[str]) -> str:

@@ -247,13 +247,18 @@ class ShapeCompactness:
 
 
 # ---------------------------------------------------------------------------------- smoothness
-def mesh_boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
-    """bool [n]: endpoints of edges used by exactly one triangle."""
-    faces = np.asarray(faces)
+def boundary_edges(faces) -> np.ndarray:
+    """[m, 2] the mesh-boundary edges (used by exactly one triangle), vertex ids sorted per edge."""
+    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    return uniq[counts == 1]
+
+
+def mesh_boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
+    """bool [n]: endpoints of edges used by exactly one triangle."""
     mask = np.zeros(n, dtype=bool)
-    mask[uniq[counts == 1].ravel()] = True
+    mask[boundary_edges(faces).ravel()] = True
     return mask
 
 

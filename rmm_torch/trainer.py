@@ -13,7 +13,7 @@ Pipeline of :meth:`RMMTrainer.fit`:
    order, each shape written back at once:
    - corrupt slots with ``refine_corrupt`` (or not fitted in step 2, e.g. ``paper()``): ICP
      refinement of the slot's transform, then min E_C + w_D E_D + w_R E_R^1 over its 3n
-     coordinates with ``torch.optim.LBFGS``;
+     coordinates with L-BFGS (:func:`rmm_torch.lbfgs.minimise`);
    - missing slots when ``refine_missing`` (or ``completion="rmm"``): min E_C + w_R E_R^1.
    E_R's reference is the initial estimate.
 4. **Model**: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
@@ -485,7 +485,8 @@ class RMMTrainer:
         data = DataTensor(initial.to(dev, dt), db.registered.to(dev), db.corrupt.to(dev))
         operator = bilaplacian_operator(db.faces, n, dtype=dt, device=dev)
         reference = initial.to(dev, dt).reshape(d2, d3, n, 3)
-        ref_lap = {s: torch.sparse.mm(operator, reference[s[0], s[1]]) for s in slots if not db.registered[s]}
+        smooth = Smoothness(operator)
+        ref_lap = {s: smooth.L @ reference[s[0], s[1]] for s in slots if not db.registered[s]}
         problem, registered_state = None, {}
         if correspondence:
             t_setup = time.perf_counter()
@@ -497,7 +498,6 @@ class RMMTrainer:
                      n, time.perf_counter() - t_setup, problem.mm_per_unit, len(problem.outer), len(problem.inner))
         unknown_index = {tuple(s): k for k, s in enumerate(data.unknown_slots.tolist())}
         cache = GramCache(data.tensor().detach())
-        smooth = Smoothness(operator)
         gen = torch.Generator().manual_seed(cfg.seed)
         start = checkpoint.resume_point(resume)
         if resume is not None:
@@ -590,7 +590,7 @@ class RMMTrainer:
 
     def _optimise_shape(self, cache: GramCache, i: int, e: int, smooth: Smoothness, ref_lap,
                         data_term: Optional[DataTerm] = None) -> Tuple[torch.Tensor, float]:
-        """One shape: min E_C + w_R E_R^1 (+ w_D E_D with ``data_term``) with torch.optim.LBFGS,
+        """One shape: min E_C + w_R E_R^1 (+ w_D E_D with ``data_term``) with L-BFGS,
         warm-started at its current estimate.
 
         Why the scaling: E_C's gradient per coordinate is ~1e-5 (eigenvalues ~1e4-1e5 mm^2), so with

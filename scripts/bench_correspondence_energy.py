@@ -21,7 +21,7 @@ import logging
 
 import torch
 
-from rmm_torch.completion import SelfValidator, registered_gram
+from rmm_torch.completion import SelfValidator
 from rmm_torch.correspondence import CorrespondenceProblem, CorrespondenceSettings, optimise_correspondence
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
 from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
@@ -31,21 +31,15 @@ def error(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).reshape(-1, 3).norm(dim=1).mean())
 
 
-def leave_one_out(db, estimator) -> torch.Tensor:
-    """[d2, d3, n, 3] each registered shape predicted from all the others."""
-    d2, d3 = db.registered.shape
-    obs, gram = registered_gram(db)
-    mean = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)].mean(0)
-    index = torch.full((d2 * d3,), -1, dtype=torch.long)
-    index[db.registered.reshape(-1)] = torch.arange(obs.shape[0])
-    out = torch.full_like(db.shapes, float("nan")).reshape(d2 * d3, -1)
-    for k in db.registered.reshape(-1).nonzero().squeeze(1).tolist():
-        keep = db.registered.clone().reshape(-1)
-        keep[k] = False
-        kept = index[keep]
-        W = estimator.weights(keep.view(d2, d3), gram[kept][:, kept])
-        out[k] = W[k] @ obs[kept] + mean
-    return out.view_as(db.shapes)
+def leave_one_out(validator: SelfValidator, estimator) -> torch.Tensor:
+    """[d2, d3, n, 3] each registered shape predicted from all the others (NaN elsewhere)."""
+    db = validator.db
+    out = torch.full_like(db.shapes, float("nan"))
+    for i, e in db.registered.nonzero().tolist():
+        hide = torch.zeros_like(db.registered)
+        hide[i, e] = True
+        out[i, e] = (validator.predict_hidden(estimator, hide)[0] + validator.mean).view(-1, 3)
+    return out
 
 
 def main(argv=None):
@@ -84,8 +78,9 @@ def main(argv=None):
         print(f"| {db.slot_name(i, e)} | {kind} | {error(db.shapes[i, e], truth[i, e]):.3f} | "
               f"{error(after, truth[i, e]):.3f} | {info['energy_before']:.5f} | {info['energy_after']:.5f} |")
 
-    estimator = SelfValidator(db, seed=args.seed).choose().chosen
-    predicted = leave_one_out(db, estimator)
+    validator = SelfValidator(db, seed=args.seed)
+    estimator = validator.choose().chosen
+    predicted = leave_one_out(validator, estimator)
     errs = (predicted - truth).norm(dim=-1).mean(-1)
     before = (db.shapes - truth).norm(dim=-1).mean(-1)
     print(f"\nleave-one-out prediction with {estimator}, mean error (mm): drifted {float(errs[drifted].mean()):.3f}, "
