@@ -23,7 +23,7 @@ from .io.atomic import atomic_write_bytes
 
 FORMAT_VERSION = 1
 #: settings that may differ between the killed run and its resumption
-RESUMABLE = ("log_dir", "checkpoint", "outer_iterations", "device", "lbfgs_impl")  # lbfgs_impl: same iterates
+RESUMABLE = ("log_dir", "checkpoint", "outer_iterations", "device", "lbfgs_impl")  # lbfgs_impl: the same iteration
 
 
 def database_fingerprint(db) -> str:

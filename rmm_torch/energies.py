@@ -134,16 +134,22 @@ class ShapeCompactness:
         others_j = torch.tensor([b for b in range(d3) if b != j], dtype=torch.long, device=cache.X.device)
         grid = cache.X.view(d2, d3, -1)
         # A[others] and B[others] do not contain the slot; A[i], B[j] and S are sums of stored rows
-        self.V = torch.cat([grid[others_i, j], grid[i, others_j], cache.A[others_i], cache.B[others_j]])
+        # one more row than V: the hot path writes y - reference there, so one mat-vec gives (V yc, |yc|^2)
+        self._V_ext = torch.empty(2 * (d2 + d3) - 3, cache.d1, **opts)
+        self.V = V = self._V_ext[:-1]
+        torch.index_select(grid[:, j], 0, others_i, out=V[:d2 - 1])  # gathered in place: one 9 MB copy, not two
+        torch.index_select(grid[i], 0, others_j, out=V[d2 - 1:d2 + d3 - 2])
+        torch.index_select(cache.A, 0, others_i, out=V[d2 + d3 - 2:2 * d2 + d3 - 3])
+        torch.index_select(cache.B, 0, others_j, out=V[2 * d2 + d3 - 3:])
         # constant part: the covariances without the slot (its Gram row and column zeroed)
         G4 = cache.G.view(d2, d3, d2, d3)
         gkk = cache.G[k, k]
         g2, g3 = G4[:, j, i, j], G4[i, :, i, j]
-        D2 = torch.einsum("aebe->ab", G4).clone()
+        D2 = G4.diagonal(dim1=1, dim2=3).sum(-1)  # sum_e G[(a, e), (b, e)]
         D2[i] -= g2
         D2[:, i] -= g2
         D2[i, i] += gkk
-        D3 = torch.einsum("iaib->ab", G4).clone()
+        D3 = G4.diagonal(dim1=0, dim2=2).sum(-1)  # sum_i G[(i, a), (i, b)]
         D3[j] -= g3
         D3[:, j] -= g3
         D3[j, j] += gkk
@@ -165,11 +171,22 @@ class ShapeCompactness:
         self.U = U
         m = self.V.shape[0]
         self.M = self._low_rank_factor(torch.eye(m + 1, **opts)).reshape(m + 1, 4 * s).contiguous()
-        # dE/dD = blockdiag(D2^-1 / d2, D3^-1 / d3): the per-block weights, and 2 log diag(chol)
-        self.block_weights = torch.block_diag(torch.full((d2, d2), 1.0 / d2, **opts),
-                                              torch.full((d3, d3), 1.0 / d3, **opts))
-        self._p = torch.empty(m + 1, **opts)  # evaluation buffers of the hot path
-        self._yc = torch.empty(cache.d1, **opts)
+        # hot-path layout (value_and_grad): W is written into rows 4-7 of [U; W; U], so that
+        # D = C + [U; W]^T [W; U] is one addmm; M^T makes p -> W one mat-vec into that buffer
+        self._UWU = torch.cat([U, torch.zeros(4, s, **opts), U])
+        self._MT = self.M.T.contiguous()
+        # dE/dD = blockdiag(D2^-1 / d2, D3^-1 / d3); every row of U lies in one block, so the block
+        # weights move onto U's rows: dE/dp = M_w vec(U D^-1), M_w = M with rows (1/d2, 1/d3, 1/d2, 1/d3)
+        # and U D^-1 = (D^-1 U^T)^T is one cholesky_solve
+        row_weights = torch.tensor([1.0 / d2, 1.0 / d3, 1.0 / d2, 1.0 / d3], **opts).repeat_interleave(s)
+        self._M_weighted = (self.M * row_weights).contiguous()
+        self._UT = U.T.contiguous()
+        self._p = torch.empty(m + 1, **opts)  # evaluation buffers of the hot path, and views of them
+        self._yc, self._W_out = self._V_ext[-1], self._UWU[4:8].view(-1)
+        self._UW_left, self._UW_right, self._V_extT = self._UWU[:8].T, self._UWU[4:], self._V_ext.T
+        # y's gradient V^T (2 dE/dp[:-1]) + (4 dE/dp[-1]) yc is one mat-vec over [V; yc]
+        self._grad_scale = torch.full((m + 1,), 2.0, **opts)
+        self._grad_scale[-1] = 4.0
         self.diag_weights = torch.cat([torch.full((d2,), 2.0 / d2, **opts), torch.full((d3,), 2.0 / d3, **opts)])
 
     def _low_rank_factor(self, p: torch.Tensor) -> torch.Tensor:
@@ -225,25 +242,26 @@ class ShapeCompactness:
         D = self._regularised(self._inner(y)[0])
         return logdet_spd(D[:self.d2, :self.d2]) / self.d2 + logdet_spd(D[self.d2:, self.d2:]) / self.d3
 
-    @torch.no_grad()
     def value_and_grad(self, y: torch.Tensor) -> Tuple[float, torch.Tensor]:
         """E_C and its analytic gradient (same shape as y), without autograd (the L-BFGS hot path).
 
         dE/dD = blockdiag(D2 + delta2 I, D3 + delta3 I)^-1 weighted by 1/d2, 1/d3; through the
         rank-4 update dE/dW = 2 U dE/dD, then dE/dp = M vec(dE/dW), then y's gradient
-        V^T dE/dp[:-1] + 2 dE/dp[-1] yc.
+        V^T dE/dp[:-1] + 2 dE/dp[-1] yc. About a dozen torch calls: each small call costs 10-20 us
+        here because the two passes over V evict the caches, so the layout saves calls.
         """
-        yc = torch.sub(y.reshape(-1), self.reference, out=self._yc)
-        p = self._p
-        torch.mv(self.V, yc, out=p[:-1])
-        torch.dot(yc, yc, out=p[-1])
-        L = torch.linalg.cholesky(self._regularised(p))
-        value = torch.dot(torch.log(torch.diagonal(L)), self.diag_weights)
-        dD = torch.cholesky_inverse(L).mul_(self.block_weights)
-        g_p = self.M @ (self.U @ dD).view(-1)
+        if y.requires_grad:  # no graph: the gradient is closed-form
+            y = y.detach()
+        yc = torch.sub(y.reshape(-1), self.reference, out=self._yc)  # the last row of [V; yc]
+        p = torch.mv(self._V_ext, yc, out=self._p)
+        torch.mv(self._MT, p, out=self._W_out)
+        L = torch.linalg.cholesky(torch.addmm(self.C, self._UW_left, self._UW_right))
+        # LAPACK returns D^-1 U^T column-major, so its transpose flattens without a copy
+        g_p = torch.mv(self._M_weighted, torch.cholesky_solve(self._UT, L).T.reshape(-1))
+        value = float(torch.dot(L.diagonal().log_(), self.diag_weights))  # L is not needed after this
         # a fresh tensor: the buffers are reused by the next evaluation
-        grad = torch.addmv(yc, self.V.T, g_p[:-1], beta=4 * float(g_p[-1]), alpha=2.0)
-        return float(value), grad.reshape(y.shape)
+        grad = torch.mv(self._V_extT, g_p.mul_(self._grad_scale))
+        return value, grad.view(y.shape)
 
 
 # ---------------------------------------------------------------------------------- smoothness
@@ -294,6 +312,15 @@ def bilaplacian_operator(faces, n: int, dtype=torch.float64, device=None) -> tor
                                    check_invariants=False).coalesce()
 
 
+def _int32_csr(matrix: torch.Tensor) -> torch.Tensor:
+    """CSR copy of a sparse [n, n] tensor with int32 indices (20-25% faster products than int64 here)."""
+    csr = matrix.to_sparse_csr()
+    if max(csr.shape) >= 2 ** 31 or csr.values().numel() >= 2 ** 31:  # indices would not fit
+        return csr
+    return torch.sparse_csr_tensor(csr.crow_indices().to(torch.int32), csr.col_indices().to(torch.int32),
+                                   csr.values(), csr.shape)
+
+
 class Smoothness:
     """E_R^mu with value and analytic gradient (the L-BFGS hot path); built once per mesh.
 
@@ -307,17 +334,26 @@ class Smoothness:
         self.n = operator.shape[0]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
-            self.L = operator.to_sparse_csr()
-            self.LT_scaled = (operator.t().coalesce() * (2.0 / self.n)).to_sparse_csr()
+            self.L = _int32_csr(operator)
+            self.LT_scaled = _int32_csr(operator.t().coalesce() * (2.0 / self.n))
 
-    @torch.no_grad()
-    def value_and_grad(self, vertices: torch.Tensor, target: Optional[torch.Tensor] = None) -> Tuple[float, torch.Tensor]:
+    def value_and_grad(self, vertices: torch.Tensor, target: Optional[torch.Tensor] = None,
+                       add_to: Optional[torch.Tensor] = None, weight: float = 1.0) -> Tuple[float, torch.Tensor]:
+        """(E, dE/dv) at ``vertices`` ([n, 3] or [3n]); ``target`` [n, 3] (None: zero).
+
+        With ``add_to`` (a gradient of vertices' shape) the second result is
+        ``add_to + weight * dE/dv``, a new tensor made by the same sparse call (one call fewer
+        per evaluation for the caller that sums energies).
+        """
+        if vertices.requires_grad:  # no graph: the gradient is closed-form
+            vertices = vertices.detach()
         v = vertices.reshape(-1, 3)
-        r = self.L @ v
-        if target is not None:
-            r.sub_(target)
+        r = self.L @ v if target is None else torch.addmm(target, self.L, v, beta=-1.0)
         flat = r.view(-1)
-        return float(torch.dot(flat, flat)) / self.n, (self.LT_scaled @ r).reshape(vertices.shape)
+        value = float(torch.dot(flat, flat)) / self.n
+        if add_to is None:
+            return value, (self.LT_scaled @ r).view(vertices.shape)
+        return value, torch.addmm(add_to.view(-1, 3), self.LT_scaled, r, alpha=weight).view(vertices.shape)
 
 
 def smoothness(vertices: torch.Tensor, operator: torch.Tensor, reference_laplacian: torch.Tensor = None,

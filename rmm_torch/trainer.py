@@ -92,9 +92,9 @@ class RMMConfig:
         delta: delta_2 = delta_3 of E_C.
         lbfgs_max_eval: function evaluations per shape (original: 50).
         lbfgs_history: L-BFGS memory (original: 5).
-        lbfgs_impl: ``lean`` (default) or ``torch`` (``torch.optim.LBFGS``): the same iterates, bit
-            for bit; lean has about half the optimizer overhead per evaluation, which makes the
-            paper-mode pass about 10% faster (:mod:`rmm_torch.lbfgs`).
+        lbfgs_impl: ``lean`` (default) or ``torch`` (``torch.optim.LBFGS``): the same iteration,
+            iterates equal to rounding; lean makes far fewer torch calls per evaluation, which
+            makes the paper-mode pass 20-26% faster (:mod:`rmm_torch.lbfgs`).
         energy_scale: ``gradient`` rescales each shape's objective so its initial gradient has unit
             max-norm (L-BFGS's first step and line search then work in mm, see
             :meth:`RMMTrainer._optimise_shape`); ``none`` uses the raw energy.
@@ -608,11 +608,10 @@ class RMMTrainer:
 
         def energy(v):
             ec, grad = fc.value_and_grad(v)
-            er, gr = smooth.value_and_grad(v, ref_lap)
             if w_c != 1.0:
                 grad.mul_(w_c)
+            er, grad = smooth.value_and_grad(v, ref_lap, add_to=grad, weight=w_r)
             value = w_c * ec + w_r * er
-            grad.add_(gr, alpha=w_r)
             if data_term is not None:
                 ed, gd = data_term.value_and_grad(v)
                 value += w_d * ed
