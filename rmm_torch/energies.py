@@ -247,8 +247,9 @@ class ShapeCompactness:
 
         dE/dD = blockdiag(D2 + delta2 I, D3 + delta3 I)^-1 weighted by 1/d2, 1/d3; through the
         rank-4 update dE/dW = 2 U dE/dD, then dE/dp = M vec(dE/dW), then y's gradient
-        V^T dE/dp[:-1] + 2 dE/dp[-1] yc. About a dozen torch calls: each small call costs 10-20 us
-        here because the two passes over V evict the caches, so the layout saves calls.
+        V^T dE/dp[:-1] + 2 dE/dp[-1] yc (with p's last entry |yc|^2), i.e. [V; yc]^T (dE/dp) in
+        the buffers' scaling. About ten torch calls: in situ each small call costs 10-30 us because the
+        two passes over V evict the caches, so the layout is chosen to save calls.
         """
         if y.requires_grad:  # no graph: the gradient is closed-form
             y = y.detach()
@@ -348,6 +349,8 @@ class Smoothness:
         if vertices.requires_grad:  # no graph: the gradient is closed-form
             vertices = vertices.detach()
         v = vertices.reshape(-1, 3)
+        if target is not None and target.requires_grad:
+            target = target.detach()
         r = self.L @ v if target is None else torch.addmm(target, self.L, v, beta=-1.0)
         flat = r.view(-1)
         value = float(torch.dot(flat, flat)) / self.n

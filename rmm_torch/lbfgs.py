@@ -182,7 +182,7 @@ def _lean(energy, start, max_eval, history, scale, initial, best_value):
     h_diag, d, t, prev_g = 1.0, None, None, None
     # direction coefficients: on the CPU a numpy array shared with a tensor, so no tensor is built per iteration
     coef = np.zeros(2 * (m + 1), dtype=np.float64)
-    coef_t = torch.from_numpy(coef).to(x.dtype) if x.device.type == "cpu" and x.dtype == torch.float64 else None
+    coef_t = torch.from_numpy(coef) if x.device.type == "cpu" and x.dtype == torch.float64 else None
     x_of = {}
 
     def along(step):

@@ -187,8 +187,8 @@ class RMMConfig:
             raise ValueError(f"energy_scale must be 'gradient' or 'none', got '{self.energy_scale}'")
         if self.lbfgs_impl not in IMPLEMENTATIONS:
             raise ValueError(f"lbfgs_impl must be one of {IMPLEMENTATIONS}, got '{self.lbfgs_impl}'")
-        if self.outer_iterations < 0 or self.lbfgs_max_eval < 1:
-            raise ValueError("outer_iterations must be >= 0 and lbfgs_max_eval >= 1")
+        if self.outer_iterations < 0 or self.lbfgs_max_eval < 1 or self.lbfgs_history < 1:
+            raise ValueError("outer_iterations must be >= 0, lbfgs_max_eval >= 1 and lbfgs_history >= 1")
         if self.scan_fit_components < 1 or self.scan_fit_iterations < 1:
             raise ValueError("scan_fit_components and scan_fit_iterations must be >= 1")
         self.relabel_settings().validate()

@@ -85,6 +85,16 @@ def test_gradcheck_energies():
     val, grad = Smoothness(op).value_and_grad(v.detach(), ref)
     auto, = torch.autograd.grad(smoothness(v, op, ref, 1.0), v)
     assert torch.allclose(grad, auto) and abs(val - float(smoothness(v, op, ref, 1.0))) < 1e-12
+    # the summed-gradient form the L-BFGS energies use: add_to + weight * dE/dv, inputs untouched
+    other = torch.randn(36, 3)
+    kept = other.clone()
+    val2, summed = Smoothness(op).value_and_grad(v, ref, add_to=other, weight=20.0)  # v requires grad
+    assert val2 == val and torch.allclose(summed, other + 20.0 * auto) and torch.equal(other, kept)
+    assert not summed.requires_grad
+    # fast E_C on an input that requires grad: the closed form, no graph, same numbers as without
+    value_rg, grad_rg = fast.value_and_grad(y)
+    value_plain, grad_plain = fast.value_and_grad(y.detach())
+    assert value_rg == value_plain and torch.equal(grad_rg, grad_plain) and not grad_rg.requires_grad
 
 
 def test_bilaplacian_matches_stencil_definition():

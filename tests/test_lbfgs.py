@@ -122,3 +122,5 @@ def test_unknown_driver_refused():
         RMMTrainer(RMMConfig(lbfgs_impl="scipy"))
     with pytest.raises(ValueError, match="history"):
         minimise(energy, start, 5, 0)
+    with pytest.raises(ValueError, match="lbfgs_history"):
+        RMMTrainer(RMMConfig(lbfgs_history=0))
