@@ -296,7 +296,7 @@ class FaceDatabase:
         shapes = self.shapes.clone()
         shapes[~registered] = float("nan")
         return replace(self, shapes=shapes, registered=registered, scans=dict(self.scans),
-                                   source=source or self.source)
+                       source=source or self.source)
 
 
     def relabelled(self, permutation: torch.Tensor) -> "FaceDatabase":

@@ -10,7 +10,7 @@ Two implementations of the same algorithm, chosen by ``implementation``:
   - the two-loop recursion runs on inner products: the stored pairs (s_k, y_k) are rows of one
     buffer, so one mat-vec gives every s_k.g and y_k.g, one [2, 2(m+1)] product the new pair's
     inner products with the others, and the direction is one ``addmv`` (written straight into the
-    next pair's row). That is 5 torch calls on [3n] vectors per iteration instead of about 4m + 6;
+    next pair's row). With g.d that is 6 torch calls on [3n] vectors per iteration instead of about 4m + 6;
   - the line search keeps its function values, slopes and brackets as Python floats, not 0-dim
     tensors, and copies no gradients (the energy returns a fresh gradient tensor per call).
 
@@ -182,7 +182,8 @@ def _lean(energy, start, max_eval, history, scale, initial, best_value):
     h_diag, d, t, prev_g = 1.0, None, None, None
     # direction coefficients: on the CPU a numpy array shared with a tensor, so no tensor is built per iteration
     coef = np.zeros(2 * (m + 1), dtype=np.float64)
-    coef_t = torch.from_numpy(coef) if x.device.type == "cpu" and x.dtype == torch.float64 else None
+    shared = x.device.type == "cpu" and x.dtype == torch.float64
+    coef_shared = torch.from_numpy(coef) if shared else None
     x_of = {}
 
     def along(step):
@@ -239,8 +240,8 @@ def _lean(energy, start, max_eval, history, scale, initial, best_value):
             free = next(slot for slot in range(m + 1) if slot not in active)
             # the direction goes straight into the next pair's s row (saves a copy per iteration); that
             # row is also a row of pairs.T, read with coefficient 0, so what it holds does not matter
-            d = torch.addmv(g, pairs.T, coef_t if coef_t is not None else torch.tensor(coef, dtype=g.dtype, device=g.device),
-                            beta=-h_diag, out=pairs[2 * free])
+            coef_t = coef_shared if shared else torch.tensor(coef, dtype=g.dtype, device=g.device)
+            d = torch.addmv(g, pairs.T, coef_t, beta=-h_diag, out=pairs[2 * free])
         prev_g = g
         t = min(1.0, 1.0 / float(g.abs().sum())) if n_iter == 1 else 1.0
         gtd = float(g.dot(d))

@@ -354,8 +354,8 @@ def with_simulated_scan(db: FaceDatabase, i: int, e: int, rng: np.random.Generat
                                 name=f"{db.slot_name(i, e)} (simulated scan)", **scan_options)
     registered = db.registered.clone()
     registered[i, e] = False
-    shapes = db.shapes.clone()
-    shapes[i, e] = float("nan")
-    return dataclasses.replace(db, shapes=shapes, registered=registered, scans={**db.scans, (i, e): scan}), valid
+    hidden = db.with_registered(registered)
+    return dataclasses.replace(hidden, scans={**hidden.scans, (i, e): scan}), valid
+
 
 assert len(_IBUG_CANONICAL) == len(LANDMARK_NAMES)
