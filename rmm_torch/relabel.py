@@ -23,6 +23,17 @@ the E_C gain of the best permutation found exceeds ``margin`` = ``margin_factor`
 measured on the data in every pass. A mislabelled identity gains about what a label error costs a
 correct one; a correct identity gains nothing or, on small noisy databases, a fraction of it. With
 too few identities to estimate that scale (``min_identities``) the pass changes nothing and says so.
+
+**Missing inputs** have no data that could tell their label. By default
+(:class:`ConsistentIdentityEnergy`) each candidate's missing inputs stand for the shapes predicted
+from the identity's registered inputs *in that candidate's positions* (the completion's additive +
+interaction model, the other identities held fixed), so the stand-ins never carry the old labels. A
+change that puts missing inputs at other positions than the input labels do needs a further
+``missing_margin_factor`` of the scale (charged against the input labels, so an identity moved by an
+early pass can move on or back without paying it twice), and it must also lower the least-squares
+residual of the identity's registered shapes about that prediction: E_C alone barely tells a missing
+input from a registered one at a similar position, because a misplaced shape's error lies along the
+expression mode, which the log-determinant charges little.
 """
 from __future__ import annotations
 
@@ -40,6 +51,7 @@ from .baselines import additive_design
 log = logging.getLogger(__name__)
 
 NEIGHBOURS = ("current", "best")
+STAND_INS = ("consistent", "additive")
 
 
 @dataclass
@@ -55,12 +67,24 @@ class RelabelSettings:
             original tool: always a neighbour of the best labelling, a random local search).
         margin_factor: evidence rule, see the module docstring (0 accepts any improvement).
         min_identities: fewest identities for which relabelling is attempted.
-        missing_margin_factor: the margin (same scale) for a change that moves missing inputs to
-            other positions, which must also clear it with them imputed by the mean shape: an
-            imputed shape fits wherever it is put, so such a change needs stronger evidence.
+        missing_margin_factor: the further margin (same scale) for a labelling that puts missing
+            inputs at other positions than the input labels (see the module docstring).
+        stand_ins: what a missing input stands for: ``consistent`` (default: the prediction refitted
+            for each candidate, :class:`ConsistentIdentityEnergy`, and a change moving missing inputs
+            must also lower the registered shapes' residual) or ``additive`` (the additive
+            prediction fitted once to the current labels, :func:`virtual_shapes`, and such a change
+            must also gain with the mean shape standing in; the behaviour before 2026-12-15).
+        group_moves: end each pass with :func:`group_moves` (two positions exchanged in a whole
+            group of identities at once).
         sweeps: at most this many sweeps of assignment-problem moves (:func:`assignment_candidates`)
             before the threshold-accepting search, until no identity moves.
         delta: delta_2 = delta_3 of E_C.
+        relative_delta: added to ``delta`` as a share of the mean squared norm of the centred
+            shapes (the mean eigenvalue of D2 and of D3). With coordinates in mm that mean is about
+            1e5, so ``delta`` = 0.01 alone leaves the log-determinants to the smallest eigenvalues,
+            which are performance noise; a floor at 0.1% of the mean (the default) makes E_C prefer
+            the true labels where the noise alone decided before (Surrey-model 30x17 at 100%
+            permuted: 0.90 restored with 0, 1.00 with 1e-3; see the README). 0 is the original.
     """
 
     levels: int = 10
@@ -69,15 +93,20 @@ class RelabelSettings:
     neighbours: str = "current"
     margin_factor: float = 0.01
     min_identities: int = 5
-    missing_margin_factor: float = 0.5
+    missing_margin_factor: float = 0.1
     sweeps: int = 10
     delta: float = 0.01
+    relative_delta: float = 1e-3
+    stand_ins: str = "consistent"
+    group_moves: bool = True
 
     def validate(self) -> None:
         if self.neighbours not in NEIGHBOURS:
             raise ValueError(f"relabel neighbours must be one of {NEIGHBOURS}, got '{self.neighbours}'")
         if self.levels < 1 or self.candidates < 1 or self.patience < 0:
             raise ValueError("relabel levels and candidates must be >= 1 and patience >= 0")
+        if self.stand_ins not in STAND_INS:
+            raise ValueError(f"relabel stand_ins must be one of {STAND_INS}, got '{self.stand_ins}'")
         if self.margin_factor < 0:
             raise ValueError(f"relabel margin_factor must be >= 0, got {self.margin_factor}")
 
@@ -109,11 +138,13 @@ class PassReport:
     changes: List[IdentityChange] = field(default_factory=list)
     tau0: float = 0.0
     margin: float = 0.0
+    missing_margin: float = 0.0
     scale: float = 0.0  # median |dE| of one random neighbour move: the data's scale of a label error
     evaluations: int = 0
     seconds: float = 0.0
     skipped: str = ""
     acceptance_rate: float = 0.0  # threshold accepting: accepted / proposed moves
+    group_moves: list = field(default_factory=list)  # (position a, position b, identities moved)
 
     @property
     def changed(self) -> List[int]:
@@ -261,6 +292,126 @@ class IdentityEnergy:
         return 2.0 * np.einsum("b,bue->ue", W2[i], self.H) + 2.0 * (self.own / self.d2) @ P @ W3
 
 
+class ConsistentIdentityEnergy(IdentityEnergy):
+    """:class:`IdentityEnergy` whose missing inputs stand for shapes predicted *for each candidate*
+    from identity i's registered inputs in that candidate's positions (the additive stand-ins of
+    :func:`virtual_shapes` are fitted once, to the current labels, so a wrong current labelling
+    shapes the stand-ins that judge it).
+
+    The prediction holds the other identities fixed: position e's shape is modelled as
+    alpha + t_e + sum_s u_s Y_se, t_e the mean of the other identities' shapes at e, Y_s [d3] the
+    expression-mode profiles of the top ``rank[0]`` identity-mode components of the others'
+    double-centred shapes (projected on their top ``rank[1]`` expression-mode components), the
+    identity x expression interaction of :mod:`rmm_torch.completion`; alpha (a shape) and u [r2]
+    are the least-squares fit to identity i's registered inputs at the positions the candidate
+    gives them. ``rank[0] = 0`` is the additive prediction alpha + t_e. Every quantity is a linear
+    combination of shapes, so all of it runs on Gram entries: set-up O((r2 d3)^2 N + N^2), one
+    candidate O(r2^2 d3^2 + (r2 d3)^2 + n_missing r2 d3 N) on top of the base energy.
+
+    Args: as :class:`IdentityEnergy`, with ``gram`` [N, N] the centred Gram in input-slot order
+    and ``rank`` (r2, r3) the interaction ranks (clipped to d2 - 2, d3 - 1).
+    """
+
+    def __init__(self, gram: np.ndarray, perm: np.ndarray, i: int, delta: float, missing: np.ndarray,
+                 rank=(0, 0)):
+        d2, d3 = perm.shape
+        N = d2 * d3
+        zero = (np.zeros((d3, N)), np.zeros((d3, d3)))
+        super().__init__(gram.reshape(d2, d3, d2, d3), perm, i, delta, missing, zero)
+        others = np.array([a for a in range(d2) if a != i])
+        slots = others[:, None] * d3 + perm[others]  # [d2 - 1, d3] input slot at each of their positions
+        flat = slots.reshape(-1)
+        m = len(others)
+        # basis over the others' shapes (labelled order): t_e, then Y_se
+        T = np.kron(np.full((1, m), 1.0 / m), np.eye(d3))  # [d3, m d3]
+        r2, r3 = min(int(rank[0]), m - 1), min(int(rank[1]), d3 - 1)
+        blocks = [T]
+        if r2 > 0 and r3 > 0:
+            R = gram[np.ix_(flat, flat)].reshape(m, d3, m, d3)
+            for axes in ((0,), (1,), (2,), (3,)):  # double centring of both sides, O(N^2)
+                R = R - R.mean(axis=axes, keepdims=True)
+            P2 = np.linalg.eigh(np.einsum("aebe->ab", R))[1][:, ::-1][:, :r2]
+            P3 = np.linalg.eigh(np.einsum("aeaf->ef", R))[1][:, ::-1][:, :r3]
+            C2, C3 = np.eye(m) - 1.0 / m, np.eye(d3) - 1.0 / d3
+            blocks.append(np.kron((C2 @ P2).T, P3 @ P3.T @ C3))  # [r2 d3, m d3]: row (s, e) is Y_se
+        B = np.concatenate(blocks, 0)
+        own_slots = i * d3 + np.arange(d3)
+        # Z: inner products of [identity i's inputs; t; Y] with every input slot
+        self.Z = np.concatenate([gram[own_slots], B @ gram[flat]], 0)  # [K, N]
+        BZ = self.Z[d3:, flat] @ B.T
+        cross = self.Z[d3:, own_slots]  # [K - d3, inputs]
+        self.Q = np.block([[gram[np.ix_(own_slots, own_slots)], cross.T], [cross, (BZ + BZ.T) / 2]])
+        self.r2 = r2 if len(blocks) > 1 else 0
+        self.labelled = (np.arange(d2)[:, None] * d3 + perm).reshape(-1)  # input slot of every position
+        self.registered = ~self.missing
+
+    def stand_ins(self, sigma: np.ndarray, positions: np.ndarray):
+        """Coefficients [len(positions), K] over [inputs; t; Y] of the shapes predicted at
+        ``positions`` when identity i is labelled ``sigma``."""
+        d3, r2, K = self.d3, self.r2, self.Q.shape[0]
+        O = np.flatnonzero(self.registered[sigma])
+        n = len(O)
+        # targets x_(i, sigma[e]) - t_e are unit vectors in these coordinates, so every inner
+        # product below is a gather from Q
+        alpha = np.zeros(K)
+        alpha[sigma[O]] += 1.0 / n
+        alpha[d3 + O] -= 1.0 / n
+        u = np.zeros(0)
+        if r2 > 0:
+            idx = 2 * d3 + np.arange(r2)[:, None] * d3 + O[None, :]  # Y_se at the registered positions
+            QY = self.Q[idx]  # [r2, n, K]
+            QY -= QY.mean(1, keepdims=True)  # centred over the positions: sum_e QY[s, e] = 0
+            e = np.arange(n)
+            A = QY[:, e, idx].sum(2)
+            b = QY[:, e, sigma[O]].sum(1) - QY[:, e, d3 + O].sum(1)
+            A += 1e-12 * np.trace(A) * np.eye(r2)
+            u = np.linalg.solve(A, b)
+            alpha[idx] -= u[:, None] / n
+        self._fit = (O, alpha, u)
+        out = np.tile(alpha, (len(positions), 1))
+        rows = np.arange(len(positions))
+        out[rows, d3 + positions] += 1.0
+        for s in range(r2):
+            out[rows, 2 * d3 + s * d3 + positions] += u[s]
+        return out
+
+    def residual(self, sigma: np.ndarray) -> float:
+        """Sum of squared residuals of identity i's registered inputs, in the positions ``sigma``
+        gives them, about the prediction fitted to them (the least-squares fit behind the stand-ins)."""
+        self.stand_ins(sigma, np.zeros(0, dtype=np.int64))
+        O, alpha, u = self._fit
+        d3 = self.d3
+        R = np.tile(-alpha, (len(O), 1))
+        rows = np.arange(len(O))
+        R[rows, sigma[O]] += 1.0
+        R[rows, d3 + O] -= 1.0
+        for s in range(self.r2):
+            R[rows, 2 * d3 + s * d3 + O] -= u[s]
+        return float(np.einsum("ek,kl,el->", R, self.Q, R))
+
+    def _set_virtual(self, sigma: np.ndarray, positions: np.ndarray) -> None:
+        if len(positions) == 0:
+            return
+        C = self.stand_ins(sigma, positions)
+        VG = C @ self.Z  # [p, N]
+        d3 = self.d3
+        self.H[:, d3 + positions, :] = VG[:, self.labelled].reshape(len(positions), self.d2, d3).transpose(1, 0, 2) / d3
+        rows = d3 + positions
+        self.own[rows, :d3] = VG[:, self.i * d3 + np.arange(d3)]
+        self.own[:d3, rows] = self.own[rows, :d3].T
+        VV = C @ self.Q @ C.T
+        self.own[np.ix_(rows, rows)] = VV
+
+    def __call__(self, sigma: np.ndarray) -> float:
+        self._set_virtual(sigma, np.flatnonzero(self.missing[sigma]))
+        return super().__call__(sigma)
+
+    def matching_cost_at(self, sigma: np.ndarray) -> np.ndarray:
+        """:meth:`matching_cost` with every position's stand-in fitted to labelling ``sigma``."""
+        self._set_virtual(sigma, np.arange(self.d3))
+        return self.matching_cost()
+
+
 def assignment_candidates(energy: IdentityEnergy, start: np.ndarray, steps: int = 10):
     """Start points for the search from two linear assignment problems (each a jump over many
     transpositions at once); returns the best of them and ``start`` by E_C as (sigma, E, evaluations).
@@ -279,7 +430,8 @@ def assignment_candidates(energy: IdentityEnergy, start: np.ndarray, steps: int 
         return out
 
     best, e_best, evaluations = start.copy(), energy(start), 1
-    cand = solve(energy.matching_cost())
+    cost = energy.matching_cost_at(start) if hasattr(energy, "matching_cost_at") else energy.matching_cost()
+    cand = solve(cost)
     if not np.array_equal(cand, best):
         e = energy(cand)
         evaluations += 1
@@ -371,6 +523,76 @@ def threshold_accepting(energy, start: np.ndarray, tau0: float, rng: np.random.G
     return best, e0, e_best, evaluations + n_eval
 
 
+def group_moves(G4: np.ndarray, perm: np.ndarray, registered: np.ndarray, delta: float, margin: float,
+                pairs: int = 5, sweeps: int = 5, rounds: int = 3):
+    """Exchange two positions a, b in a whole group of identities at once: the move that reunites
+    a group agreeing on a different global labelling from the rest (e.g. after a search from
+    100% permuted labels, 9 of 30 identities with two similar expressions exchanged), which no
+    single-identity move makes, because each member alone fits its own group better.
+
+    The ``pairs`` pairs (a, b) that are cheapest to exchange (lowest median single-identity cost)
+    are tried. For each, the cheaper half of the identities starts exchanged, and a descent over
+    the binary choice (exchanged or not) per identity follows, ``sweeps`` times at most; the result
+    that lowers E_C most, by more than ``margin`` per identity it moves (the single-identity
+    evidence rule, for each member), is kept, for at most ``rounds`` rounds. Only
+    identities without missing inputs take part (``registered`` [d2, d3]): with estimates in the
+    tensor, a group of identities exchanging labels is judged on shapes fitted to the old labels.
+    Returns (labelling, [(a, b, identities moved)], evaluations).
+    """
+    d2, d3 = perm.shape
+    perm = perm.copy()
+    rows = np.arange(d2)
+    pair_list = [(a, b) for a in range(d3) for b in range(a + 1, d3)]
+    moves, evaluations = [], 0
+
+    def exchanged(sigma, a, b):
+        out = sigma.copy()
+        out[a], out[b] = sigma[b], sigma[a]
+        return out
+
+    complete = registered.all(1)
+    for _ in range(rounds if complete.sum() >= 2 else 0):
+        singles = [IdentityEnergy(G4, perm, i, delta) for i in range(d2)]
+        energy = singles[0](perm[0])
+        cost = np.array([[f(exchanged(perm[i], a, b)) for a, b in pair_list] for i, f in enumerate(singles)])
+        evaluations += cost.size + 1
+        cost -= energy
+        best = None
+        for k in np.argsort(np.median(cost, 0), kind="stable")[:pairs]:
+            a, b = pair_list[k]
+            able = complete.copy()
+            if able.sum() < 2:
+                continue
+            flip = able & (cost[:, k] < np.median(cost[able, k]))
+            trial = perm.copy()
+            trial[flip] = [exchanged(trial[i], a, b) for i in np.flatnonzero(flip)]
+            e_trial = None
+            for _ in range(sweeps):
+                changed = False
+                for i in np.flatnonzero(able):
+                    f = IdentityEnergy(G4, trial, i, delta)
+                    e_here, e_other = f(trial[i]), f(exchanged(trial[i], a, b))
+                    evaluations += 2
+                    e_trial = e_here
+                    if e_other < e_here:
+                        trial[i], e_trial, changed = exchanged(trial[i], a, b), e_other, True
+                if not changed:
+                    break
+            if e_trial is None:
+                continue
+            # every identity moved must clear the single-identity margin
+            net = energy - e_trial - margin * int((trial != perm).any(1).sum())
+            if net > 0 and (best is None or net > best[0]):
+                best = (net, a, b, trial)
+        if best is None:
+            break
+        _, a, b, trial = best
+        moved = np.flatnonzero((trial != perm).any(1))
+        perm = trial
+        moves.append((a, b, moved.tolist()))
+    return perm, moves, evaluations
+
+
 def virtual_shapes(gram: np.ndarray, perm: np.ndarray, registered: np.ndarray, i: int):
     """Inner products of identity i's virtual shapes (the least-squares additive prediction
     mu + a_i + b_e of every position e from the registered shapes, current labelling) with every
@@ -388,7 +610,7 @@ def virtual_shapes(gram: np.ndarray, perm: np.ndarray, registered: np.ndarray, i
 
 def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed: int,
                  settings: Optional[RelabelSettings] = None,
-                 registered: Optional[torch.Tensor] = None) -> PassReport:
+                 registered: Optional[torch.Tensor] = None, interaction_rank=(0, 0)) -> PassReport:
     """One pass over all identities in a fresh seeded random order (each sees the labelling as
     updated by those before it).
 
@@ -396,7 +618,9 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         gram: centred Gram matrix [N, N] of the complete current tensor, input-slot order.
         perm: current labelling long [d2, d3].
         registered: bool [d2, d3] in input order (None: all); the other inputs' shapes are
-            estimates, which :class:`IdentityEnergy` replaces by each position's virtual shape.
+            estimates, which the energies replace by stand-ins (see ``RelabelSettings.stand_ins``).
+        interaction_rank: (r2, r3) of the completion's interaction term, used by the consistent
+            stand-ins ((0, 0): additive).
     Returns a :class:`PassReport`; ``permutation`` is the new labelling.
     """
     settings = settings or RelabelSettings()
@@ -404,29 +628,46 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     t0 = time.perf_counter()
     G = gram.detach().cpu().double().numpy()
     G4 = G.reshape(d2, d3, d2, d3)
+    delta = settings.delta + settings.relative_delta * float(np.trace(G)) / (d2 * d3)
     current = perm.cpu().numpy().astype(np.int64).copy()
     has_data = np.ones((d2, d3), bool) if registered is None else registered.cpu().numpy().astype(bool)
 
     def energy(i):
         missing = ~has_data[i]
         if not missing.any():
-            return IdentityEnergy(G4, current, i, settings.delta)
-        return IdentityEnergy(G4, current, i, settings.delta, missing, virtual_shapes(G, current, has_data, i))
+            return IdentityEnergy(G4, current, i, delta)
+        if settings.stand_ins == "consistent":
+            return ConsistentIdentityEnergy(G, current, i, delta, missing, interaction_rank)
+        return IdentityEnergy(G4, current, i, delta, missing, virtual_shapes(G, current, has_data, i))
+
+    def evidence(i, sigma):
+        """The extra E_C gain labelling ``sigma`` of identity i must show for putting missing
+        inputs at other positions than the input labels do: ``missing_margin`` or nothing."""
+        missing = ~has_data[i]
+        return missing_margin if missing.any() and not np.array_equal(missing[sigma], missing) else 0.0
 
     def supported(i, f, cand, e0, e_cand):
-        """The evidence rule. With missing inputs, the gain must also hold when they stand for the
-        mean shape instead of the additive prediction: an imputed shape fits its position better
-        than real data would, so moving it around must not be what makes a labelling look better."""
-        if not e0 - e_cand > margin or np.array_equal(cand, current[i]):
+        """The evidence rule: ``cand`` replaces identity i's current labelling when it lowers
+        E_C + evidence by more than ``margin``. The missing inputs' evidence is charged against the
+        input labels, not the current ones, so an identity whose missing inputs an early pass moved
+        (while others were still mislabelled) can move on or back without paying it again. A change
+        that moves missing inputs must also fit identity i's registered shapes better."""
+        if np.array_equal(cand, current[i]):
+            return False
+        if not (e0 + evidence(i, current[i])) - (e_cand + evidence(i, cand)) > margin:
             return False
         missing = ~has_data[i]
-        if not missing.any() or np.array_equal(missing[cand], missing[current[i]]):
+        if np.array_equal(missing[cand], missing[current[i]]):
             return True
-        if not e0 - e_cand > settings.missing_margin_factor * scale:
-            return False
+        if settings.stand_ins == "consistent":
+            # E_C barely tells a missing input from a registered one at a similar position (a
+            # stand-in fits wherever it goes, and a misplaced shape's error lies along the
+            # expression mode, which log-det charges little); least squares does
+            return f.residual(cand) < f.residual(current[i])
+        # additive stand-ins: the gain must also hold with the mean shape standing in
         zero = (np.zeros((d3, d2 * d3)), np.zeros((d3, d3)))
-        plain = IdentityEnergy(G4, current, i, settings.delta, missing, zero)
-        return plain(current[i]) - plain(cand) > settings.missing_margin_factor * scale
+        plain = IdentityEnergy(G4, current, i, delta, missing, zero)
+        return (plain(current[i]) + evidence(i, current[i])) - (plain(cand) + evidence(i, cand)) > margin
 
     rng = np.random.default_rng(seed)
     report = PassReport(perm.clone())
@@ -453,7 +694,9 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         evaluations += 4
     scale = float(np.median(moves))
     margin = settings.margin_factor * scale
+    missing_margin = settings.missing_margin_factor * scale
     report.tau0, report.margin, report.scale = tau0, margin, scale
+    report.missing_margin = missing_margin
     start = current.copy()
     stats: dict = {}
     # cheap sweeps first: each identity to its best assignment-problem labelling, repeated until no
@@ -478,6 +721,12 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             current[i] = best
         report.changes.append(IdentityChange(i, start[i].tolist(), current[i].tolist(), e0, e_best, margin,
                                              not np.array_equal(current[i], start[i]), n_eval))
+    if settings.group_moves:
+        current, report.group_moves, n_eval = group_moves(G4, current, has_data, delta, margin)
+        evaluations += n_eval
+        for change in report.changes:
+            change.after = current[change.identity].tolist()
+            change.accepted = change.after != change.before
     report.acceptance_rate = stats.get("accepted", 0) / max(stats.get("proposed", 0), 1)
     report.permutation = torch.from_numpy(current).to(perm.device)
     report.evaluations = evaluations

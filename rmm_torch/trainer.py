@@ -110,10 +110,11 @@ class RMMConfig:
         relabel_neighbours: ``current`` (paper Algorithm 2, default) or ``best`` (original tool).
         relabel_margin: evidence rule, the share of the data's label-error scale an identity's E_C
             gain must exceed before its labels change (0: any gain, as paper and original).
-        relabel_missing_margin: the same for a change that moves missing inputs to other positions
-            (see :class:`rmm_torch.relabel.RelabelSettings`).
+        relabel_missing_margin: the further share for a labelling that puts missing inputs at
+            other positions than the input labels (see :class:`rmm_torch.relabel.RelabelSettings`).
         relabel_min_identities: below this many identities no relabelling is attempted (warning).
         relabel_levels, relabel_candidates: N_t and N_s of threshold accepting.
+        relabel_stand_ins, relabel_relative_delta: see :class:`rmm_torch.relabel.RelabelSettings`.
         vertex_correspondence: optimise the vertex correspondence of the registered shapes
             (needs the database's texture coordinates; without them a warning and no step).
         w_reg_correspondence: w_R of E_R^0 in that step (original code 20, paper 0.5).
@@ -161,6 +162,8 @@ class RMMConfig:
     relabel_min_identities: int = RelabelSettings.min_identities
     relabel_levels: int = RelabelSettings.levels
     relabel_candidates: int = RelabelSettings.candidates
+    relabel_stand_ins: str = RelabelSettings.stand_ins
+    relabel_relative_delta: float = RelabelSettings.relative_delta
     vertex_correspondence: bool = False
     w_reg_correspondence: float = CorrespondenceSettings.w_reg
     correspondence_sub_runs: int = CorrespondenceSettings.sub_runs
@@ -207,7 +210,8 @@ class RMMConfig:
         return RelabelSettings(levels=self.relabel_levels, candidates=self.relabel_candidates,
                                neighbours=self.relabel_neighbours, margin_factor=self.relabel_margin,
                                missing_margin_factor=self.relabel_missing_margin,
-                               min_identities=self.relabel_min_identities, delta=self.delta)
+                               min_identities=self.relabel_min_identities, delta=self.delta,
+                               stand_ins=self.relabel_stand_ins, relative_delta=self.relabel_relative_delta)
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -383,7 +387,7 @@ class RMMTrainer:
             # the current estimate in the input labelling: relabelling re-indexes input slots
             gram = centred_gram(to_input_order(current, perm).reshape(d2, d3, -1).to(torch.float64))
             rep = relabel_pass(gram, perm, d2, d3, seed=cfg.seed * 1000003 + it, settings=settings,
-                               registered=db.registered)
+                               registered=db.registered, interaction_rank=self._interaction_rank(report))
             passes.append(rep)
             if rep.skipped:
                 log.warning("relabelling skipped for %s: %s", db.source, rep.skipped)
@@ -409,6 +413,16 @@ class RMMTrainer:
             perm, current_db = rep.permutation, candidate_db
             current = self._estimate_again(current_db, estimator, report)
         return current_db, current, perm, passes
+
+    def _interaction_rank(self, report: Optional[ValidationReport]) -> Tuple[int, int]:
+        """(r2, r3) of the completion's interaction term, which the relabelling's stand-ins for
+        missing inputs use ((0, 0): additive)."""
+        cfg = self.config
+        if cfg.completion == "interaction":
+            return tuple(int(r) for r in cfg.ranks[:2])
+        if report is not None and report.chosen.kind == "interaction":
+            return tuple(int(r) for r in report.chosen.ranks[:2])
+        return (0, 0)
 
     def _estimate_again(self, db: FaceDatabase, estimator: str, report: Optional[ValidationReport]) -> torch.Tensor:
         """The initial estimate of a relabelled database with the estimator chosen before."""

@@ -4,7 +4,8 @@ import torch
 
 from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer
 from rmm_torch.energies import compactness
-from rmm_torch.relabel import (IdentityEnergy, RelabelSettings, centred_gram, labelled_compactness, relabel_pass,
+from rmm_torch.relabel import (ConsistentIdentityEnergy, IdentityEnergy, RelabelSettings, centred_gram, group_moves,
+                               labelled_compactness, relabel_pass,
                                restored_fraction, virtual_shapes)
 from rmm_torch.scans import Scan
 from rmm_torch.synthetic import make_database
@@ -74,6 +75,53 @@ def test_missing_inputs_stand_for_their_positions_virtual_shape():
         assert abs(f(sigma) - full) <= 1e-9 * abs(full)
 
 
+def _compactness(shapes, delta=0.01):
+    """E_C of already centred shapes [d2, d3, d1] (no re-centring)."""
+    d2, d3, _ = shapes.shape
+    D2 = np.einsum("aek,bek->ab", shapes, shapes) / d3 + delta * np.eye(d2)
+    D3 = np.einsum("aek,afk->ef", shapes, shapes) / d2 + delta * np.eye(d3)
+    return np.linalg.slogdet(D2)[1] / d2 + np.linalg.slogdet(D3)[1] / d3
+
+
+@pytest.mark.parametrize("rank", [(0, 0), (2, 3), (3, 5)])
+def test_consistent_stand_ins_equal_an_explicit_refit_per_candidate(rank):
+    """Each candidate's stand-ins are the least-squares fit alpha + t_e + sum_s u_s Y_se to identity
+    i's registered inputs in that candidate's positions, computed here on coordinates."""
+    rng = np.random.default_rng(0)
+    d2, d3, d1 = 7, 6, 40
+    X = rng.normal(size=(d2, d3, d1)) + rng.normal(size=(d2, 1, d1)) + rng.normal(size=(1, d3, d1))
+    C = X - X.mean((0, 1))
+    G = C.reshape(d2 * d3, d1) @ C.reshape(d2 * d3, d1).T
+    perm = np.array([rng.permutation(d3) for _ in range(d2)])
+    i = 2
+    missing = np.zeros(d3, bool)
+    missing[[1, 4]] = True
+    f = ConsistentIdentityEnergy(G, perm, i, 0.01, missing, rank)
+    others = [a for a in range(d2) if a != i]
+    for _ in range(3):
+        sigma = rng.permutation(d3)
+        L = np.stack([C[a, sigma if a == i else perm[a]] for a in range(d2)])
+        t = L[others].mean(0)
+        R = L[others] - L[others].mean(1, keepdims=True)
+        R = R - R.mean(0, keepdims=True)
+        features = np.zeros((0, d3, d1))
+        if rank[0]:
+            P2 = np.linalg.eigh(np.einsum("aek,bek->ab", R, R))[1][:, ::-1][:, :rank[0]]
+            P3 = np.linalg.eigh(np.einsum("aek,afk->ef", R, R))[1][:, ::-1][:, :rank[1]]
+            features = np.einsum("as,ef,afk->sek", P2, P3 @ P3.T, R)
+        O = np.flatnonzero(~missing[sigma])
+        target = L[i, O] - t[O]
+        F = features[:, O].transpose(1, 2, 0)  # [|O|, d1, r2]
+        u = np.linalg.lstsq((F - F.mean(0)).reshape(-1, F.shape[2]), (target - target.mean(0)).reshape(-1),
+                            rcond=None)[0] if rank[0] else np.zeros(0)
+        alpha = (target - F @ u).mean(0)
+        residual = ((target - F @ u - alpha) ** 2).sum()
+        assert abs(f.residual(sigma) - residual) <= 1e-9 * residual
+        for e in np.flatnonzero(missing[sigma]):
+            L[i, e] = alpha + t[e] + np.einsum("s,sk->k", u, features[:, e])
+        assert abs(f(sigma) - _compactness(L)) <= 1e-10 * abs(_compactness(L))
+
+
 def test_planted_permutations_are_restored_and_correct_labels_kept():
     X = low_rank_tensor(d2=16, d3=6, seed=2)
     d2, d3, _ = X.shape
@@ -98,6 +146,24 @@ def test_planted_permutations_are_restored_and_correct_labels_kept():
     assert clean.changed == [] and torch.equal(clean.permutation, perm)
 
 
+def test_group_move_reunites_a_group_with_two_expressions_exchanged():
+    """A third of the identities agree on labels with expressions 1 and 3 exchanged: the group
+    move exchanges them in the whole group (and no one else); E_C drops."""
+    X = low_rank_tensor(d2=12, d3=5, seed=4)
+    d2, d3, _ = X.shape
+    G4 = centred_gram(X).numpy().reshape(d2, d3, d2, d3)
+    perm = np.tile(np.arange(d3), (d2, 1))
+    group = [2, 5, 7, 10]
+    perm[np.ix_(group, [1, 3])] = perm[np.ix_(group, [3, 1])]
+    found, moves, _ = group_moves(G4, perm, np.ones((d2, d3), bool), 0.01, 0.0)
+    assert moves and moves[0][:2] == (1, 3) and moves[0][2] == group
+    assert restored_fraction(torch.from_numpy(found), torch.arange(d3).repeat(d2, 1)) == 1.0
+    assert labelled_compactness(torch.from_numpy(G4.reshape(d2 * d3, -1)), torch.from_numpy(found), d2, d3) < \
+        labelled_compactness(torch.from_numpy(G4.reshape(d2 * d3, -1)), torch.from_numpy(perm), d2, d3)
+    # a consistent labelling has no group move to make
+    assert group_moves(G4, np.tile(np.arange(d3), (d2, 1)), np.ones((d2, d3), bool), 0.01, 0.0)[1] == []
+
+
 def test_trainer_relabels_builtin_faces_with_missing_shapes_and_is_deterministic():
     syn = make_database(None, 30, 6, missing_rate=0.1, permuted_rate=0.5, seed=4, performance_noise=0.25)
     cfg = RMMConfig(relabel=True, seed=2)
@@ -112,8 +178,10 @@ def test_trainer_relabels_builtin_faces_with_missing_shapes_and_is_deterministic
     assert r1.relabelling and r1.relabelling[0].changed
 
 
-def test_correctly_labelled_database_comes_back_unchanged():
-    syn = make_database(None, 12, 5, missing_rate=0.1, seed=5, performance_noise=0.25)
+@pytest.mark.parametrize("seed", [5, 7, 8])
+def test_correctly_labelled_database_comes_back_unchanged(seed):
+    """Seeds 7 and 8 are databases where E_C with stand-ins alone would move a missing input."""
+    syn = make_database(None, 12, 5, missing_rate=0.1, seed=seed, performance_noise=0.25)
     r = RMMTrainer(RMMConfig(relabel=True)).fit(syn.database)
     assert torch.equal(r.permutation, torch.arange(5).repeat(12, 1))
     assert all(not rep.changed for rep in r.relabelling)
@@ -144,7 +212,17 @@ def test_relabelled_database_moves_names_masks_and_scans():
         db.relabelled(torch.zeros(5, 4, dtype=torch.long))
 
 
+def test_additive_stand_ins_leave_a_correct_database_unchanged():
+    syn = make_database(None, 12, 5, missing_rate=0.1, seed=5, performance_noise=0.25)
+    r = RMMTrainer(RMMConfig(relabel=True, relabel_stand_ins="additive", relabel_missing_margin=0.5)).fit(syn.database)
+    assert torch.equal(r.permutation, torch.arange(5).repeat(12, 1))
+
+
 def test_bad_relabel_settings():
+    with pytest.raises(ValueError, match="stand_ins"):
+        RelabelSettings(stand_ins="mean").validate()
+    with pytest.raises(ValueError):
+        RMMConfig(relabel_stand_ins="mean").validate()
     with pytest.raises(ValueError):
         RelabelSettings(margin_factor=-1).validate()
     with pytest.raises(ValueError):

@@ -79,7 +79,8 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
             for (i, e) in sorted(result.transforms)}
     if result.relabelling:
         metrics["relabelling"] = [{
-            "skipped": rep.skipped, "margin": rep.margin, "candidates": rep.evaluations, "seconds": rep.seconds,
+            "skipped": rep.skipped, "margin": rep.margin, "missing_margin": rep.missing_margin,
+            "candidates": rep.evaluations, "seconds": rep.seconds,
             "changed": {db.identity_name(c.identity): {
                 "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
             for rep in result.relabelling]
