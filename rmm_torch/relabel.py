@@ -305,8 +305,9 @@ class ConsistentIdentityEnergy(IdentityEnergy):
     identity x expression interaction of :mod:`rmm_torch.completion`; alpha (a shape) and u [r2]
     are the least-squares fit to identity i's registered inputs at the positions the candidate
     gives them. ``rank[0] = 0`` is the additive prediction alpha + t_e. Every quantity is a linear
-    combination of shapes, so all of it runs on Gram entries: set-up O((r2 d3)^2 N + N^2), one
-    candidate O(r2^2 d3^2 + (r2 d3)^2 + n_missing r2 d3 N) on top of the base energy.
+    combination of shapes, so all of it runs on Gram entries over the basis [inputs; t; Y] of
+    K = (2 + r2) d3 vectors: set-up O(K N^2), one candidate O(r2 d3 K + n_missing K N) on top of
+    the base energy (130-160 us at 30x17, r2 = 4, against about 20 us).
 
     Args: as :class:`IdentityEnergy`, with ``gram`` [N, N] the centred Gram in input-slot order
     and ``rank`` (r2, r3) the interaction ranks (clipped to d2 - 2, d3 - 1).
@@ -354,10 +355,10 @@ class ConsistentIdentityEnergy(IdentityEnergy):
         # targets x_(i, sigma[e]) - t_e are unit vectors in these coordinates, so every inner
         # product below is a gather from Q
         alpha = np.zeros(K)
-        alpha[sigma[O]] += 1.0 / n
-        alpha[d3 + O] -= 1.0 / n
-        u = np.zeros(0)
-        if r2 > 0:
+        alpha[sigma[O]] += 1.0 / max(n, 1)
+        alpha[d3 + O] -= 1.0 / max(n, 1)
+        u = np.zeros(r2)
+        if r2 > 0 and n > 1:  # with one registered input only alpha is identifiable
             idx = 2 * d3 + np.arange(r2)[:, None] * d3 + O[None, :]  # Y_se at the registered positions
             QY = self.Q[idx]  # [r2, n, K]
             QY -= QY.mean(1, keepdims=True)  # centred over the positions: sum_e QY[s, e] = 0
