@@ -73,7 +73,8 @@ class RelabelSettings:
             for each candidate, :class:`ConsistentIdentityEnergy`, and a change moving missing inputs
             must also lower the registered shapes' residual) or ``additive`` (the additive
             prediction fitted once to the current labels, :func:`virtual_shapes`, and such a change
-            must also gain with the mean shape standing in; the behaviour before 2026-12-15).
+            must also gain with the mean shape standing in; with ``missing_margin_factor=0.5``,
+            the behaviour before 2026-12-15).
         group_moves: end each pass with :func:`group_moves` (two positions exchanged in a whole
             group of identities at once).
         sweeps: at most this many sweeps of assignment-problem moves (:func:`assignment_candidates`)
