@@ -81,9 +81,9 @@ class RelabelSettings:
             before the threshold-accepting search, until no identity moves.
         delta: delta_2 = delta_3 of E_C.
         relative_delta: added to ``delta`` as a share of the mean squared norm of the centred
-            shapes (the mean eigenvalue of D2 and of D3). With coordinates in mm that mean is about
-            1e5, so ``delta`` = 0.01 alone leaves the log-determinants to the smallest eigenvalues,
-            which are performance noise; a floor at 0.1% of the mean (the default) makes E_C prefer
+            shapes (the mean eigenvalue of D2 and of D3). With coordinates in mm that mean is
+            2-3e5 on the Surrey-model sets, so ``delta`` = 0.01 alone leaves the log-determinants
+            to the smallest eigenvalues, which are performance noise; a floor at 0.1% of the mean (the default) makes E_C prefer
             the true labels where the noise alone decided before (Surrey-model 30x17 at 100%
             permuted: 0.90 restored with 0, 1.00 with 1e-3; see the README). 0 is the original.
     """
@@ -263,6 +263,11 @@ class IdentityEnergy:
             logdet2 = _logdet(D2)
         return logdet2 / self.d2 + _logdet(self.D3_rest + self.own[np.ix_(k, k)] / self.d2) / self.d3
 
+    def matching_cost_at(self, sigma: np.ndarray) -> np.ndarray:
+        """:meth:`matching_cost` for a search starting at ``sigma`` (the stand-ins here do not
+        depend on it)."""
+        return self.matching_cost()
+
     def matching_cost(self) -> np.ndarray:
         """[d3, d3] cost of placing input u at position e: minus the correlation of that shape with
         the other identities' shapes at e (a missing input: the position's virtual shape)."""
@@ -308,7 +313,8 @@ class ConsistentIdentityEnergy(IdentityEnergy):
     gives them. ``rank[0] = 0`` is the additive prediction alpha + t_e. Every quantity is a linear
     combination of shapes, so all of it runs on Gram entries over the basis [inputs; t; Y] of
     K = (2 + r2) d3 vectors: set-up O(K N^2), one candidate O(r2 d3 K + n_missing K N) on top of
-    the base energy (130-160 us at 30x17, r2 = 4, against about 20 us).
+    the base energy (127-168 us at 50x7 and 30x17 with r2 = 4 and 2 missing inputs over three
+    runs, 5-7x the base energy alone).
 
     Args: as :class:`IdentityEnergy`, with ``gram`` [N, N] the centred Gram in input-slot order
     and ``rank`` (r2, r3) the interaction ranks (clipped to d2 - 2, d3 - 1).
@@ -347,9 +353,9 @@ class ConsistentIdentityEnergy(IdentityEnergy):
         self.labelled = (np.arange(d2)[:, None] * d3 + perm).reshape(-1)  # input slot of every position
         self.registered = ~self.missing
 
-    def stand_ins(self, sigma: np.ndarray, positions: np.ndarray):
-        """Coefficients [len(positions), K] over [inputs; t; Y] of the shapes predicted at
-        ``positions`` when identity i is labelled ``sigma``."""
+    def _fit(self, sigma: np.ndarray):
+        """The least-squares fit to identity i's registered inputs in labelling ``sigma``: (their
+        positions O, alpha as coefficients [K] over [inputs; t; Y], u [r2])."""
         d3, r2, K = self.d3, self.r2, self.Q.shape[0]
         O = np.flatnonzero(self.registered[sigma])
         n = len(O)
@@ -369,7 +375,13 @@ class ConsistentIdentityEnergy(IdentityEnergy):
             A += 1e-12 * np.trace(A) * np.eye(r2)
             u = np.linalg.solve(A, b)
             alpha[idx] -= u[:, None] / n
-        self._fit = (O, alpha, u)
+        return O, alpha, u
+
+    def stand_ins(self, sigma: np.ndarray, positions: np.ndarray):
+        """Coefficients [len(positions), K] over [inputs; t; Y] of the shapes predicted at
+        ``positions`` when identity i is labelled ``sigma``."""
+        d3, r2 = self.d3, self.r2
+        _, alpha, u = self._fit(sigma)
         out = np.tile(alpha, (len(positions), 1))
         rows = np.arange(len(positions))
         out[rows, d3 + positions] += 1.0
@@ -380,8 +392,7 @@ class ConsistentIdentityEnergy(IdentityEnergy):
     def residual(self, sigma: np.ndarray) -> float:
         """Sum of squared residuals of identity i's registered inputs, in the positions ``sigma``
         gives them, about the prediction fitted to them (the least-squares fit behind the stand-ins)."""
-        self.stand_ins(sigma, np.zeros(0, dtype=np.int64))
-        O, alpha, u = self._fit
+        O, alpha, u = self._fit(sigma)
         d3 = self.d3
         R = np.tile(-alpha, (len(O), 1))
         rows = np.arange(len(O))
@@ -409,7 +420,8 @@ class ConsistentIdentityEnergy(IdentityEnergy):
         return super().__call__(sigma)
 
     def matching_cost_at(self, sigma: np.ndarray) -> np.ndarray:
-        """:meth:`matching_cost` with every position's stand-in fitted to labelling ``sigma``."""
+        """:meth:`matching_cost` with every position's stand-in fitted to labelling ``sigma``
+        (of the identity's registered inputs in those positions)."""
         self._set_virtual(sigma, np.arange(self.d3))
         return self.matching_cost()
 
@@ -432,8 +444,7 @@ def assignment_candidates(energy: IdentityEnergy, start: np.ndarray, steps: int 
         return out
 
     best, e_best, evaluations = start.copy(), energy(start), 1
-    cost = energy.matching_cost_at(start) if hasattr(energy, "matching_cost_at") else energy.matching_cost()
-    cand = solve(cost)
+    cand = solve(energy.matching_cost_at(start))
     if not np.array_equal(cand, best):
         e = energy(cand)
         evaluations += 1
@@ -529,7 +540,7 @@ def group_moves(G4: np.ndarray, perm: np.ndarray, registered: np.ndarray, delta:
                 pairs: int = 5, sweeps: int = 5, rounds: int = 3):
     """Exchange two positions a, b in a whole group of identities at once: the move that reunites
     a group agreeing on a different global labelling from the rest (e.g. after a search from
-    100% permuted labels, 9 of 30 identities with two similar expressions exchanged), which no
+    100% permuted labels, 18 of 50 identities with two expressions exchanged), which no
     single-identity move makes, because each member alone fits its own group better.
 
     The ``pairs`` pairs (a, b) that are cheapest to exchange (lowest median single-identity cost)
