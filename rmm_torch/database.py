@@ -331,3 +331,8 @@ def _pattern(names: Sequence[str]) -> str:
         suffix = ""
     return f"{prefix}*{suffix}" if prefix or suffix else ", ".join(stems)
 
+
+def to_input_order(shapes: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """[d2, d3, ...] tensor in a labelling -> the input labelling: slot (i, perm[i, e]) = shapes[i, e]."""
+    index = perm.reshape(perm.shape + (1,) * (shapes.dim() - 2)).expand_as(shapes)
+    return torch.empty_like(shapes).scatter_(1, index, shapes)

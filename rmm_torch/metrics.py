@@ -11,7 +11,7 @@ per-sample or per-fold geometry is built (the cost is O(d1 N^2) once plus small 
 """
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import torch
 
@@ -214,3 +214,22 @@ def valid_region_errors(estimate: torch.Tensor, truth: torch.Tensor,
     d2, d3, n, _ = truth.shape
     slots, mask = valid_region_mask(valid, d2, d3, n)
     return completion_errors(estimate, truth, slots, mask)
+
+
+def restored_fraction(found: torch.Tensor, true_permutation: torch.Tensor,
+                      registered: Optional[torch.Tensor] = None) -> float:
+    """Share of identities whose labelling is exactly right, up to one global relabelling.
+
+    ``true_permutation[i, u]``: the true expression of input slot (i, u); ``found[i, e]``: the input
+    expression placed at position e; ``registered`` bool [d2, d3] (input order, optional): only
+    these inputs are judged, since a missing input has no data that could tell its label (it
+    takes whichever position is left). Position e of identity i holds true expression
+    t[i, e] = true_permutation[i, found[i, e]]; an identity is restored when t[i] agrees with the
+    most common full row (the global relabelling) on its judged positions.
+    """
+    t = torch.gather(true_permutation, 1, found)
+    judged = torch.ones_like(t, dtype=torch.bool) if registered is None else torch.gather(registered, 1, found)
+    full = judged.all(1)
+    rows, counts = torch.unique(t[full] if full.any() else t, dim=0, return_counts=True)
+    reference = rows[counts.argmax()]
+    return float(((t == reference) | ~judged).all(1).double().mean())

@@ -1,0 +1,283 @@
+"""One relabelling pass and its evidence rules. Semantic correspondence: threshold-accepting relabelling of each identity's expressions (paper
+Algorithm 2, rmm-spec section 7), evaluated on the Gram matrix of the centred shapes.
+
+A labelling ``perm`` [d2, d3] says which of identity i's input expressions sits at tensor position
+e: position (i, e) holds input slot (i, perm[i, e]). Relabelling moves no geometry, so with the
+Gram matrix G of the centred shapes (in input-slot order) the mode covariances of any labelling are
+
+    D2[a, b] = (1/d3) sum_e G[(a, perm[a, e]), (b, perm[b, e])],
+    D3[e, f] = (1/d2) sum_a G[(a, perm[a, e]), (a, perm[a, f])].
+
+Changing identity i's labelling changes only row/column i of D2 (its diagonal is invariant) and
+identity i's own term of D3, so one candidate costs O(d2 d3 + d2^2 + d3^3): a determinant-lemma
+update of D2 and a [d3, d3] Cholesky factorisation (:class:`IdentityEnergy`), instead of the
+original's O(d1 N (d2 + d3)).
+
+The search runs in numpy: a candidate touches only matrices of size d2 and d3, where numpy's
+per-call overhead (about 1 us) is several times lower than torch's, and candidates are evaluated
+one after another.
+
+**Evidence rule** (not in the paper or the original): an identity's labelling is changed only when
+the E_C gain of the best permutation found exceeds ``margin`` = ``margin_factor`` x the median
+|E_C change| that a random neighbour move causes on the identities' current labellings, a scale
+measured on the data in every pass. A mislabelled identity gains about what a label error costs a
+correct one; a correct identity gains nothing or, on small noisy databases, a fraction of it. With
+too few identities to estimate that scale (``min_identities``) the pass changes nothing and says so.
+
+**Missing inputs** have no data that could tell their label. By default
+(:class:`ConsistentIdentityEnergy`) each candidate's missing inputs stand for the shapes predicted
+from the identity's registered inputs *in that candidate's positions* (the completion's additive +
+interaction model, the other identities held fixed), so the stand-ins never carry the old labels. A
+change that puts missing inputs at other positions than the input labels do needs a further
+``missing_margin_factor`` of the scale (charged against the input labels, so an identity moved by an
+early pass can move on or back without paying it twice), and it must also lower the least-squares
+residual of the identity's registered shapes about that prediction: E_C alone barely tells a missing
+input from a registered one at a similar position, because a misplaced shape's error lies along the
+expression mode, which the log-determinant charges little.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+import numpy as np
+import torch
+
+from .energy import ConsistentIdentityEnergy, IdentityEnergy, virtual_shapes
+from .search import neighbour, assignment_candidates, group_moves, threshold_accepting
+
+log = logging.getLogger(__name__)
+
+NEIGHBOURS = ("current", "best")
+STAND_INS = ("consistent", "additive")
+
+
+@dataclass
+class RelabelSettings:
+    """Threshold accepting and evidence rule (defaults: the original tool's schedule).
+
+    Attributes:
+        levels: N_t threshold levels, tau_t = tau_0 / 2^t.
+        candidates: N_s, the cap on candidates per level (level t tries min(20 * 2^t, N_s)).
+        patience: a level ends after more than this many consecutive rejections.
+        neighbours: ``current`` (paper Algorithm 2: a neighbour of the last accepted labelling; the
+            default, because it lets an accepted uphill move lead somewhere) or ``best`` (the
+            original tool: always a neighbour of the best labelling, a random local search).
+        margin_factor: evidence rule, see the module docstring (0 accepts any improvement).
+        min_identities: fewest identities for which relabelling is attempted.
+        missing_margin_factor: the further margin (same scale) for a labelling that puts missing
+            inputs at other positions than the input labels (see the module docstring).
+        stand_ins: what a missing input stands for: ``consistent`` (default: the prediction refitted
+            for each candidate, :class:`ConsistentIdentityEnergy`, and a change moving missing inputs
+            must also lower the registered shapes' residual) or ``additive`` (the additive
+            prediction fitted once to the current labels, :func:`virtual_shapes`, and such a change
+            must also gain with the mean shape standing in; with ``missing_margin_factor=0.5``,
+            the behaviour before 2026-12-15).
+        group_moves: end each pass with :func:`group_moves` (two positions exchanged in a whole
+            group of identities at once).
+        sweeps: at most this many sweeps of assignment-problem moves (:func:`assignment_candidates`)
+            before the threshold-accepting search, until no identity moves.
+        delta: delta_2 = delta_3 of E_C.
+        relative_delta: added to ``delta`` as a share of the mean squared norm of the centred
+            shapes (the mean eigenvalue of D2 and of D3). With coordinates in mm that mean is
+            2-3e5 on the Surrey-model sets, so ``delta`` = 0.01 alone leaves the log-determinants
+            to the smallest eigenvalues, which are performance noise; a floor at 0.1% of the mean (the default) makes E_C prefer
+            the true labels where the noise alone decided before (Surrey-model 30x17 at 100%
+            permuted: 0.90 restored with 0, 1.00 with 1e-3; see the README). 0 is the original.
+    """
+
+    levels: int = 10
+    candidates: int = 200
+    patience: int = 50
+    neighbours: str = "current"
+    margin_factor: float = 0.01
+    min_identities: int = 5
+    missing_margin_factor: float = 0.1
+    sweeps: int = 10
+    delta: float = 0.01
+    relative_delta: float = 1e-3
+    stand_ins: str = "consistent"
+    group_moves: bool = True
+
+    def validate(self) -> None:
+        if self.neighbours not in NEIGHBOURS:
+            raise ValueError(f"relabel neighbours must be one of {NEIGHBOURS}, got '{self.neighbours}'")
+        if self.levels < 1 or self.candidates < 1 or self.patience < 0:
+            raise ValueError("relabel levels and candidates must be >= 1 and patience >= 0")
+        if self.stand_ins not in STAND_INS:
+            raise ValueError(f"relabel stand_ins must be one of {STAND_INS}, got '{self.stand_ins}'")
+        if self.margin_factor < 0:
+            raise ValueError(f"relabel margin_factor must be >= 0, got {self.margin_factor}")
+
+
+@dataclass
+class IdentityChange:
+    """What one pass did to one identity: ``before``/``after`` input expression per position,
+    E_C before and after (``gain`` = before - after), and whether it cleared ``margin``."""
+
+    identity: int
+    before: List[int]
+    after: List[int]
+    energy_before: float
+    energy_found: float
+    margin: float
+    accepted: bool
+    evaluations: int
+
+    @property
+    def gain(self) -> float:
+        return self.energy_before - self.energy_found
+
+
+@dataclass
+class PassReport:
+    """One relabelling pass: the labelling after it, per-identity records, cost figures."""
+
+    permutation: torch.Tensor  # long [d2, d3]
+    changes: List[IdentityChange] = field(default_factory=list)
+    tau0: float = 0.0
+    margin: float = 0.0
+    missing_margin: float = 0.0
+    scale: float = 0.0  # median |dE| of one random neighbour move: the data's scale of a label error
+    evaluations: int = 0
+    seconds: float = 0.0
+    skipped: str = ""
+    acceptance_rate: float = 0.0  # threshold accepting: accepted / proposed moves
+    group_moves: list = field(default_factory=list)  # (position a, position b, identities moved)
+
+    @property
+    def changed(self) -> List[int]:
+        return [c.identity for c in self.changes if c.accepted]
+
+    @property
+    def seconds_per_candidate(self) -> float:
+        return self.seconds / max(self.evaluations, 1)
+
+
+def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed: int,
+                 settings: Optional[RelabelSettings] = None,
+                 registered: Optional[torch.Tensor] = None, interaction_rank=(0, 0)) -> PassReport:
+    """One pass over all identities in a fresh seeded random order (each sees the labelling as
+    updated by those before it).
+
+    Args:
+        gram: centred Gram matrix [N, N] of the complete current tensor, input-slot order.
+        perm: current labelling long [d2, d3].
+        registered: bool [d2, d3] in input order (None: all); the other inputs' shapes are
+            estimates, which the energies replace by stand-ins (see ``RelabelSettings.stand_ins``).
+        interaction_rank: (r2, r3) of the completion's interaction term, used by the consistent
+            stand-ins ((0, 0): additive).
+    Returns a :class:`PassReport`; ``permutation`` is the new labelling.
+    """
+    settings = settings or RelabelSettings()
+    settings.validate()
+    t0 = time.perf_counter()
+    G = gram.detach().cpu().double().numpy()
+    G4 = G.reshape(d2, d3, d2, d3)
+    delta = settings.delta + settings.relative_delta * float(np.trace(G)) / (d2 * d3)
+    current = perm.cpu().numpy().astype(np.int64).copy()
+    has_data = np.ones((d2, d3), bool) if registered is None else registered.cpu().numpy().astype(bool)
+
+    def energy(i):
+        missing = ~has_data[i]
+        if not missing.any():
+            return IdentityEnergy(G4, current, i, delta)
+        if settings.stand_ins == "consistent":
+            return ConsistentIdentityEnergy(G, current, i, delta, missing, interaction_rank)
+        return IdentityEnergy(G4, current, i, delta, missing, virtual_shapes(G, current, has_data, i))
+
+    def evidence(i, sigma):
+        """The extra E_C gain labelling ``sigma`` of identity i must show for putting missing
+        inputs at other positions than the input labels do: ``missing_margin`` or nothing."""
+        missing = ~has_data[i]
+        return missing_margin if missing.any() and not np.array_equal(missing[sigma], missing) else 0.0
+
+    def supported(i, f, cand, e0, e_cand):
+        """The evidence rule: ``cand`` replaces identity i's current labelling when it lowers
+        E_C + evidence by more than ``margin``. The missing inputs' evidence is charged against the
+        input labels, not the current ones, so an identity whose missing inputs an early pass moved
+        (while others were still mislabelled) can move on or back without paying it again. A change
+        that moves missing inputs must also fit identity i's registered shapes better."""
+        if np.array_equal(cand, current[i]):
+            return False
+        if not (e0 + evidence(i, current[i])) - (e_cand + evidence(i, cand)) > margin:
+            return False
+        missing = ~has_data[i]
+        if np.array_equal(missing[cand], missing[current[i]]):
+            return True
+        if settings.stand_ins == "consistent":
+            # E_C barely tells a missing input from a registered one at a similar position (a
+            # stand-in fits wherever it goes, and a misplaced shape's error lies along the
+            # expression mode, which log-det charges little); least squares does
+            return f.residual(cand) < f.residual(current[i])
+        # additive stand-ins: the gain must also hold with the mean shape standing in
+        zero = (np.zeros((d3, d2 * d3)), np.zeros((d3, d3)))
+        plain = IdentityEnergy(G4, current, i, delta, missing, zero)
+        return (plain(current[i]) + evidence(i, current[i])) - (plain(cand) + evidence(i, cand)) > margin
+
+    rng = np.random.default_rng(seed)
+    report = PassReport(perm.clone())
+    if d3 < 2:
+        report.skipped = "a single expression has nothing to relabel"
+        return report
+    if d2 < settings.min_identities:
+        report.skipped = (f"{d2} identities are too few to tell a label error from sampling noise "
+                          f"(relabelling needs at least {settings.min_identities})")
+        return report
+    swaps = max(1, int(math.floor(0.1 * d3 + 0.5)))
+    # tau_0 as the original: half the sum of |dE| under full random permutations of ~10% of identities
+    tau_ids = rng.choice(d2, size=min(max(int(math.floor(0.1 * d2 + 0.5)), 1), d2), replace=False)
+    tau0, evaluations, moves = 0.0, 0, []
+    for i in range(d2):
+        f = energy(i)
+        e0 = f(current[i])
+        if i in tau_ids:
+            tau0 += 0.5 * abs(f(rng.permutation(current[i])) - e0)
+            evaluations += 1
+        # the data's scale of one label error: |dE| of random neighbour moves on every identity
+        for _ in range(3):
+            moves.append(abs(f(neighbour(current[i], swaps, rng)) - e0))
+        evaluations += 4
+    scale = float(np.median(moves))
+    margin = settings.margin_factor * scale
+    missing_margin = settings.missing_margin_factor * scale
+    report.tau0, report.margin, report.scale = tau0, margin, scale
+    report.missing_margin = missing_margin
+    start = current.copy()
+    stats: dict = {}
+    # cheap sweeps first: each identity to its best assignment-problem labelling, repeated until no
+    # identity moves, so that mislabelled identities agree on a consensus before the slow search
+    for _ in range(settings.sweeps):
+        moved = False
+        for i in rng.permutation(d2).tolist():
+            f = energy(i)
+            e0 = f(current[i])
+            cand, e_cand, n_eval = assignment_candidates(f, current[i])
+            evaluations += n_eval + 1
+            if supported(i, f, cand, e0, e_cand):
+                current[i], moved = cand, True
+        if not moved:
+            break
+    for i in rng.permutation(d2).tolist():
+        f = energy(i)
+        best, e0, e_best, n_eval = threshold_accepting(f, current[i], tau0, rng, settings, stats)
+        evaluations += n_eval
+        accepted = supported(i, f, best, e0, e_best)
+        if accepted:
+            current[i] = best
+        report.changes.append(IdentityChange(i, start[i].tolist(), current[i].tolist(), e0, e_best, margin,
+                                             not np.array_equal(current[i], start[i]), n_eval))
+    if settings.group_moves:
+        current, report.group_moves, n_eval = group_moves(G4, current, has_data, delta, margin)
+        evaluations += n_eval
+        for change in report.changes:
+            change.after = current[change.identity].tolist()
+            change.accepted = change.after != change.before
+    report.acceptance_rate = stats.get("accepted", 0) / max(stats.get("proposed", 0), 1)
+    report.permutation = torch.from_numpy(current).to(perm.device)
+    report.evaluations = evaluations
+    report.seconds = time.perf_counter() - t0
+    return report
