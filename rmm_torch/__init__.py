@@ -2,8 +2,10 @@
 from .database import LANDMARK_NAMES, FaceDatabase, Scan
 from .errors import DataError
 from .model import MultilinearModel
-from .trainer import RMMConfig, RMMResult, RMMTrainer
+from .config import RMMConfig
+from .logger import RunLogger, TensorBoardLogger
+from .trainer import RMMResult, RMMTrainer
 
 __all__ = ["FaceDatabase", "Scan", "DataError", "MultilinearModel", "LANDMARK_NAMES", "RMMConfig", "RMMResult",
-           "RMMTrainer"]
+           "RMMTrainer", "RunLogger", "TensorBoardLogger"]
 __version__ = "0.1.0"

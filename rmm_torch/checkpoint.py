@@ -2,11 +2,11 @@
 resume a killed run with exactly the result of an uninterrupted one.
 
 A checkpoint holds only tensors, numbers and strings (``torch.load(weights_only=True)`` reads it):
-the Gram cache of the current tensor (X, G, A, B, S, R, bit-for-bit, so the resumed run does not
-re-accumulate them differently), the unknown shapes, the corrupt slots' transforms, with vertex
-correspondence the registered shapes and each one's parameters, pose and spline expansion, the state of the
-shape-order generator, the per-iteration history, plus the settings and a fingerprint of the
-database, which must match on resume.
+the shape-wise pass's ``state_dict`` (:class:`rmm_torch.stages.shapewise.ShapeWisePass`: the Gram
+cache's inner products bit for bit, so the resumed run does not re-accumulate them differently, the
+data tensor, the corrupt slots' transforms, with vertex correspondence each registered shape's
+parameters, pose and spline expansion, the shape-order generator, the history),
+plus the settings and a fingerprint of the database, which must match on resume.
 """
 from __future__ import annotations
 
@@ -14,16 +14,15 @@ import dataclasses
 import hashlib
 import io
 from pathlib import Path
-from typing import Optional
 
 import torch
 
 from .errors import DataError
 from .io.atomic import atomic_write_bytes
 
-FORMAT_VERSION = 1
-#: settings that may differ between the killed run and its resumption
-RESUMABLE = ("log_dir", "checkpoint", "outer_iterations", "device", "lbfgs_impl")  # lbfgs_impl: the same iteration
+FORMAT_VERSION = 2
+#: settings (dotted paths of RMMConfig) that may differ between the killed run and its resumption
+RESUMABLE = ("outer_iterations", "device", "runtime.checkpoint", "runtime.threads")
 
 
 def database_fingerprint(db) -> str:
@@ -43,8 +42,19 @@ def database_fingerprint(db) -> str:
     return h.hexdigest()
 
 
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
 def settings_of(config) -> dict:
-    return {k: v for k, v in dataclasses.asdict(config).items() if k not in RESUMABLE}
+    """The settings that must match on resume, as {dotted path: value}."""
+    return {k: v for k, v in _flat(dataclasses.asdict(config)).items() if k not in RESUMABLE}
 
 
 def save(path, state: dict) -> None:
@@ -73,20 +83,3 @@ def load(path, config, fingerprint: str, source: str) -> dict:
     if diff:
         raise DataError(f"{path}: the checkpoint was written with other settings ({', '.join(diff)})")
     return state
-
-
-def transforms_to_state(scans: dict) -> dict:
-    return {f"{i},{e}": {"s": float(t.s), "R": t.R, "t": t.t} for (i, e), (_, t) in scans.items()}
-
-
-def transforms_from_state(saved: dict, scans: dict) -> None:
-    from .scans import Similarity
-
-    for key, val in saved.items():
-        i, e = (int(v) for v in key.split(","))
-        if (i, e) in scans:
-            scans[(i, e)][1] = Similarity(val["s"], val["R"], val["t"])
-
-
-def resume_point(state: Optional[dict]) -> int:
-    return 0 if state is None else int(state["iteration"])

@@ -29,7 +29,7 @@ Cost (n vertices, K near control points):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import List, Optional, Tuple
 
 import numpy as np
@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 
 from .energies import boundary_edges
 from .errors import DataError
-from .lbfgs import IMPLEMENTATIONS, minimise
+from .optim import FunctionTerm, LBFGSSettings, lbfgs_minimise
 from .scans import fit_similarity
 
 #: kernel cut-off: phi(r) = 0 for r < 1e-6 (as the original)
@@ -350,22 +350,23 @@ class CorrespondenceSettings:
     sub_runs: int = 5
     sub_run_evals: int = 10
     neighbours: int = 16
-    domain: Tuple[float, float] = (-0.2, 1.2)
+    domain: List[float] = field(default_factory=lambda: [-0.2, 1.2])
     outer_slack: float = 0.1
     max_offset: float = 1.0
     history: int = 5
-    lbfgs: str = "lean"
     trust_mm: float = 0.1
     reference: str = "input"
 
     def validate(self) -> None:
         if self.sub_runs < 1 or self.sub_run_evals < 1 or self.neighbours < 3:
             raise ValueError("correspondence sub_runs and sub_run_evals must be >= 1, neighbours >= 3")
-        if self.lbfgs not in IMPLEMENTATIONS:
-            raise ValueError(f"L-BFGS implementation must be one of {IMPLEMENTATIONS}, got '{self.lbfgs}'")
+        if self.history < 1:
+            raise ValueError(f"correspondence history must be >= 1, got {self.history}")
+        if self.w_reg < 0 or self.trust_mm <= 0:
+            raise ValueError("correspondence w_reg must be >= 0 and trust_mm > 0")
         if self.reference not in ("input", "none"):
             raise ValueError(f"correspondence reference must be 'input' or 'none', got '{self.reference}'")
-        if not self.domain[0] < 0.0 < 1.0 < self.domain[1]:
+        if len(self.domain) != 2 or not self.domain[0] < 0.0 < 1.0 < self.domain[1]:
             raise ValueError(f"correspondence domain must contain [0, 1], got {self.domain}")
 
 
@@ -463,6 +464,7 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
         if state.reference_laplacian is not None:  # the reference turns with the shape
             target[0] = state.reference_laplacian @ state.R.T
 
+    term, lbfgs = FunctionTerm(energy), LBFGSSettings(cfg.sub_run_evals, cfg.history)
     set_target()
     before = energy(state.z, False)[0]
     current = before
@@ -472,8 +474,9 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
         if energy_scale:
             initial = energy(state.z)
             scale = float(initial[1].abs().max().clamp_min(1e-300))
-        best_z, _ = minimise(energy, state.z, cfg.sub_run_evals, cfg.history, scale, initial, best_value=current,
-                             implementation=cfg.lbfgs)
+        z = state.z.clone()
+        lbfgs_minimise(term, z, lbfgs, scale, initial, best_value=current)
+        best_z = z.detach()
         # the sub-run saw the local model; re-expand at its result and check with the exact geometry
         previous = state.local.state_dict()
         state.local.recentre(control + param(best_z), problem.trust)

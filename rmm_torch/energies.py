@@ -49,49 +49,66 @@ def compactness(data: torch.Tensor, delta2: float = DELTA, delta3: float = DELTA
 
 
 class GramCache:
-    """Inner products of the current shapes, kept up to date shape by shape.
+    """Inner products of the current shapes, kept up to date shape by shape, over shared storage.
 
-    Holds X [N, d1] (shapes minus a fixed reference, slot k = i*d3 + e), the Gram matrix
-    G = X X^T [N, N], identity sums A [d2, d1], expression sums B [d3, d1], the total S [d1] and
-    R = X S [N] (the Gram row sums). Subtracting a fixed reference (the initial mean) changes no
-    covariance but avoids the cancellation of raw inner products (|x|^2 ~ 1e8 mm^2 against
-    covariances ~ 1e4). Updating one shape costs one pass over X, O(d1 N).
+    ``values`` [N, d1] is the data tensor itself ([d2, d3, d1] viewed flat, slot k = i*d3 + e): a
+    contiguous ``data`` is not copied, so a :class:`rmm_torch.stages.shapewise.DataTensor` and its
+    cache hold one tensor between them. Kept from it: the fixed ``reference`` (the initial mean),
+    the Gram matrix G = X X^T [N, N] of X = values - reference, identity sums A [d2, d1],
+    expression sums B [d3, d1], the total S [d1] and R = X S [N] (the Gram row sums), all of X.
+    The reference changes no covariance but keeps the Gram entries free of the cancellation of raw
+    inner products (|x|^2 ~ 1e8 mm^2 against covariances ~ 1e4). A shape's change costs one pass
+    over ``values``, O(d1 N) (:meth:`update`, or :meth:`refresh` after an in-place write).
     """
 
     def __init__(self, data: torch.Tensor):
         data = data.detach()
         self.d2, self.d3, self.d1 = data.shape
-        self.reference = data.mean(dim=(0, 1))
-        self.X = (data - self.reference).reshape(self.d2 * self.d3, self.d1).clone()
-        self.G = self.X @ self.X.T
-        grid = self.X.view(self.d2, self.d3, self.d1)
+        self.values = data.reshape(self.d2 * self.d3, self.d1)
+        self.reference = self.values.mean(0)
+        X = self.values - self.reference  # a temporary: the cache keeps no centred copy
+        self.G = X @ X.T
+        grid = X.view(self.d2, self.d3, self.d1)
         self.A = grid.sum(1)
         self.B = grid.sum(0)
         self.S = self.A.sum(0)
-        self.R = self.X @ self.S
+        self.R = X @ self.S
 
     def slot(self, i: int, e: int) -> int:
         return i * self.d3 + e
 
     def shape(self, i: int, e: int) -> torch.Tensor:
-        """Current shape (i, e) as [d1] in original coordinates."""
-        return self.X[self.slot(i, e)] + self.reference
+        """Current shape (i, e) as [d1] (a view of the storage, original coordinates)."""
+        return self.values[self.slot(i, e)]
+
+    def centred(self, rows: torch.Tensor, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """[len(rows), d1] the rows ``rows`` (slot indices) of X = values - reference."""
+        out = torch.index_select(self.values, 0, rows, out=out)
+        return out.sub_(self.reference)
 
     def excluded_mean(self, i: int, e: int) -> torch.Tensor:
         """[d1] mean of all shapes but (i, e) (original coordinates), O(d1)."""
         k = self.slot(i, e)
-        return (self.S - self.X[k]) / (self.X.shape[0] - 1) + self.reference
+        return (self.S - (self.values[k] - self.reference)) / (self.values.shape[0] - 1) + self.reference
 
     def update(self, i: int, e: int, y: torch.Tensor) -> None:
-        """Write shape (i, e) = y [d1] (original coordinates)."""
+        """Write shape (i, e) = y [d1] (original coordinates) and update the inner products."""
         k = self.slot(i, e)
-        new = y.detach().reshape(-1) - self.reference
-        diff = new - self.X[k]
-        self.X[k] = new
+        previous = self.values[k].clone()
+        self.values[k] = y.detach().reshape(-1)
+        self.refresh(i, e, previous)
+
+    def refresh(self, i: int, e: int, previous: torch.Tensor) -> None:
+        """Shape (i, e) was written in place in ``values`` (e.g. by L-BFGS through its parameter);
+        ``previous`` [d1] is what it held before. Updates the inner products."""
+        k = self.slot(i, e)
+        new = self.values[k] - self.reference
+        diff = new - (previous.reshape(-1) - self.reference)
         self.A[i] += diff
         self.B[e] += diff
         self.S += diff
-        row = self.X @ new  # the only pass over X
+        # the only pass over the data: <x_l - r, new> = <x_l, new> - <r, new>
+        row = torch.mv(self.values, new).sub_(torch.dot(self.reference, new))
         # R_l = <x_l, S>: S moved by diff, and <x_l, diff> = new Gram row - old one (l != k)
         self.R += row - self.G[k]
         self.G[k, :] = row
@@ -99,8 +116,16 @@ class GramCache:
         self.R[k] = torch.dot(new, self.S)
 
     def data(self) -> torch.Tensor:
-        """[d2, d3, d1] current tensor (original coordinates)."""
-        return (self.X + self.reference).view(self.d2, self.d3, self.d1)
+        """[d2, d3, d1] current tensor (original coordinates; a view of the storage)."""
+        return self.values.view(self.d2, self.d3, self.d1)
+
+    def state_dict(self) -> dict:
+        """The inner products (not ``values``, which belong to the data tensor), bit for bit."""
+        return {key: getattr(self, key) for key in ("reference", "G", "A", "B", "S", "R")}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("reference", "G", "A", "B", "S", "R"):
+            setattr(self, key, state[key].to(self.values.device, self.values.dtype).clone())
 
 
 class ShapeCompactness:
@@ -128,17 +153,18 @@ class ShapeCompactness:
         self.i, self.j, self.d2, self.d3, self.N = i, j, d2, d3, N
         self.delta2, self.delta3 = delta2, delta3
         self.reference = cache.reference
-        opts = dict(dtype=cache.X.dtype, device=cache.X.device)
+        opts = dict(dtype=cache.values.dtype, device=cache.values.device)
         k = cache.slot(i, j)
-        others_i = torch.tensor([a for a in range(d2) if a != i], dtype=torch.long, device=cache.X.device)
-        others_j = torch.tensor([b for b in range(d3) if b != j], dtype=torch.long, device=cache.X.device)
-        grid = cache.X.view(d2, d3, -1)
+        others_i = torch.tensor([a for a in range(d2) if a != i], dtype=torch.long, device=cache.values.device)
+        others_j = torch.tensor([b for b in range(d3) if b != j], dtype=torch.long, device=cache.values.device)
         # A[others] and B[others] do not contain the slot; A[i], B[j] and S are sums of stored rows
         # one more row than V: the hot path writes y - reference there, so one mat-vec gives (V yc, |yc|^2)
         self._V_ext = torch.empty(2 * (d2 + d3) - 3, cache.d1, **opts)
         self.V = V = self._V_ext[:-1]
-        torch.index_select(grid[:, j], 0, others_i, out=V[:d2 - 1])  # gathered in place: one 9 MB copy, not two
-        torch.index_select(grid[i], 0, others_j, out=V[d2 - 1:d2 + d3 - 2])
+        # gathered in place (one copy, not two): the other identities' shapes of expression j, then
+        # identity i's other expressions
+        cache.centred(others_i * d3 + j, out=V[:d2 - 1])
+        cache.centred(i * d3 + others_j, out=V[d2 - 1:d2 + d3 - 2])
         torch.index_select(cache.A, 0, others_i, out=V[d2 + d3 - 2:2 * d2 + d3 - 3])
         torch.index_select(cache.B, 0, others_j, out=V[2 * d2 + d3 - 3:])
         # constant part: the covariances without the slot (its Gram row and column zeroed)
@@ -357,6 +383,21 @@ class Smoothness:
         if add_to is None:
             return value, (self.LT_scaled @ r).view(vertices.shape)
         return value, torch.addmm(add_to.view(-1, 3), self.LT_scaled, r, alpha=weight).view(vertices.shape)
+
+
+class SmoothnessTerm:
+    """E_R with its reference's bi-Laplacian ``target`` [n, 3] bound, as an energy term
+    (:class:`rmm_torch.optim.Objective`): ``value_and_grad(v)``, and ``accumulate(v, grad, w)``, which
+    adds w dE/dv to ``grad`` in the sparse product itself."""
+
+    def __init__(self, smoothness: Smoothness, target: Optional[torch.Tensor] = None):
+        self.smoothness, self.target = smoothness, target
+
+    def value_and_grad(self, vertices: torch.Tensor) -> Tuple[float, torch.Tensor]:
+        return self.smoothness.value_and_grad(vertices, self.target)
+
+    def accumulate(self, vertices: torch.Tensor, grad: torch.Tensor, weight: float) -> Tuple[float, torch.Tensor]:
+        return self.smoothness.value_and_grad(vertices, self.target, add_to=grad, weight=weight)
 
 
 def smoothness(vertices: torch.Tensor, operator: torch.Tensor, reference_laplacian: torch.Tensor = None,

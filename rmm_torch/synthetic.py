@@ -149,9 +149,46 @@ def _removable_mask(registered: np.ndarray, count: int, rng: np.random.Generator
     return hidden
 
 
+def _bumps(points: np.ndarray, rng: np.random.Generator, count: int, width_share: float = 0.2) -> np.ndarray:
+    """[count, n] smooth Gaussian bumps over the surface ``points`` [n, 3], centred at random
+    vertices, of width ``width_share`` x the face's diameter."""
+    centres = points[rng.choice(points.shape[0], size=count, replace=False)]
+    width = width_share * float(np.linalg.norm(points.max(0) - points.min(0)))
+    return np.exp(-((points[None] - centres[:, None]) ** 2).sum(-1) / (2 * width ** 2))
+
+
+def spatial_expression_variation(source: FaceModelSource, displacement: np.ndarray, W: np.ndarray, seed: int,
+                                 amount: float, bumps: int = 10) -> np.ndarray:
+    """The harder variant's expressions: [d2, d3, n, 3] ``displacement`` (each shape's expression
+    offset from its identity's neutral) changed per identity *in space*, out of the blendshapes' span.
+
+    - amplitude: identity i's offsets are scaled per vertex by s_i(v) = 1 + 0.5 a tanh(sum_k c_ik phi_k(v))
+      (smooth bumps phi_k over the face, c ~ N(0, 1));
+    - shape: identity i adds h_ie(v) = 2 mm a sum_k (Q_ik . w_e) phi_k(v) u_ik, its own way of moving
+      regions in expression e (w_e the expression's blendshape mix, Q_ik ~ N(0, I), u_ik random unit
+      directions): low rank across expressions, but no linear combination of the blendshapes.
+
+    ``amount`` a = 0 returns ``displacement`` unchanged. Drawn from its own seeded stream, so the
+    rest of the database is the same with or without it.
+    """
+    if amount <= 0:
+        return displacement
+    rng = np.random.default_rng(seed + 104729)
+    d2, d3 = displacement.shape[:2]
+    phi = _bumps(source.mean, rng, bumps)  # [K, n]
+    c = rng.normal(size=(d2, bumps))
+    scale = 1 + 0.5 * amount * np.tanh(np.einsum("ik,kv->iv", c, phi))
+    Q = rng.normal(size=(d2, bumps, W.shape[1]))
+    u = rng.normal(size=(d2, bumps, 3))
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    coef = np.einsum("ikb,eb->iek", Q, W)  # [d2, d3, K]
+    extra = 2.0 * amount * np.einsum("iek,kv,ikc->ievc", coef, phi, u)
+    return scale[:, None, :, None] * displacement + extra
+
+
 def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed: int = 0,
                 identity_dependence: float = 1.0, performance_noise: float = 0.0,
-                modulating_modes: int = 4) -> np.ndarray:
+                modulating_modes: int = 4, spatial_variation: float = 0.0) -> np.ndarray:
     """[d2, d3, n, 3] faces with identity-dependent expressions.
 
     Identity i = mean + basis . z_i (z_i ~ N(0, I)). Expression 0 is neutral; expression e > 0 adds
@@ -169,6 +206,10 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
     ``identity_dependence=0, performance_noise=0`` gives purely additive expressions. With
     expressions - 1 <= B each expression is mostly one blendshape (full-rank expression mode);
     with more, random non-negative mixtures (low-rank expression mode).
+
+    ``spatial_variation`` > 0 is the **harder variant** (:func:`spatial_expression_variation`):
+    expressions that also differ per identity in space, outside the span of the B blendshapes, so
+    a method cannot rely on every shape's unpredictable part lying in a small fixed subspace.
     """
     rng = np.random.default_rng(seed)
     K, n, _ = source.identity_basis.shape
@@ -190,22 +231,26 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
     M = scale[:, None, None, None] * np.broadcast_to(mix[:, None], (identities, expressions, B, B))
     M = M + performance_noise * 0.15 * rng.normal(size=(identities, expressions, B, B))
     weights = np.einsum("iebc,ec->ieb", M, W)
-    return ids[:, None] + np.einsum("ieb,bvc->ievc", weights, source.blendshapes)
+    displacement = np.einsum("ieb,bvc->ievc", weights, source.blendshapes)
+    return ids[:, None] + spatial_expression_variation(source, displacement, W, seed, spatial_variation)
 
 
 def make_database(source: Optional[FaceModelSource] = None, identities: int = 10, expressions: int = 5,
                   missing_rate: float = 0.0, permuted_rate: float = 0.0, seed: int = 0,
                   identity_dependence: float = 1.0, performance_noise: float = 0.0,
-                  corrupt_rate: float = 0.0, drifted_rate: float = 0.0, drift_mm: float = 3.0) -> SyntheticDatabase:
+                  corrupt_rate: float = 0.0, drifted_rate: float = 0.0, drift_mm: float = 3.0,
+                  spatial_variation: float = 0.0) -> SyntheticDatabase:
     """A database with known truth: ``missing_rate`` of the slots hidden, ``corrupt_rate`` of them
     replaced by simulated scans (:func:`simulate_scan`; every identity and expression keeps a
     registered shape), ``permuted_rate`` of the identities with randomly permuted expression labels,
     ``drifted_rate`` of the registered shapes slid over their own surface by up to ``drift_mm``
     (:func:`simulate_drift`; ``truth`` keeps the true correspondence, ``drifted`` marks them).
-    ``valid`` holds each corrupt slot's valid region."""
+    ``valid`` holds each corrupt slot's valid region. ``spatial_variation`` > 0 draws the harder
+    variant of the expressions (:func:`draw_tensor`)."""
     source = source or builtin_face_model()
     rng = np.random.default_rng(seed + 7919)
-    truth = draw_tensor(source, identities, expressions, seed, identity_dependence, performance_noise)
+    truth = draw_tensor(source, identities, expressions, seed, identity_dependence, performance_noise,
+                        spatial_variation=spatial_variation)
     perm = np.tile(np.arange(expressions), (identities, 1))
     n_perm = int(round(permuted_rate * identities))
     for i in rng.choice(identities, size=n_perm, replace=False):

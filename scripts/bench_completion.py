@@ -4,7 +4,8 @@
 
 For each set (50x7 and 30x17 by default) and missing rate (1, 5, 10, 25, 50 %), shapes are drawn
 with :func:`rmm_torch.synthetic.make_database` (identity-dependent expressions plus a per-shape
-performance term, see ``draw_tensor``), the chosen share is hidden, and each method completes it:
+performance term, see ``draw_tensor``; ``--spatial-variation 1`` the harder variant, whose expressions
+also differ per identity in space), the chosen share is hidden, and each method completes it:
 
     avs       paper eq. 8 (mean of the identity's and the expression's registered shapes)
     halrtc    HaLRTC tensor completion (rmm_torch.baselines.halrtc)
@@ -67,6 +68,8 @@ def main():
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--identity-dependence", type=float, default=1.0)
     ap.add_argument("--performance-noise", type=float, default=0.25)
+    ap.add_argument("--spatial-variation", type=float, default=0.0,
+                    help="> 0: the generator's harder variant (expressions that differ per identity in space)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     torch.manual_seed(0)
@@ -82,7 +85,8 @@ def main():
         for rate in (float(r) for r in args.rates.split(",")):
             syn = make_database(source, d2, d3, missing_rate=rate, seed=args.seed,
                                 identity_dependence=args.identity_dependence,
-                                performance_noise=args.performance_noise)
+                                performance_noise=args.performance_noise,
+                                spatial_variation=args.spatial_variation)
             db, hidden = syn.database, syn.database.missing
             cells, estimate = [], None
             for m in methods:

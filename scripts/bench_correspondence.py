@@ -105,8 +105,8 @@ def main(argv=None):
     syn = make_database(source, args.identities, args.expressions, drifted_rate=args.drifted,
                         drift_mm=args.drift_mm, seed=args.seed, performance_noise=0.25)
     db = syn.database
-    cfg = RMMConfig(vertex_correspondence=True, outer_iterations=args.iterations, w_reg_correspondence=args.w_reg,
-                    correspondence_reference=args.reference, seed=args.seed)
+    cfg = RMMConfig(vertex_correspondence=True, outer_iterations=args.iterations, seed=args.seed,
+                    correspondence={"w_reg": args.w_reg, "reference": args.reference})
     t0 = time.perf_counter()
     result = RMMTrainer(cfg).fit(db)
     seconds = time.perf_counter() - t0

@@ -15,7 +15,7 @@ per-vertex error in the scans' valid regions (mm):
     default    rmm_torch's default: that completion, rigid landmark alignment + ICP, and the
                subspace fit of each corrupt slot to its scan (RMMConfig())
     refined    the default followed by the shape-wise corrupt pass (ICP + E_C + w_D E_D + w_R E_R
-               per corrupt slot; RMMConfig(refine_corrupt=True))
+               per corrupt slot; RMMConfig(scans={"refine": True}))
     rmm        the paper: AVS, similarity alignment, then the shape-wise pass (RMMConfig.paper())
 
 Writes corrupt.csv, corrupt.png (median vs rate, paper Fig. 8) and corrupt_cumulative.png
@@ -49,7 +49,7 @@ def run(name, db, seed, iterations):
     elif name == "default":
         shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations)).fit(db).shapes
     elif name == "refined":
-        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations, refine_corrupt=True)).fit(db).shapes
+        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations, scans={"refine": True})).fit(db).shapes
     elif name == "rmm":
         shapes = RMMTrainer(RMMConfig.paper(seed=seed, outer_iterations=iterations)).fit(db).shapes
     else:

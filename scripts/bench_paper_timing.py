@@ -1,13 +1,13 @@
-"""Wall-clock time of the paper-mode completion (issue #3's timing target).
+"""Wall-clock time of the paper-mode completion.
 
-    python scripts/bench_paper_timing.py --sfm ../shared/data/sfm_face_3448.npz [--drivers lean torch]
+    python scripts/bench_paper_timing.py --sfm ../shared/data/sfm_face_3448.npz [--repeat 2]
 
 Draws the 50 x 7 Surrey-model database with 25 % of the shapes missing (seed 1, the
 ``bench_completion`` protocol) and times ``RMMTrainer(RMMConfig.paper(...)).fit(db)``: AVS, then
 ``--iterations`` (default 10) outer iterations of the shape-wise E_C + 20 E_R L-BFGS pass with 50
-evaluations per missing shape. Each driver in ``--drivers`` runs in this one process, in the order
-given, so their ratio is measured under the same machine load; each run reports its seconds, the
-energy evaluations made and the time per evaluation, and the median completion error.
+evaluations per missing shape (one ``torch.optim.LBFGS.step`` per shape visit), ``--repeat`` times
+in this one process; each run reports its seconds, the energy evaluations and L-BFGS steps made,
+the time per evaluation, and the median completion error.
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def main():
     ap.add_argument("--missing", type=float, default=0.25)
     ap.add_argument("--iterations", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--drivers", nargs="+", default=["lean"], choices=["lean", "torch"])
+    ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args()
     source = load_sfm(args.sfm)
     synth = make_database(source, args.identities, args.expressions, missing_rate=args.missing, seed=args.seed,
@@ -39,24 +39,27 @@ def main():
     missing = int((~db.registered).sum())
     print(f"{args.identities} x {args.expressions} x {db.shapes.shape[2]} vertices, {missing} missing shapes, "
           f"{args.iterations} outer iterations, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    counted = energies.ShapeCompactness.value_and_grad
-    for driver in args.drivers:
-        calls = [0]
+    counted, stepped = energies.ShapeCompactness.value_and_grad, torch.optim.LBFGS.step
+    for run in range(args.repeat):
+        calls, steps = [0], [0]
 
-        def counting(self, y, _calls=calls):
-            _calls[0] += 1
+        def counting(self, y):
+            calls[0] += 1
             return counted(self, y)
 
-        energies.ShapeCompactness.value_and_grad = counting
+        def stepping(self, closure):
+            steps[0] += 1
+            return stepped(self, closure)
+
+        energies.ShapeCompactness.value_and_grad, torch.optim.LBFGS.step = counting, stepping
         try:
             t0 = time.perf_counter()
-            result = RMMTrainer(RMMConfig.paper(seed=args.seed, outer_iterations=args.iterations,
-                                                lbfgs_impl=driver)).fit(db)
+            result = RMMTrainer(RMMConfig.paper(seed=args.seed, outer_iterations=args.iterations)).fit(db)
             seconds = time.perf_counter() - t0
         finally:
-            energies.ShapeCompactness.value_and_grad = counted
+            energies.ShapeCompactness.value_and_grad, torch.optim.LBFGS.step = counted, stepped
         err = completion_errors(result.shapes, synth.truth, ~db.registered)["median"]
-        print(f"driver {driver:5s}: {seconds:6.1f} s, {calls[0]} evaluations, "
+        print(f"run {run + 1}: {seconds:6.1f} s, {calls[0]} evaluations, {steps[0]} torch.optim.LBFGS steps, "
               f"{1e3 * seconds / max(calls[0], 1):.3f} ms per evaluation (all costs included), "
               f"median completion error {float(err):.4f} mm")
 

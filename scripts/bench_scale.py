@@ -5,7 +5,7 @@
 Draws a d2 x d3 database of grid^2-vertex shapes from the built-in face generator (grid 142 gives
 20 164 vertices) with ``--missing`` of the slots hidden, then times: drawing, the default
 completion (``--completion``, default ``auto`` with its self-validation), and ``--iterations`` outer iterations of the shape-wise
-E_C + w_R E_R pass on the missing shapes (``refine_missing=True``), reporting seconds per outer
+E_C + w_R E_R pass on the missing shapes (``shape_wise.refine_missing``), reporting seconds per outer
 iteration and per shape. Run it under ``/usr/bin/time -v`` for the peak resident memory.
 """
 from __future__ import annotations
@@ -50,9 +50,9 @@ def main():
           f"peak {peak_gb():.2f} GB", flush=True)
     if args.iterations > 0:
         t = time.perf_counter()
-        refined = RMMTrainer(RMMConfig(completion=args.completion, refine_missing=True,
-                                       outer_iterations=args.iterations,
-                                       lbfgs_max_eval=args.max_eval)).fit(db)
+        refined = RMMTrainer(RMMConfig(completion=args.completion, outer_iterations=args.iterations,
+                                       shape_wise={"refine_missing": True,
+                                                   "lbfgs": {"max_eval": args.max_eval}})).fit(db)
         total = time.perf_counter() - t
         per_it = [h["seconds"] for h in refined.history]
         shapes = int(db.missing.sum())

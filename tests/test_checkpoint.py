@@ -14,14 +14,15 @@ RMM_TRAIN = [sys.executable, "-m", "rmm_torch.cli.train"]
 
 
 def paper(**kw):
-    return RMMConfig.paper(lbfgs_max_eval=10, **kw)
+    kw["shape_wise"] = {"lbfgs": {"max_eval": 10}, **kw.get("shape_wise", {})}
+    return RMMConfig.paper(**kw)
 
 
 def test_resume_from_checkpoint_equals_uninterrupted_run(tmp_path):
     db = make_database(None, 10, 5, missing_rate=0.2, seed=1).database
     full = RMMTrainer(paper(outer_iterations=4)).fit(db)
     ckpt = tmp_path / "c.pt"
-    part = RMMTrainer(paper(outer_iterations=2, checkpoint=str(ckpt))).fit(db)
+    part = RMMTrainer(paper(outer_iterations=2, runtime={"checkpoint": str(ckpt)})).fit(db)
     assert not torch.equal(part.shapes, full.shapes)
     resumed = RMMTrainer(paper(outer_iterations=4)).fit(db, resume_from=ckpt)
     assert torch.equal(resumed.shapes, full.shapes)
@@ -31,9 +32,9 @@ def test_resume_from_checkpoint_equals_uninterrupted_run(tmp_path):
 def test_checkpoint_must_match_database_and_settings(tmp_path):
     db = make_database(None, 8, 4, missing_rate=0.2, seed=2).database
     ckpt = tmp_path / "c.pt"
-    RMMTrainer(paper(outer_iterations=1, checkpoint=str(ckpt))).fit(db)
+    RMMTrainer(paper(outer_iterations=1, runtime={"checkpoint": str(ckpt)})).fit(db)
     with pytest.raises(DataError, match="other settings.*w_reg"):
-        RMMTrainer(paper(outer_iterations=2, w_reg=5.0)).fit(db, resume_from=ckpt)
+        RMMTrainer(paper(outer_iterations=2, shape_wise={"w_reg": 5.0})).fit(db, resume_from=ckpt)
     other = make_database(None, 8, 4, missing_rate=0.2, seed=3).database
     with pytest.raises(DataError, match="different database"):
         RMMTrainer(paper(outer_iterations=2)).fit(other, resume_from=ckpt)
@@ -47,7 +48,7 @@ def test_checkpoint_must_match_database_and_settings(tmp_path):
 
 def test_cli_run_killed_after_first_checkpoint_resumes_to_the_same_result(tmp_path):
     args = ["trainer=paper", "data.identities=16", "data.expressions=6", "data.missing_rate=0.3",
-            "trainer.outer_iterations=5", "trainer.lbfgs_max_eval=30", "metrics.specificity_samples=50"]
+            "trainer.outer_iterations=5", "trainer.shape_wise.lbfgs.max_eval=30", "metrics.specificity_samples=50"]
     done = subprocess.run(RMM_TRAIN + args + [f"hydra.run.dir={tmp_path / 'full'}"], capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr
@@ -80,10 +81,10 @@ def test_resume_with_vertex_correspondence_equals_uninterrupted_run(tmp_path):
     """The re-parametrisation state (z, R, t, local spline expansions, re-parametrised registered
     shapes) travels through the checkpoint."""
     syn = make_database(None, 5, 3, missing_rate=0.1, drifted_rate=0.3, seed=4)
-    cfg = dict(vertex_correspondence=True, correspondence_sub_runs=2, correspondence_sub_run_evals=5)
+    cfg = dict(vertex_correspondence=True, correspondence={"sub_runs": 2, "sub_run_evals": 5})
     full = RMMTrainer(paper(outer_iterations=2, **cfg)).fit(syn.database)
     ckpt = tmp_path / "c.pt"
-    part = RMMTrainer(paper(outer_iterations=1, checkpoint=str(ckpt), **cfg)).fit(syn.database)
+    part = RMMTrainer(paper(outer_iterations=1, runtime={"checkpoint": str(ckpt)}, **cfg)).fit(syn.database)
     assert not torch.equal(part.shapes, full.shapes)
     resumed = RMMTrainer(paper(outer_iterations=2, **cfg)).fit(syn.database, resume_from=ckpt)
     assert torch.equal(resumed.shapes, full.shapes)

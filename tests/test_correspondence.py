@@ -180,6 +180,6 @@ def test_correspondence_off_or_without_texcoords_leaves_registered_shapes_unchan
 
 def test_bad_correspondence_settings_are_refused():
     with pytest.raises(ValueError, match="reference"):
-        RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence_reference="mean"))
+        RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence={"reference": "mean"}))
     with pytest.raises(ValueError, match="sub_runs"):
-        RMMTrainer(RMMConfig(correspondence_sub_runs=0))
+        RMMTrainer(RMMConfig(correspondence={"sub_runs": 0}))

@@ -214,7 +214,7 @@ def test_relabelled_database_moves_names_masks_and_scans():
 
 def test_additive_stand_ins_leave_a_correct_database_unchanged():
     syn = make_database(None, 12, 5, missing_rate=0.1, seed=5, performance_noise=0.25)
-    r = RMMTrainer(RMMConfig(relabel=True, relabel_stand_ins="additive", relabel_missing_margin=0.5)).fit(syn.database)
+    r = RMMTrainer(RMMConfig(relabel=True, relabelling={"stand_ins": "additive", "missing_margin_factor": 0.5})).fit(syn.database)
     assert torch.equal(r.permutation, torch.arange(5).repeat(12, 1))
 
 
@@ -222,7 +222,7 @@ def test_bad_relabel_settings():
     with pytest.raises(ValueError, match="stand_ins"):
         RelabelSettings(stand_ins="mean").validate()
     with pytest.raises(ValueError):
-        RMMConfig(relabel_stand_ins="mean").validate()
+        RMMConfig(relabelling={"stand_ins": "mean"}).validate()
     with pytest.raises(ValueError):
         RelabelSettings(margin_factor=-1).validate()
     with pytest.raises(ValueError):

@@ -100,7 +100,7 @@ def test_corrupt_slot_reconstructed_much_better_than_avs_and_than_ignoring_the_s
     db = syn.database
     assert db.corrupt.sum() == 5
     avs = valid_region_errors(baselines.avs(db).reshape(syn.truth.shape), syn.truth, syn.valid)["median"]
-    cfg = dict(outer_iterations=3, validation_folds=3)
+    cfg = dict(outer_iterations=3, estimate={"validation_folds": 3})
     ignored = valid_region_errors(RMMTrainer(RMMConfig(use_scans=False, **cfg)).fit(db).shapes, syn.truth,
                                   syn.valid)["median"]
     result = RMMTrainer(RMMConfig(**cfg)).fit(db)
@@ -112,7 +112,7 @@ def test_corrupt_slot_reconstructed_much_better_than_avs_and_than_ignoring_the_s
     assert all(f["inlier_share"] > 0.5 and f["components"] >= 1 for f in result.scan_fits.values())
     assert torch.equal(result.shapes[db.registered], db.shapes[db.registered])
     # the paper's corrupt branch (E_C + w_D E_D + w_R E_R after the fit) runs when asked for
-    refined = RMMTrainer(RMMConfig(refine_corrupt=True, **cfg)).fit(db)
+    refined = RMMTrainer(RMMConfig(scans={"refine": True}, **cfg)).fit(db)
     assert refined.history and "E_D_mean" in refined.history[-1]
     assert not torch.equal(refined.shapes[db.corrupt], result.shapes[db.corrupt])
 
@@ -158,7 +158,7 @@ def test_rigid_scan_alignment_keeps_unit_scale():
     from rmm_torch.synthetic import make_database
 
     syn = make_database(None, 6, 4, corrupt_rate=0.1, seed=2)
-    rigid = RMMTrainer(RMMConfig(scan_scale=False, outer_iterations=1, lbfgs_max_eval=3)).fit(syn.database)
+    rigid = RMMTrainer(RMMConfig(scans={"scale": False}, outer_iterations=1, shape_wise={"lbfgs": {"max_eval": 3}})).fit(syn.database)
     assert rigid.transforms and all(abs(t.s - 1.0) < 1e-12 for t in rigid.transforms.values())
 
 
@@ -230,6 +230,6 @@ def test_with_simulated_scan_turns_a_registered_slot_into_a_corrupt_one():
 def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(caplog):
     syn = make_database(None, 6, 4, corrupt_rate=0.1, seed=2, identity_dependence=0.0)  # exactly additive
     with caplog.at_level(logging.WARNING):
-        result = RMMTrainer(RMMConfig(completion="additive", outer_iterations=1, lbfgs_max_eval=5)).fit(syn.database)
+        result = RMMTrainer(RMMConfig(completion="additive", outer_iterations=1, shape_wise={"lbfgs": {"max_eval": 5}})).fit(syn.database)
     assert "no residual subspace" in caplog.text
     assert not result.scan_fits and result.history and "E_D_mean" in result.history[0]

@@ -24,7 +24,7 @@ def low_rank_db(d2=8, d3=6, n=30, missing=0.2, seed=0):
 
 def test_paper_rmm_beats_avs_on_low_rank_and_keeps_registered():
     db, X = low_rank_db()
-    res = RMMTrainer(RMMConfig.paper(outer_iterations=3, energy_scale="gradient")).fit(db)
+    res = RMMTrainer(RMMConfig.paper(outer_iterations=3, shape_wise={"energy_scale": "gradient"})).fit(db)
     e_rmm = completion_errors(res.shapes, X, db.missing)["median"]
     e_avs = completion_errors(baselines.avs(db), X, db.missing)["median"]
     assert e_rmm < 0.7 * e_avs
@@ -34,7 +34,7 @@ def test_paper_rmm_beats_avs_on_low_rank_and_keeps_registered():
 
 def test_fixed_seed_reproduces_exactly():
     db, _ = low_rank_db(seed=4)
-    cfg = RMMConfig.paper(outer_iterations=2, energy_scale="gradient", seed=7)
+    cfg = RMMConfig.paper(outer_iterations=2, shape_wise={"energy_scale": "gradient"}, seed=7)
     a = RMMTrainer(cfg).fit(db).shapes
     b = RMMTrainer(cfg).fit(db).shapes
     assert torch.equal(a, b)
@@ -76,20 +76,20 @@ def test_config_rejects_unavailable_features():
     import pytest
 
     with pytest.raises(ValueError):
-        RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence_neighbours=1))
+        RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence={"neighbours": 1}))
     with pytest.raises(ValueError):
-        RMMTrainer(RMMConfig(relabel=True, relabel_neighbours="sideways"))
+        RMMTrainer(RMMConfig(relabel=True, relabelling={"neighbours": "sideways"}))
     with pytest.raises(ValueError):
         RMMTrainer(RMMConfig(completion="magic"))
-    with pytest.raises(ValueError, match="scan_fit"):
-        RMMTrainer(RMMConfig(scan_fit_components=0))
+    with pytest.raises(ValueError, match="fit_components"):
+        RMMTrainer(RMMConfig(scans={"fit_components": 0}))
 
 
 def test_float32_optimisation_runs_and_returns_float64():
     """dtype is honoured end to end (missing and corrupt slots); results always come back float64."""
     syn = make_database(None, 8, 4, missing_rate=0.1, corrupt_rate=0.1, seed=6)
-    res = RMMTrainer(RMMConfig(dtype="float32", refine_missing=True, outer_iterations=1, lbfgs_max_eval=5)).fit(
-        syn.database)
+    cfg = RMMConfig(dtype="float32", outer_iterations=1, shape_wise={"refine_missing": True, "lbfgs": {"max_eval": 5}})
+    res = RMMTrainer(cfg).fit(syn.database)
     assert res.shapes.dtype == torch.float64 and torch.isfinite(res.shapes).all()
     reg = syn.database.registered
     assert torch.equal(res.shapes[reg], syn.database.shapes[reg])

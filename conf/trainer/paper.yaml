@@ -3,7 +3,9 @@ defaults:
   - rmm_config
   - _self_
 completion: rmm
-refine_missing: true
-energy_scale: none
-scan_fit: false
-scan_scale: true
+shape_wise:
+  refine_missing: true
+  energy_scale: none
+scans:
+  fit: false
+  scale: true

@@ -21,34 +21,47 @@ import torch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from ..database import FaceDatabase
+from ..config import RMMConfig
+from ..data import DataSettings, load_data
 from ..errors import DataError
-from ..trainer import RMMConfig, RMMTrainer
+from ..logger import TensorBoardLogger
+from ..trainer import RMMTrainer
 
 log = logging.getLogger("rmm_torch.cli")
 
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+def _conf_dir() -> Path:
+    """The configuration folder: the package ``rmm_torch.conf`` (the top-level ``conf/`` of the
+    checkout, mapped into the package by setup.cfg, or its copy inside an installed wheel)."""
+    try:
+        import rmm_torch.conf as conf
+    except ImportError:  # run from a checkout that was never installed
+        return Path(__file__).resolve().parents[2] / "conf"
+    return Path(conf.__file__).resolve().parent
+
+
+CONF_DIR = _conf_dir()
 
 ConfigStore.instance().store(group="trainer", name="rmm_config", node=RMMConfig)
+ConfigStore.instance().store(group="data", name="data_schema", node=DataSettings)
 
 
-def load_data(data: DictConfig):
-    """(FaceDatabase, truth or None) from the ``data`` config group."""
-    kind = data.kind
-    if kind == "reference_layout":
-        db = FaceDatabase.from_reference_layout(data.root, data.collection, data.corrupt_collection or None,
-                                                data.landmarks or None, data.texcoords or None)
-        return db, None
-    from ..synthetic import builtin_face_model, load_sfm, make_database
-
-    source = builtin_face_model() if kind == "synthetic" else load_sfm(data.path)
-    syn = make_database(source, data.identities, data.expressions, missing_rate=data.missing_rate,
-                        seed=data.seed, identity_dependence=data.identity_dependence,
-                        performance_noise=data.performance_noise,
-                        permuted_rate=data.get("permuted_rate", 0.0), corrupt_rate=data.get("corrupt_rate", 0.0),
-                        drifted_rate=data.get("drifted_rate", 0.0), drift_mm=data.get("drift_mm", 3.0))
-    return syn.database, syn.truth
+def settings_of(cfg: DictConfig):
+    """(DataSettings, RMMConfig) of a composed configuration, validated: a bad value raises a
+    DataError naming the setting."""
+    try:
+        data, trainer = OmegaConf.to_object(cfg.data), OmegaConf.to_object(cfg.trainer)
+    except OmegaConfBaseException as exc:  # a missing (???) or mistyped value
+        key = getattr(exc, "full_key", "") or "configuration"
+        raise DataError(f"{key}: {getattr(exc, 'msg', exc)}".splitlines()[0]) from None
+    try:
+        data.validate()
+        trainer.validate()
+    except ValueError as exc:
+        raise DataError(str(exc)) from None
+    return data, trainer
 
 
 def evaluate(result, db, truth, samples: int, seed: int) -> dict:
@@ -101,19 +114,7 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
     return metrics
 
 
-def log_metrics(writer, metrics: dict) -> None:
-    for mode, curve in metrics["compactness"].items():
-        for k, v in enumerate(curve, start=1):
-            writer.add_scalar(f"compactness/{mode}", v, k)
-    for group in ("generalization", "specificity"):
-        for mode, res in metrics[group].items():
-            for k, v in zip(res["components"], res["error"]):
-                writer.add_scalar(f"{group}/{mode}_mm", v, k)
-    if "completion_error_mm" in metrics:
-        writer.add_scalar("completion/median_error_mm", metrics["completion_error_mm"]["median"], 0)
-
-
-def log_meshes(writer, result, db, truth, count: int = 3) -> None:
+def log_meshes(logger, result, db, truth, count: int = 3) -> None:
     """A few completed shapes as TensorBoard meshes, coloured by per-vertex error (truth known) or
     by how far the result moved them from the AVS estimate (dark: 0, yellow: the 99th percentile)."""
     import matplotlib
@@ -131,50 +132,48 @@ def log_meshes(writer, result, db, truth, count: int = 3) -> None:
         d = (estimate[i, e] - reference[i, e]).norm(dim=-1).numpy()
         colours = (255 * cmap(d / max(float(np.quantile(d, 0.99)), 1e-9))[:, :3]).astype("uint8")
         what = "error" if truth is not None else "change"
-        writer.add_mesh(f"completed/{db.slot_name(i, e).rsplit('.', 1)[0]}_{what}", vertices=estimate[i, e][None].float(),
-                        colors=torch.from_numpy(colours)[None], faces=db.faces[None].int())
+        logger.mesh(f"completed/{db.slot_name(i, e).rsplit('.', 1)[0]}_{what}", estimate[i, e], db.faces,
+                    torch.from_numpy(colours))
 
 
-def log_figures(writer, paths) -> None:
+def log_figures(logger, paths) -> None:
     import matplotlib.image as mpimg
 
     for p in paths:
-        img = mpimg.imread(str(p))[:, :, :3]
-        writer.add_image(f"report/{p.stem}", img, 0, dataformats="HWC")
+        logger.image(f"report/{p.stem}", mpimg.imread(str(p))[:, :, :3])
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
-    db, truth = load_data(cfg.data)
+    data_settings, trainer_cfg = settings_of(cfg)
+    loaded = load_data(data_settings)
+    db, truth = loaded.database, loaded.truth
     log.info("database: %s", db.describe())
     staging = run_dir / ".staging"
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     try:
-        trainer_cfg: RMMConfig = OmegaConf.to_object(cfg.trainer)
-        trainer_cfg.log_dir = str(staging / "tb")
         ckpt = run_dir / "checkpoint.pt"
-        trainer_cfg.checkpoint = str(ckpt)
-        if cfg.get("resume", False):
-            if not ckpt.is_file():
-                raise DataError(f"{ckpt}: no checkpoint to resume from (resume=true continues a killed run in "
-                                f"its own run dir: pass hydra.run.dir=<that dir>)")
-            result = RMMTrainer(trainer_cfg).fit(db, resume_from=ckpt)
-        else:
-            ckpt.unlink(missing_ok=True)  # a stale checkpoint of an earlier run in this dir
-            result = RMMTrainer(trainer_cfg).fit(db)
-        metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed)
-        metrics["data"] = OmegaConf.to_container(cfg.data, resolve=True)
-        from torch.utils.tensorboard import SummaryWriter
+        trainer_cfg.runtime.checkpoint = str(ckpt)
+        with TensorBoardLogger(staging / "tb") as logger:
+            trainer = RMMTrainer(trainer_cfg, logger)
+            if cfg.get("resume", False):
+                if not ckpt.is_file():
+                    raise DataError(f"{ckpt}: no checkpoint to resume from (resume=true continues a killed run in "
+                                    f"its own run dir: pass hydra.run.dir=<that dir>)")
+                result = trainer.fit(db, resume_from=ckpt)
+            else:
+                ckpt.unlink(missing_ok=True)  # a stale checkpoint of an earlier run in this dir
+                result = trainer.fit(db)
+            metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed)
+            metrics["data"] = OmegaConf.to_container(cfg.data, resolve=True)
+            from ..report import run_figures
 
-        from ..report import run_figures
-
-        figures = run_figures(staging / "report", metrics, result.in_input_order().numpy(),
-                              None if truth is None else truth.numpy(), (~db.registered).numpy(),
-                              db.faces.numpy(), db.names, db.corrupt.numpy())
-        with SummaryWriter(str(staging / "tb")) as writer:
-            log_metrics(writer, metrics)
-            log_meshes(writer, result, db, truth)
-            log_figures(writer, figures)
+            figures = run_figures(staging / "report", metrics, result.in_input_order().numpy(),
+                                  None if truth is None else truth.numpy(), (~db.registered).numpy(),
+                                  db.faces.numpy(), db.names, db.corrupt.numpy())
+            logger.metrics(metrics)
+            log_meshes(logger, result, db, truth)
+            log_figures(logger, figures)
         from ..io.reference_layout import write_file_collection, write_shapes
 
         result.model.save(staging / "model.npz")
@@ -193,7 +192,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         ckpt.unlink(missing_ok=True)  # the outputs are complete: nothing left to resume
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    summary = [f"rmm_torch: {db.describe()}", f"  estimator: {result.estimator}"]
+    estimator = result.estimator
+    if result.history:  # the shape-wise pass refined the estimate (paper mode, or refine_missing / scans)
+        estimator += f" + the shape-wise pass ({len(result.history)} outer iterations)"
+    summary = [f"rmm_torch: {db.describe()}", f"  estimator: {estimator}"]
     if result.validation is not None:
         summary.append(f"  self-validated median completion error: {result.validation.estimated_median_error:.2f} mm")
     if "completion_error_mm" in metrics:
@@ -215,15 +217,24 @@ def _hydra_main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         run(cfg, run_dir)
-    except DataError as exc:
+    except DataError as exc:  # bad input or an out-of-range setting: one line, exit 2
+        _to_log_files(f"rmm-train: error: {exc}")
         print(f"rmm-train: error: {exc}", file=sys.stderr)
         sys.exit(2)
 
 
+def _to_log_files(message: str) -> None:
+    """Write ``message`` to the run's log files (Hydra's ``train.log``) only: the console gets the
+    one-line error from the caller."""
+    record = logging.LogRecord("rmm_torch.cli", logging.ERROR, __file__, 0, message, None, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+
+
 def main() -> None:
-    if not CONF_DIR.is_dir():
-        print(f"rmm-train: error: configuration folder {CONF_DIR} not found (install with 'pip install -e .')",
-              file=sys.stderr)
+    if not (CONF_DIR / "config.yaml").is_file():
+        print(f"rmm-train: error: configuration folder {CONF_DIR} not found (reinstall rmm_torch)", file=sys.stderr)
         sys.exit(2)
     torch.set_default_dtype(torch.float64)
     _hydra_main()

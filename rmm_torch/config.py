@@ -1,0 +1,153 @@
+"""Every setting of a run: :class:`RMMConfig`, a few switches that choose the stages plus one
+settings class per stage (the same classes the stage modules take). It is also the Hydra
+``trainer`` schema: ``rmm-train --cfg job`` lists every field under ``trainer.``.
+
+Nested settings can be given as objects or as dicts, which are merged onto the defaults::
+
+    RMMConfig(relabel=True, shape_wise={"lbfgs": {"max_eval": 20}})
+    RMMConfig.paper(seed=1, scans={"icp_iterations": 5})
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+
+from .correspondence import CorrespondenceSettings
+from .relabel import RelabelSettings
+from .stages.initial import ESTIMATORS, EstimateSettings
+from .stages.scans import ScanSettings
+from .stages.shapewise import ShapeWiseSettings
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass
+class RuntimeSettings:
+    """How a run executes, not what it computes (may change when a run is resumed).
+
+    Attributes:
+        threads: torch's intra-op threads during :meth:`RMMTrainer.fit` (restored afterwards);
+            None leaves torch's setting as it is.
+        checkpoint: file written atomically after every outer iteration of the shape-wise pass
+            (:mod:`rmm_torch.checkpoint`); ``fit(db, resume_from=...)`` continues from it.
+    """
+
+    threads: Optional[int] = None
+    checkpoint: Optional[str] = None
+
+    def validate(self) -> None:
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"runtime.threads must be >= 1 (or null for torch's default), got {self.threads}")
+
+
+def _merge(default, value, path: str):
+    """``value`` (a settings object, a dict of overrides or None) merged onto ``default``."""
+    if value is None or dataclasses.is_dataclass(value) and not isinstance(value, dict):
+        return default if value is None else value
+    if not isinstance(value, dict):
+        raise TypeError(f"{path} must be a {type(default).__name__} or a dict, got {type(value).__name__}")
+    known = {f.name: f for f in dataclasses.fields(default)}
+    changes = {}
+    for key, item in value.items():
+        if key not in known:
+            raise TypeError(f"{path} has no setting '{key}' (settings: {', '.join(known)})")
+        current = getattr(default, key)
+        changes[key] = _merge(current, item, f"{path}.{key}") if dataclasses.is_dataclass(current) else item
+    return dataclasses.replace(default, **changes)
+
+
+@dataclass
+class RMMConfig:
+    """Every setting of a run (also the Hydra ``trainer`` schema).
+
+    Switches (which stages run, and how):
+        completion: the initial estimator, a name of :data:`rmm_torch.stages.initial.ESTIMATORS`:
+            ``auto`` (self-validated choice among the additive fit and additive + interaction),
+            ``interaction`` (``estimate.ranks``), ``additive``, ``two_way``, ``avs``, ``halrtc``, or
+            ``rmm`` (the paper: AVS, then the shape-wise pass).
+        relabel: relabelling passes (:mod:`rmm_torch.relabel`) after the initial estimate, at most
+            ``outer_iterations``, until one changes nothing; the unknown slots are estimated again in
+            each new labelling.
+        use_scans: use the corrupt slots' scans; False completes those slots like missing ones.
+        vertex_correspondence: re-parametrise the registered shapes in the shape-wise pass (needs
+            the database's texture coordinates; without them a warning and no step).
+        outer_iterations: M of Algorithm 1 (original 10, paper 15).
+        seed: seeds the shape order, the validation folds and the relabelling draws.
+        device, dtype: torch device and dtype of the shape-wise pass (``float64`` recommended;
+            results are float64 either way).
+
+    Settings of the stages: ``estimate`` (:class:`~rmm_torch.stages.initial.EstimateSettings`),
+    ``relabelling`` (:class:`~rmm_torch.relabel.RelabelSettings`), ``scans``
+    (:class:`~rmm_torch.stages.scans.ScanSettings`), ``shape_wise``
+    (:class:`~rmm_torch.stages.shapewise.ShapeWiseSettings`, with its ``lbfgs`` block),
+    ``correspondence`` (:class:`~rmm_torch.correspondence.CorrespondenceSettings`), ``runtime``
+    (:class:`RuntimeSettings`).
+    """
+
+    completion: str = "auto"
+    relabel: bool = False
+    use_scans: bool = True
+    vertex_correspondence: bool = False
+    outer_iterations: int = 10
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float64"
+    estimate: EstimateSettings = field(default_factory=EstimateSettings)
+    relabelling: RelabelSettings = field(default_factory=RelabelSettings)
+    scans: ScanSettings = field(default_factory=ScanSettings)
+    shape_wise: ShapeWiseSettings = field(default_factory=ShapeWiseSettings)
+    correspondence: CorrespondenceSettings = field(default_factory=CorrespondenceSettings)
+    runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, dict):
+                setattr(self, f.name, _merge(f.default_factory(), value, f.name))
+
+    @classmethod
+    def paper(cls, **overrides) -> "RMMConfig":
+        """The original tool's completion: AVS initialisation, 10 shape-wise L-BFGS passes of
+        E_C + 20 E_R^1 (+ 0.002 E_D for corrupt slots, after a landmark similarity and ICP, no
+        subspace fit) with 50 evaluations per shape, raw energy scale. ``overrides``: fields of
+        RMMConfig; a dict for a settings group is merged onto the paper's values of that group."""
+        base = cls(completion="rmm", shape_wise=ShapeWiseSettings(refine_missing=True, energy_scale="none"),
+                   scans=ScanSettings(fit=False, scale=True))
+        changes = {key: _merge(getattr(base, key), value, key) if isinstance(value, dict) else value
+                   for key, value in overrides.items()}
+        return dataclasses.replace(base, **changes)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first setting that is out of range."""
+        self.estimate.validate(self.completion)
+        if self.outer_iterations < 0:
+            raise ValueError(f"outer_iterations must be >= 0, got {self.outer_iterations}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {tuple(DTYPES)}, got '{self.dtype}'")
+        try:
+            torch.device(self.device)
+        except RuntimeError as exc:
+            raise ValueError(f"device '{self.device}' is not a torch device ({exc})") from None
+        self.relabelling.validate()
+        self.scans.validate()
+        self.shape_wise.validate()
+        self.correspondence.validate()
+        self.runtime.validate()
+        if self.vertex_correspondence and (self.dtype != "float64" or self.device != "cpu"):
+            raise ValueError("vertex_correspondence runs on the CPU in float64 (set device=cpu, dtype=float64)")
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return DTYPES[self.dtype]
+
+    @property
+    def refines_missing(self) -> bool:
+        """Whether missing slots go through the shape-wise pass."""
+        return self.completion == "rmm" or self.shape_wise.refine_missing
+
+
+__all__ = ["RMMConfig", "RuntimeSettings", "EstimateSettings", "RelabelSettings", "ScanSettings",
+           "ShapeWiseSettings", "CorrespondenceSettings", "ESTIMATORS"]

@@ -1,0 +1,120 @@
+"""Stage 1, the initial estimate of every unregistered slot: one registry maps completion names to
+estimators.
+
+``auto`` (default) is the self-validated additive + interaction estimator
+(:mod:`rmm_torch.completion`); ``interaction`` fixes its ranks; ``additive``, ``two_way``, ``avs``
+and ``halrtc`` are the baselines (:mod:`rmm_torch.baselines`); ``rmm`` is the paper's AVS, which
+the shape-wise pass then refines.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable, Dict, List, Optional
+
+import torch
+
+from .. import baselines
+from ..completion import Estimator, SelfValidator, ValidationReport, complete
+from ..database import FaceDatabase
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EstimateSettings:
+    """Settings of the initial estimate.
+
+    Attributes:
+        ranks: (r2, r3) interaction ranks for ``completion="interaction"``.
+        validation_folds, validation_fraction: self-validation folds and the share of slots each hides.
+        validation_margin: the interaction must beat the additive fit by this share of its
+            validated error to be chosen (the simpler model wins near ties).
+    """
+
+    ranks: Optional[List[int]] = None
+    validation_folds: int = 5
+    validation_fraction: float = 0.05
+    validation_margin: float = 0.05
+
+    def validate(self, completion: str) -> None:
+        if completion not in ESTIMATORS:
+            raise ValueError(f"completion must be one of {tuple(ESTIMATORS)}, got '{completion}'")
+        if completion == "interaction" and (self.ranks is None or len(self.ranks) != 2 or min(self.ranks) < 0):
+            raise ValueError("completion='interaction' needs estimate.ranks=[r2, r3] (two ranks >= 0)")
+        if self.validation_folds < 1:
+            raise ValueError(f"estimate.validation_folds must be >= 1, got {self.validation_folds}")
+        if not 0.0 < self.validation_fraction < 1.0:
+            raise ValueError(f"estimate.validation_fraction must lie in (0, 1), got {self.validation_fraction}")
+        if not 0.0 <= self.validation_margin < 1.0:
+            raise ValueError(f"estimate.validation_margin must lie in [0, 1), got {self.validation_margin}")
+
+
+@dataclass
+class InitialEstimate:
+    """shapes [d2, d3, n, 3] (registered slots are the input), the estimator's ``name``, the
+    self-validation ``report`` when one ran, and ``estimator``, the linear estimator that
+    :meth:`again` reuses (None for HaLRTC, which is rerun)."""
+
+    shapes: torch.Tensor
+    name: str
+    report: Optional[ValidationReport] = None
+    estimator: Optional[Estimator] = None
+    completion: str = ""
+
+    @property
+    def interaction_rank(self) -> tuple:
+        """(r2, r3) of the interaction term ((0, 0): none), which relabelling's stand-ins use."""
+        if self.estimator is not None and self.estimator.kind == "interaction":
+            return tuple(int(r) for r in self.estimator.ranks[:2])
+        return (0, 0)
+
+    def again(self, db: FaceDatabase) -> torch.Tensor:
+        """The same estimator (not chosen again) on ``db``, e.g. the database relabelled."""
+        if self.estimator is not None:
+            return complete(db, self.estimator)
+        return ESTIMATORS[self.completion](db, EstimateSettings(), 0).shapes
+
+
+def _linear(kind: str) -> Callable[[FaceDatabase, EstimateSettings, int], InitialEstimate]:
+    def run(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
+        est = Estimator(kind)
+        return InitialEstimate(complete(db, est), kind, None, est, kind)
+    return run
+
+
+def _halrtc(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
+    return InitialEstimate(baselines.halrtc(db), "halrtc", completion="halrtc")
+
+
+def _interaction(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
+    est = Estimator("interaction", tuple(int(r) for r in settings.ranks))
+    return InitialEstimate(complete(db, est), str(est), None, est, "interaction")
+
+
+def _auto(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
+    validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, seed,
+                              settings.validation_margin)
+    report = validator.choose()
+    est = report.chosen
+    log.info("self-validation: chose %s, estimated median completion error %.2f mm (%d folds)",
+             est, report.estimated_median_error, report.folds)
+    return InitialEstimate(complete(db, est, validator.gram), str(est), report, est, "auto")
+
+
+def _paper(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
+    out = _linear("avs")(db, settings, seed)
+    out.completion = "rmm"
+    return out
+
+
+#: completion name -> estimator(db, settings, seed) -> InitialEstimate
+ESTIMATORS: Dict[str, Callable[[FaceDatabase, EstimateSettings, int], InitialEstimate]] = {
+    "auto": _auto, "interaction": _interaction, "additive": _linear("additive"), "two_way": _linear("two_way"),
+    "avs": _linear("avs"), "halrtc": _halrtc, "rmm": _paper,
+}
+
+
+def initial_estimate(db: FaceDatabase, completion: str, settings: EstimateSettings, seed: int) -> InitialEstimate:
+    """Estimate every unregistered slot of ``db`` with the estimator named ``completion``."""
+    return ESTIMATORS[completion](db, settings, seed)

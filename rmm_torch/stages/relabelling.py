@@ -1,0 +1,66 @@
+"""Stage 2, relabelling: passes over all identities (:func:`rmm_torch.relabel.relabel_pass`) until
+one changes nothing, the unknown slots estimated again in each new labelling.
+
+The paper interleaves one pass with every outer iteration instead; there the estimate of a
+missing shape would not follow its identity's corrected labels until the shape-wise pass reached it.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import List
+
+import torch
+
+from ..database import FaceDatabase, to_input_order
+from ..errors import DataError
+from ..logger import RunLogger
+from ..relabel import PassReport, RelabelSettings, centred_gram, relabel_pass
+from .initial import InitialEstimate
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Relabelled:
+    """Outcome of the stage: the relabelled database and its estimate (``shapes`` [d2, d3, n, 3]),
+    ``permutation`` long [d2, d3] (input expression at each position) and one report per pass."""
+
+    database: FaceDatabase
+    shapes: torch.Tensor
+    permutation: torch.Tensor
+    passes: List[PassReport] = field(default_factory=list)
+
+    @property
+    def changed(self) -> bool:
+        return any(rep.changed for rep in self.passes)
+
+
+def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettings, max_passes: int, seed: int,
+            logger: RunLogger) -> Relabelled:
+    """At most ``max_passes`` passes (at least one) on the complete current tensor; after a pass
+    that changed labels the unknown slots are estimated again in the new labelling with the same
+    estimator. A pass whose labelling would leave the database unusable is not taken."""
+    d2, d3 = db.num_identities, db.num_expressions
+    out = Relabelled(db, estimate.shapes, torch.arange(d3).repeat(d2, 1))
+    for it in range(max(max_passes, 1)):
+        # relabelling re-indexes input slots: the current estimate in the input labelling
+        gram = centred_gram(to_input_order(out.shapes, out.permutation).reshape(d2, d3, -1).to(torch.float64))
+        rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
+                           registered=db.registered, interaction_rank=estimate.interaction_rank)
+        out.passes.append(rep)
+        logger.relabel_pass(it + 1, rep, db)
+        if rep.skipped:
+            log.warning("relabelling skipped for %s: %s", db.source, rep.skipped)
+            break
+        if not rep.changed:
+            break
+        try:
+            candidate = db.relabelled(rep.permutation)
+        except DataError as exc:
+            log.warning("relabelling pass %d would leave the database unusable (%s); keeping the previous "
+                        "labelling", it + 1, exc)
+            break
+        out.database, out.permutation = candidate, rep.permutation
+        out.shapes = estimate.again(candidate)
+    return out

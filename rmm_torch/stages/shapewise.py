@@ -1,0 +1,262 @@
+"""Stage 4, the shape-wise pass (paper Algorithm 1) over the data tensor.
+
+:class:`DataTensor` is the state: one contiguous tensor of all shapes, the registered slots'
+constant (a buffer) and each unregistered slot's a leaf ``nn.Parameter`` that views its row.
+:class:`ShapeWisePass` visits the slots of one outer iteration in a fresh seeded random order and
+writes each result back at once (the Gram cache shares the same storage):
+
+- corrupt slots: ICP refinement of the slot's transform, then min E_C + w_D E_D + w_R E_R^1;
+- missing slots: min E_C + w_R E_R^1;
+- registered slots (vertex correspondence): the thin-plate-spline re-parametrisation that slides
+  the shape over its own surface (:func:`rmm_torch.correspondence.optimise_correspondence`).
+
+Each vertex-space optimisation is one ``torch.optim.LBFGS.step`` on the slot's parameter with a
+closure summing the terms (:func:`rmm_torch.optim.lbfgs_minimise`). E_R's reference is the
+initial estimate. ``state_dict``/``load_state_dict`` make the pass resumable bit for bit.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+from torch import nn
+
+from ..correspondence import CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, optimise_correspondence
+from ..database import FaceDatabase
+from ..energies import GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator, compactness
+from ..optim import LBFGSSettings, Objective, lbfgs_minimise
+from ..scans import DataTerm, icp
+from .scans import ScanSettings, ScanState
+
+log = logging.getLogger(__name__)
+
+Slot = Tuple[int, int]
+ENERGY_SCALES = ("gradient", "none")
+
+
+@dataclass
+class ShapeWiseSettings:
+    """The shape-wise pass.
+
+    Attributes:
+        refine_missing: run the pass on missing slots after the initial estimate (always on for
+            ``completion="rmm"``, the paper's).
+        w_compactness: weight of E_C (paper: 1). w_reg: w_R of E_R^1 (paper and original: 20).
+        w_data: w_D of E_D for corrupt slots (original: 0.002).
+        delta: delta_2 = delta_3 of E_C (paper: 0.01).
+        energy_scale: ``gradient`` divides each shape's objective by the max-norm of its initial
+            gradient, so L-BFGS's first step and line search work in mm (:class:`ShapeWisePass`);
+            ``none`` uses the raw energy (the original).
+        lbfgs: the L-BFGS step per shape visit.
+    """
+
+    refine_missing: bool = False
+    w_compactness: float = 1.0
+    w_reg: float = 20.0
+    w_data: float = 0.002
+    delta: float = 0.01
+    energy_scale: str = "gradient"
+    lbfgs: LBFGSSettings = field(default_factory=LBFGSSettings)
+
+    def validate(self) -> None:
+        if self.energy_scale not in ENERGY_SCALES:
+            raise ValueError(f"shape_wise.energy_scale must be one of {ENERGY_SCALES}, got '{self.energy_scale}'")
+        if min(self.w_compactness, self.w_reg, self.w_data) < 0:
+            raise ValueError("shape_wise weights w_compactness, w_reg and w_data must be >= 0")
+        if self.delta <= 0:
+            raise ValueError(f"shape_wise.delta must be > 0, got {self.delta}")
+        self.lbfgs.validate()
+
+
+class DataTensor(nn.Module):
+    """The data tensor [d2, d3, d1] (d1 = 3n) as torch state.
+
+    Buffers: ``values`` [d2, d3, d1], every slot's current shape (the registered slots' are the
+    input, constant except that the vertex-correspondence step writes their re-parametrised
+    geometry); masks ``registered``, ``corrupt``, ``missing`` bool [d2, d3]. Parameters:
+    ``unknown`` (one [d1] leaf per unregistered slot, in slot order, :attr:`unknown_slots`), each a
+    view of its row of ``values``: an optimiser stepping a parameter writes the tensor itself, so
+    there is no second copy. :meth:`forward` gives the tensor differentiably in the parameters.
+    """
+
+    def __init__(self, initial: torch.Tensor, registered: torch.Tensor, corrupt: torch.Tensor):
+        super().__init__()
+        d2, d3 = registered.shape
+        self.register_buffer("values", initial.detach().reshape(d2, d3, -1).clone())
+        self.register_buffer("registered", registered.clone().bool())
+        self.register_buffer("corrupt", corrupt.clone().bool())
+        self.register_buffer("missing", ~self.registered & ~self.corrupt)
+        self.unknown_slots: List[Slot] = [tuple(s) for s in (~self.registered).nonzero().tolist()]
+        self._index = {s: k for k, s in enumerate(self.unknown_slots)}
+        self.unknown = nn.ParameterList([nn.Parameter(self.values[i, e]) for i, e in self.unknown_slots])
+
+    def parameter(self, i: int, e: int) -> nn.Parameter:
+        """The parameter [d1] of unregistered slot (i, e) (a view of ``values[i, e]``)."""
+        return self.unknown[self._index[(i, e)]]
+
+    def forward(self) -> torch.Tensor:
+        """[d2, d3, d1] the tensor, differentiable in the unknown shapes' parameters."""
+        if not self.unknown_slots:
+            return self.values.clone()
+        index = torch.tensor(self.unknown_slots, device=self.values.device).T
+        return torch.index_put(self.values.detach(), (index[0], index[1]), torch.stack(list(self.unknown)))
+
+    def shapes(self) -> torch.Tensor:
+        """[d2, d3, n, 3] a detached copy of the current shapes."""
+        d2, d3, d1 = self.values.shape
+        return self.values.detach().clone().view(d2, d3, d1 // 3, 3)
+
+    def _apply(self, fn, recurse=True):
+        # .to() / .double() convert buffers and parameters separately: make the parameters views again
+        super()._apply(fn, recurse)
+        for (i, e), p in zip(self.unknown_slots, self.unknown):
+            p.data = self.values[i, e]
+        return self
+
+
+class ShapeWisePass:
+    """Algorithm 1 on ``slots`` of ``data`` (a :class:`DataTensor`), one outer iteration per
+    :meth:`run_iteration`.
+
+    Why the energy scale: E_C's gradient per coordinate is ~1e-5 (eigenvalues ~1e4-1e5 mm^2), so
+    with torch's defaults (tolerance_grad 1e-7, first step lr * |g|) L-BFGS stops or crawls near
+    the start. With ``energy_scale="gradient"`` each shape's objective is divided by the max-norm
+    of its initial gradient (a constant per shape, so the minimiser is unchanged) and the
+    tolerances are zero, so the first step is ~1 mm and the evaluation budget is what stops it.
+    The best evaluated point is kept (as VNL's L-BFGS-B does).
+
+    Cost per evaluation of a vertex-space shape: E_C O(d1 (d2 + d3)) (two passes over the
+    [2 (d2 + d3) - 3, d1] vectors it reads, :class:`rmm_torch.energies.ShapeCompactness`), E_R two
+    sparse products, E_D one kd-tree query; per shape visit one Gram-cache update O(d1 N).
+    """
+
+    def __init__(self, db: FaceDatabase, data: DataTensor, slots: Sequence[Slot], settings: ShapeWiseSettings,
+                 scans: ScanState, scan_settings: ScanSettings, seed: int,
+                 correspondence: Optional[CorrespondenceSettings] = None):
+        self.db, self.data, self.slots = db, data, [tuple(s) for s in slots]
+        self.settings, self.scans, self.scan_settings = settings, scans, scan_settings
+        n = db.num_vertices
+        values = data.values
+        self.operator = bilaplacian_operator(db.faces, n, dtype=values.dtype, device=values.device)
+        self.smooth = Smoothness(self.operator)
+        # E_R's reference is the initial estimate: taken now, before any step (and before a resume)
+        self.reference_laplacian = {s: self.smooth.L @ values[s].view(n, 3) for s in self.slots
+                                    if not db.registered[s]}
+        self.cache = GramCache(values)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.iteration = 0
+        self.history: List[dict] = []
+        self.problem: Optional[CorrespondenceProblem] = None
+        self.registered_states: Dict[Slot, RegisteredShape] = {}
+        if correspondence is not None and any(db.registered[s] for s in self.slots):
+            t0 = time.perf_counter()
+            self.problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[db.registered][0],
+                                                 db.outer_boundary, db.inner_boundary, correspondence,
+                                                 f"{db.source}: texcoords")
+            log.info("vertex correspondence: spline basis of %d control points factorised in %.1f s "
+                     "(%.1f mm per texture unit; %d outer-boundary, %d fixed inner-boundary vertices)",
+                     n, time.perf_counter() - t0, self.problem.mm_per_unit, len(self.problem.outer),
+                     len(self.problem.inner))
+
+    # ------------------------------------------------------------------ one iteration
+    def run_iteration(self) -> dict:
+        """Visit every slot once in a fresh seeded order; returns the iteration's history record."""
+        t0 = time.perf_counter()
+        order = torch.randperm(len(self.slots), generator=self.generator).tolist()
+        e_r_total, e_d, corr_gain, corr_visits = 0.0, {}, 0.0, 0
+        for k in order:
+            i, e = self.slots[k]
+            if self.db.registered[i, e]:
+                corr_gain += self._visit_registered(i, e)
+                corr_visits += 1
+                continue
+            e_r, data_energy = self._visit_unknown(i, e)
+            e_r_total += e_r
+            if data_energy is not None:
+                e_d[(i, e)] = data_energy
+        self.scans.data_energy.update(e_d)
+        self.iteration += 1
+        delta = self.settings.delta
+        record = {"iteration": self.iteration, "E_C": float(compactness(self.cache.data(), delta, delta)),
+                  "E_R_mean": e_r_total / max(len(self.slots), 1), "seconds": time.perf_counter() - t0}
+        if e_d:
+            record["E_D_mean"] = sum(e_d.values()) / len(e_d)
+        if corr_visits:
+            record["correspondence_gain_mean"] = corr_gain / corr_visits
+            record["correspondence_shapes"] = corr_visits
+        self.history.append(record)
+        return record
+
+    def _visit_unknown(self, i: int, e: int) -> Tuple[float, Optional[float]]:
+        """One missing or corrupt slot: L-BFGS on its parameter; returns (E_R, E_D or None)."""
+        cfg = self.settings
+        param = self.data.parameter(i, e)
+        n = self.db.num_vertices
+        data_term = None
+        if (i, e) in self.scans.scans:
+            scan = self.scans.scans[(i, e)]
+            transform, ok = icp(scan, param.detach().view(n, 3), self.scans.transforms[(i, e)],
+                                self.scan_settings.icp_iterations, self.scan_settings.rho)
+            if not ok:
+                log.warning("%s: ICP failed in iteration %d; keeping the previous transform",
+                            self.db.slot_name(i, e), self.iteration + 1)
+            self.scans.transforms[(i, e)] = transform
+            data_term = DataTerm(scan, transform, self.scan_settings.rho)
+        smooth = SmoothnessTerm(self.smooth, self.reference_laplacian[(i, e)])
+        objective = Objective([(cfg.w_compactness, ShapeCompactness(self.cache, i, e, cfg.delta, cfg.delta)),
+                               (cfg.w_reg, smooth), (cfg.w_data if data_term is not None else 0.0, data_term)])
+        previous = param.detach().clone()
+        scale, initial = 1.0, None
+        if cfg.energy_scale == "gradient":
+            initial = objective.value_and_grad(param.detach())
+            scale = float(initial[1].abs().max().clamp_min(1e-300))
+        lbfgs_minimise(objective, param, cfg.lbfgs, scale, initial)
+        self.cache.refresh(i, e, previous)
+        shape = param.detach().view(n, 3)
+        return smooth.value_and_grad(shape)[0], (None if data_term is None else data_term.value_and_grad(shape)[0])
+
+    def _visit_registered(self, i: int, e: int) -> float:
+        """One registered slot's re-parametrisation; returns its energy gain."""
+        n = self.db.num_vertices
+        state = self.registered_states.get((i, e))
+        if state is None:
+            state = self.registered_states[(i, e)] = self.problem.shape(self.db.shapes[i, e].reshape(-1, 3),
+                                                                         self.operator)
+        cfg = self.settings
+        info = optimise_correspondence(state, self.problem, ShapeCompactness(self.cache, i, e, cfg.delta, cfg.delta),
+                                       self.smooth, self.cache.excluded_mean(i, e).view(n, 3),
+                                       cfg.energy_scale == "gradient")
+        v = state.vertices(self.problem.param)
+        state.local.release()
+        self.cache.update(i, e, v.reshape(-1))
+        return info["energy_before"] - info["energy_after"]
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Everything a resumed pass needs to continue bit for bit (tensors, numbers, strings)."""
+        # the whole tensor (a slot's parameter is a view of it, and torch.save writes a view's storage anyway)
+        state = {"iteration": self.iteration, "values": self.data.values, "cache": self.cache.state_dict(),
+                 "generator": self.generator.get_state(), "history": self.history, "scans": self.scans.state_dict()}
+        if self.problem is not None:
+            state["correspondence"] = {f"{i},{e}": {"z": st.z, "R": st.R, "t": st.t, "local": st.local.state_dict()}
+                                       for (i, e), st in self.registered_states.items()}
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        values = self.data.values
+        with torch.no_grad():
+            values.copy_(state["values"].to(values.device, values.dtype))
+        self.cache.load_state_dict(state["cache"])
+        self.generator.set_state(state["generator"])
+        self.iteration = int(state["iteration"])
+        self.history = list(state["history"])
+        self.scans.load_state_dict(state["scans"])
+        for key, st in state.get("correspondence", {}).items():
+            i, e = (int(v) for v in key.split(","))
+            shape = self.problem.shape(self.db.shapes[i, e].reshape(-1, 3), self.operator)
+            shape.z, shape.R, shape.t = st["z"].clone(), st["R"].clone(), st["t"].clone()
+            shape.local.load_state_dict(st["local"])
+            self.registered_states[(i, e)] = shape

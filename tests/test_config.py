@@ -1,0 +1,106 @@
+"""Nested settings: the Python spellings, the Hydra schema (every field reachable), bad values."""
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from rmm_torch import RMMConfig, RMMTrainer, RunLogger
+from rmm_torch.cli.train import CONF_DIR, settings_of
+from rmm_torch.data import DataSettings
+from rmm_torch.errors import DataError
+from rmm_torch.stages.shapewise import ShapeWiseSettings
+from rmm_torch.synthetic import make_database
+
+
+def _fields(cls, prefix=""):
+    out = set()
+    for f in dataclasses.fields(cls):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            out |= _fields(type(default), f"{prefix}{f.name}.")
+        else:
+            out.add(f"{prefix}{f.name}")
+    return out
+
+
+def _keys(node, prefix=""):
+    out = set()
+    for key, value in node.items():
+        out |= _keys(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}"}
+    return out
+
+
+def compose_cfg(overrides):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def test_nested_settings_from_dicts_and_objects():
+    cfg = RMMConfig(relabel=True, seed=3, shape_wise={"lbfgs": {"max_eval": 7}, "w_reg": 4.0})
+    assert cfg.shape_wise.lbfgs.max_eval == 7 and cfg.shape_wise.lbfgs.history == 5 and cfg.shape_wise.w_reg == 4.0
+    assert RMMConfig(shape_wise=ShapeWiseSettings(delta=0.5)).shape_wise.delta == 0.5
+    paper = RMMConfig.paper(seed=1, shape_wise={"lbfgs": {"max_eval": 9}})
+    # merged onto the paper's group, not onto the defaults
+    assert paper.shape_wise.refine_missing and paper.shape_wise.energy_scale == "none"
+    assert paper.shape_wise.lbfgs.max_eval == 9 and paper.completion == "rmm" and not paper.scans.fit
+    with pytest.raises(TypeError, match="shape_wise has no setting 'max_eval'"):
+        RMMConfig(shape_wise={"max_eval": 3})
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(outer_iterations=-1), "outer_iterations"), (dict(dtype="float16"), "dtype"),
+    (dict(completion="interaction"), "ranks"), (dict(shape_wise={"lbfgs": {"history": 0}}), "history"),
+    (dict(shape_wise={"energy_scale": "log"}), "energy_scale"), (dict(scans={"rho": 0.0}), "rho"),
+    (dict(estimate={"validation_fraction": 1.5}), "validation_fraction"), (dict(runtime={"threads": 0}), "threads"),
+    (dict(correspondence={"domain": [0.1, 1.2]}), "domain"),
+])
+def test_out_of_range_settings_are_refused(bad, match):
+    with pytest.raises(ValueError, match=match):
+        RMMTrainer(RMMConfig(**bad))
+
+
+def test_hydra_schema_lists_every_field_of_every_settings_class():
+    cfg = compose_cfg([])
+    assert _keys(OmegaConf.to_container(cfg.trainer)) == _fields(RMMConfig)
+    assert _keys(OmegaConf.to_container(cfg.data)) == _fields(DataSettings)
+    paper = compose_cfg(["trainer=paper", "trainer.seed=4", "trainer.outer_iterations=2", "trainer.relabel=true",
+                         "trainer.shape_wise.lbfgs.max_eval=11"])
+    _, trainer = settings_of(paper)
+    assert trainer == RMMConfig.paper(seed=4, outer_iterations=2, relabel=True, shape_wise={"lbfgs": {"max_eval": 11}})
+
+
+@pytest.mark.parametrize("override, message", [
+    ("data.missing_rate=-0.2", "data.missing_rate must lie in [0, 1]"),
+    ("data.missing_rate=1.5", "data.missing_rate must lie in [0, 1]"),
+    ("trainer.shape_wise.lbfgs.max_eval=0", "max_eval"),
+])
+def test_bad_settings_are_a_data_error_naming_them(override, message):
+    with pytest.raises(DataError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        settings_of(compose_cfg([override]))
+
+
+def test_cli_bad_setting_is_one_line_and_exit_2(tmp_path):
+    for args, message in ((["data.missing_rate=1.5"], "data.missing_rate"), (["data=reference_layout"], "data.root")):
+        proc = subprocess.run([sys.executable, "-m", "rmm_torch.cli.train", *args, f"hydra.run.dir={tmp_path}"],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 2, proc.stderr
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("rmm-train: error: ") and message in lines[0], proc.stderr
+
+
+def test_one_logger_receives_the_events():
+    class Recorder(RunLogger):
+        def __init__(self):
+            self.tags = []
+
+        def scalar(self, tag, value, step):
+            self.tags.append(tag)
+
+    syn = make_database(None, 6, 4, missing_rate=0.2, seed=2)
+    rec = Recorder()
+    RMMTrainer(RMMConfig(outer_iterations=2, shape_wise={"refine_missing": True, "lbfgs": {"max_eval": 5}}),
+               rec).fit(syn.database)
+    assert rec.tags.count("energy/E_C") == 2 and "validation/estimated_median_error_mm" in rec.tags
