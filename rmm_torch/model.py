@@ -123,8 +123,13 @@ class MultilinearModel(nn.Module):
         Returns:
             [B, n, 3] shapes (or [n, 3] for unbatched input).
         """
+        m2, m3 = self.core.shape[:2]
         single = w_id.ndim == 1
-        w_id, w_exp = w_id.reshape(-1, self.core.shape[0]), w_exp.reshape(-1, self.core.shape[1])
+        if w_id.ndim not in (1, 2) or w_id.shape[-1] != m2 or w_exp.ndim != w_id.ndim or w_exp.shape[-1] != m3 \
+                or (not single and w_id.shape[0] != w_exp.shape[0]):
+            raise ValueError(f"MultilinearModel(w_id, w_exp): w_id must be [B, {m2}] or [{m2}] and w_exp [B, {m3}] "
+                             f"or [{m3}] (this model's ranks), got {tuple(w_id.shape)} and {tuple(w_exp.shape)}")
+        w_id, w_exp = w_id.reshape(-1, m2), w_exp.reshape(-1, m3)
         out = self.mean + torch.einsum("pqvc,bp,bq->bvc", self.core, w_id.to(self.core.dtype),
                                        w_exp.to(self.core.dtype))
         return out[0] if single else out

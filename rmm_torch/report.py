@@ -13,10 +13,13 @@ completion error against the rate that varies between the runs, Figs. 3 and 8) a
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 RATES = ("missing_rate", "corrupt_rate", "permuted_rate")
 
@@ -178,17 +181,25 @@ def sweep_figures(run_dirs: Sequence, out_dir) -> List[Path]:
     """Figures across runs (each a run dir with ``metrics.json``)."""
     from .errors import DataError
 
-    runs = []
+    runs, skipped = [], []
     for d in run_dirs:
         f = Path(d) / "metrics.json"
-        if not f.is_file():
-            raise DataError(f"{d}: not a finished rmm-train run dir (no metrics.json)")
         try:
-            m = json.loads(f.read_text())
-        except json.JSONDecodeError as exc:
-            raise DataError(f"{f}: not valid JSON ({exc})") from None
+            if not f.is_file():
+                raise DataError(f"{d}: not a finished rmm-train run dir (no metrics.json)")
+            try:
+                m = json.loads(f.read_text())
+            except json.JSONDecodeError as exc:
+                raise DataError(f"{f}: not valid JSON ({exc})") from None
+        except DataError as exc:  # a failed or unfinished run of a sweep: the others still make figures
+            skipped.append(str(exc))
+            continue
         m["_dir"] = str(d)
         runs.append(m)
+    if not runs:
+        raise DataError("; ".join(skipped))
+    for reason in skipped:
+        log.warning("skipped %s", reason)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plt = _plt()
@@ -246,6 +257,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("runs", nargs="+", help="run dirs (each with metrics.json); e.g. multirun/<date>/<time>/*")
     ap.add_argument("--out", default="report", help="folder for the figures (default: ./report)")
     args = ap.parse_args(argv)
+    logging.basicConfig(format="rmm-report: %(levelname)s: %(message)s")
     # a shell glob over a multirun folder also yields Hydra's multirun.yaml: only folders are runs
     runs = [r for r in args.runs if Path(r).is_dir() or not Path(r).exists()]
     try:

@@ -31,6 +31,15 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     assert proc.returncode == 2
     assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "run" / "model.npz").exists()
+    # the run's own log says why it failed
+    assert "rmm-train: error:" in (tmp_path / "run" / "train.log").read_text()
+
+
+def test_paper_mode_summary_names_the_shape_wise_pass(tmp_path):
+    proc = run(["trainer=paper", "trainer.outer_iterations=1", "trainer.shape_wise.lbfgs.max_eval=5",
+                "data.identities=5", "data.expressions=3", "metrics.specificity_samples=20"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "estimator: avs + the shape-wise pass (1 outer iterations)" in proc.stdout
 
 
 @needs_example
@@ -38,3 +47,10 @@ def test_reference_example_run(tmp_path):
     proc = run(["data=reference_layout", f"data.root={EXAMPLE}", "metrics.specificity_samples=100"], tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert len(list((tmp_path / "run" / "shapes").glob("*.off"))) == 12
+
+
+def test_help_is_the_projects_own():
+    proc = subprocess.run(RMM_TRAIN + ["--help"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0
+    assert "Experiments (experiment=...)" in proc.stdout and "reference_layout" in proc.stdout
+    assert "Powered by Hydra" not in proc.stdout and "rmm_config" not in proc.stdout

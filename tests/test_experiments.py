@@ -1,6 +1,5 @@
 """Every experiment config composes with Hydra's compose API and runs on a tiny synthetic database."""
 import json
-from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -62,3 +61,13 @@ def test_report_refuses_a_dir_without_metrics(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         report_main([str(tmp_path)])
     assert exc.value.code == 2 and "no metrics.json" in capsys.readouterr().err
+
+
+def test_report_skips_a_failed_run_dir_with_a_warning(tmp_path, caplog):
+    good = tmp_path / "good"
+    run(compose_cfg(["experiment=missing"] + TINY), good)
+    failed = tmp_path / "failed"
+    failed.mkdir()
+    report_main([str(good), str(failed), "--out", str(tmp_path / "fig")])
+    assert (tmp_path / "fig" / "components_for_90.png").is_file()
+    assert "skipped" in caplog.text and str(failed) in caplog.text and "no metrics.json" in caplog.text

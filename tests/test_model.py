@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from rmm_torch import MultilinearModel
@@ -78,3 +79,26 @@ def test_generalization_matches_explicit_refit():
             w = torch.linalg.lstsq(B, y[:, None]).solution.squeeze(1)
             total += ((B @ w - y).pow(2).sum() / n).sqrt()
     assert abs(got - total / (d2 * d3)) < 1e-8
+
+
+def test_wrong_coefficient_shapes_are_named():
+    X = torch.randn(4, 3, 2, 3, dtype=torch.float64)
+    m = MultilinearModel.from_tensor(X, torch.tensor([[0, 1, 2]]), ranks=(2, 2))
+    assert m(torch.zeros(2), torch.zeros(2)).shape == (2, 3)
+    for w_id, w_exp in ((torch.zeros(3), torch.zeros(2)), (torch.zeros(5, 2), torch.zeros(4, 2)),
+                        (torch.zeros(2), torch.zeros(1, 2))):
+        with pytest.raises(ValueError, match=r"w_id must be \[B, 2\]"):
+            m(w_id, w_exp)
+
+
+def test_saved_model_is_readable_by_others(tmp_path):
+    import os
+    import stat
+
+    X = torch.randn(4, 3, 2, 3, dtype=torch.float64)
+    old = os.umask(0o022)
+    try:
+        MultilinearModel.from_tensor(X, torch.tensor([[0, 1, 2]])).save(tmp_path / "m.npz")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "m.npz").stat().st_mode) == 0o644
