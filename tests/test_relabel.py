@@ -227,3 +227,29 @@ def test_bad_relabel_settings():
         RelabelSettings(margin_factor=-1).validate()
     with pytest.raises(ValueError):
         RelabelSettings(levels=0).validate()
+
+
+def test_reported_gain_is_the_whole_passs_measured_gain():
+    """Every change a pass reports carries the E_C gain it measured: E_C with the identity at its
+    input labels minus E_C at its new ones, every other identity at its final labels (it was 0.0 for
+    identities moved by the sweeps before threshold accepting, which found nothing more)."""
+    X = low_rank_tensor(d2=16, d3=6, seed=2)
+    d2, d3, _ = X.shape
+    g = torch.Generator().manual_seed(3)
+    true = torch.arange(d3).repeat(d2, 1)
+    for i in (1, 4, 6, 9, 13):
+        true[i] = torch.randperm(d3, generator=g)
+    G = centred_gram(permuted(X, true))
+    start = torch.arange(d3).repeat(d2, 1)
+    report = relabel_pass(G, start, d2, d3, seed=0)
+    settings = RelabelSettings()
+    delta = settings.delta + settings.relative_delta * float(torch.trace(G)) / (d2 * d3)
+    final = report.permutation
+    accepted = [c for c in report.changes if c.accepted]
+    assert accepted and {c.identity for c in accepted} == set(report.changed)
+    for c in accepted:
+        back = final.clone()
+        back[c.identity] = start[c.identity]
+        expected = labelled_compactness(G, back, d2, d3, delta) - labelled_compactness(G, final, d2, d3, delta)
+        assert c.gain == pytest.approx(expected, rel=1e-6, abs=1e-9) and c.gain > 0
+        assert c.after == final[c.identity].tolist()

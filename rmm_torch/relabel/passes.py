@@ -116,7 +116,9 @@ class RelabelSettings:
 @dataclass
 class IdentityChange:
     """What one pass did to one identity: ``before``/``after`` input expression per position,
-    E_C before and after (``gain`` = before - after), and whether it cleared ``margin``."""
+    E_C before and after (``gain`` = before - after), and
+    whether it changed. For a changed identity both energies are measured at the end of the pass,
+    with every other identity at its final labels, so ``gain`` is the whole pass's gain for it."""
 
     identity: int
     before: List[int]
@@ -273,9 +275,16 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     if settings.group_moves:
         current, report.group_moves, n_eval = group_moves(G4, current, has_data, delta, margin)
         evaluations += n_eval
-        for change in report.changes:
-            change.after = current[change.identity].tolist()
-            change.accepted = change.after != change.before
+    for change in report.changes:
+        # what the pass did to the identity, measured with every other identity at its final labels
+        # (sweeps, threshold accepting and group moves together)
+        i = change.identity
+        change.after = current[i].tolist()
+        change.accepted = change.after != change.before
+        if change.accepted:
+            f = energy(i)
+            change.energy_before, change.energy_found = f(start[i]), f(current[i])
+            evaluations += 2
     report.acceptance_rate = stats.get("accepted", 0) / max(stats.get("proposed", 0), 1)
     report.permutation = torch.from_numpy(current).to(perm.device)
     report.evaluations = evaluations
