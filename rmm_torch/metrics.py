@@ -233,3 +233,24 @@ def restored_fraction(found: torch.Tensor, true_permutation: torch.Tensor,
     rows, counts = torch.unique(t[full] if full.any() else t, dim=0, return_counts=True)
     reference = rows[counts.argmax()]
     return float(((t == reference) | ~judged).all(1).double().mean())
+
+
+def relabelling_outcome(found: torch.Tensor, true_permutation: torch.Tensor,
+                        registered: Optional[torch.Tensor] = None) -> Dict[str, int]:
+    """How a relabelling did against the truth, per identity (the input labels as the reference:
+    a correct identity is one whose input labels were right).
+
+    ``found`` [d2, d3]: the input expression at each position; ``true_permutation`` [d2, d3]: the
+    true expression of each input slot; ``registered`` bool [d2, d3] (input order): only these inputs
+    are judged. Returns ``permuted`` (identities whose input labels were wrong), ``restored`` (of
+    those, now right), ``correct`` (identities whose input labels were right) and
+    ``correct_changed`` (of those, now wrong).
+    """
+    t = torch.gather(true_permutation, 1, found)  # true expression at each position
+    judged = torch.ones_like(t, dtype=torch.bool) if registered is None else torch.gather(registered, 1, found)
+    positions = torch.arange(t.shape[1]).expand_as(t)
+    right_now = ((t == positions) | ~judged).all(1)
+    inputs_judged = torch.ones_like(t, dtype=torch.bool) if registered is None else registered
+    right_before = ((true_permutation == positions) | ~inputs_judged).all(1)
+    return {"permuted": int((~right_before).sum()), "restored": int((~right_before & right_now).sum()),
+            "correct": int(right_before.sum()), "correct_changed": int((right_before & ~right_now).sum())}

@@ -31,6 +31,8 @@ def test_experiment_composes_and_runs(name, tmp_path):
     assert saved["data"]["missing_rate"] == cfg.data.missing_rate
     if cfg.trainer.relabel:
         assert "relabelling" in saved and "permutation" in saved
+        outcome = saved["relabelling_outcome"]
+        assert outcome["permuted"] + outcome["correct"] == 8 and 0 <= outcome["restored"] <= outcome["permuted"]
         # the written collection lists, expression-major, the input file now at each position
         lines = (tmp_path / "FileCollection.txt").read_text().splitlines()[2:]
         perm = saved["permutation"]

@@ -253,3 +253,17 @@ def test_reported_gain_is_the_whole_passs_measured_gain():
         expected = labelled_compactness(G, back, d2, d3, delta) - labelled_compactness(G, final, d2, d3, delta)
         assert c.gain == pytest.approx(expected, rel=1e-6, abs=1e-9) and c.gain > 0
         assert c.after == final[c.identity].tolist()
+
+
+def test_relabelling_outcome_counts_restored_and_wrongly_changed_identities():
+    from rmm_torch.metrics import relabelling_outcome
+
+    true = torch.tensor([[0, 1, 2], [1, 0, 2], [2, 0, 1], [0, 1, 2]])  # identities 1 and 2 permuted
+    found = torch.tensor([[0, 1, 2], [1, 0, 2], [0, 1, 2], [1, 0, 2]])  # 1 restored, 2 not, 3 broken
+    assert relabelling_outcome(found, true) == {"permuted": 2, "restored": 1, "correct": 2, "correct_changed": 1}
+    # missing inputs are not judged: identity 3's exchange of two missing inputs changes nothing judged
+    registered = torch.ones(4, 3, dtype=torch.bool)
+    registered[3, :2] = False
+    assert relabelling_outcome(found, true, registered)["correct_changed"] == 0
+    registered[3, 1] = True  # a registered input moved to another position: a wrong change
+    assert relabelling_outcome(found, true, registered)["correct_changed"] == 1

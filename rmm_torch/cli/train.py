@@ -64,8 +64,9 @@ def settings_of(cfg: DictConfig):
     return data, trainer
 
 
-def evaluate(result, db, truth, samples: int, seed: int) -> dict:
-    """metrics.json content: model quality always; errors against the truth when known."""
+def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) -> dict:
+    """metrics.json content: model quality always; errors (and, with ``true_permutation``, the
+    relabelling's outcome) against the truth when known."""
     from ..metrics import compactness_curve, components_for, completion_errors, correspondence_errors, \
         generalization_curve, specificity_curve
 
@@ -98,6 +99,10 @@ def evaluate(result, db, truth, samples: int, seed: int) -> dict:
                 "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
             for rep in result.relabelling]
         metrics["permutation"] = perm.tolist()
+        if true_permutation is not None:
+            from ..metrics import relabelling_outcome
+
+            metrics["relabelling_outcome"] = relabelling_outcome(perm, true_permutation, db.registered)
     estimate = result.in_input_order()  # the truth is in the input labelling
     if truth is not None and not torch.equal(estimate[db.registered], db.shapes[db.registered]):
         # vertex correspondence moved registered shapes
@@ -164,7 +169,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             else:
                 ckpt.unlink(missing_ok=True)  # a stale checkpoint of an earlier run in this dir
                 result = trainer.fit(db)
-            metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed)
+            metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed,
+                               loaded.true_permutation)
             metrics["data"] = OmegaConf.to_container(cfg.data, resolve=True)
             from ..report import run_figures
 
@@ -205,6 +211,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         skipped = next((rep.skipped for rep in result.relabelling if rep.skipped), "")
         summary.append(f"  relabelling: {skipped}" if skipped else
                        f"  relabelled identities: {len(changed)} of {db.num_identities}")
+        if "relabelling_outcome" in metrics:
+            o = metrics["relabelling_outcome"]
+            summary.append(f"  against the truth: {o['restored']} of {o['permuted']} permuted identities restored, "
+                           f"{o['correct_changed']} of {o['correct']} correctly labelled ones changed")
     summary += [f"  model:  {run_dir / 'model.npz'}", f"  shapes: {run_dir / 'shapes'}",
                 f"  figures: {run_dir / 'report'}",
                 f"  metrics: {run_dir / 'metrics.json'}", f"  TensorBoard: tensorboard --logdir {run_dir / 'tb'}"]
