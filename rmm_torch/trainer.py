@@ -6,6 +6,7 @@
    paper's AVS;
 2. **relabelling** (with ``relabel``; :mod:`~rmm_torch.stages.relabelling`): passes until the
    labels settle, the estimate redone in each new labelling and its estimator chosen again at the end;
+   corrupt slots are judged by their fits to their scans (stage 3 run once in the input labelling);
 3. **scans** of corrupt slots (with ``use_scans``; :mod:`~rmm_torch.stages.scans`): alignment,
    ICP and the subspace fit, which replaces the slot's estimate;
 4. **shape-wise pass** (paper Algorithm 1; :mod:`~rmm_torch.stages.shapewise`) over the slots that
@@ -120,7 +121,8 @@ class RMMTrainer:
             estimate = self._estimate(db)
             perm, passes = torch.arange(db.num_expressions).repeat(db.num_identities, 1), []
             if cfg.relabel:
-                relabelled = relabel(db, estimate, cfg.relabelling, cfg.outer_iterations, cfg.seed, self.logger)
+                relabelled = relabel(db, estimate, cfg.relabelling, cfg.outer_iterations, cfg.seed, self.logger,
+                                     self._scanned(db, estimate.shapes))
                 db, perm, passes = relabelled.database, relabelled.permutation, relabelled.passes
                 estimate.shapes = relabelled.shapes
                 if relabelled.changed and (~db.registered).any():
@@ -144,6 +146,19 @@ class RMMTrainer:
         if estimate.report is not None:
             self.logger.validation(estimate.report)
         return estimate
+
+    def _scanned(self, db: FaceDatabase, initial: torch.Tensor) -> Optional[torch.Tensor]:
+        """[d2, d3, n, 3] the corrupt slots fitted to their scans in the input labelling (NaN
+        elsewhere), the evidence relabelling judges them by; None without usable scans or fits."""
+        cfg = self.config
+        if not (cfg.use_scans and cfg.scans.fit and db.corrupt.any()):
+            return None
+        scans = prepare_scans(db, initial, cfg.scans)
+        fitted = fit_scans(db, initial, scans, cfg.scans) if scans.scans else initial
+        out = torch.full_like(initial, float("nan"))
+        for slot in scans.fits:
+            out[slot] = fitted[slot]
+        return out
 
     def _slots(self, db: FaceDatabase, scans: ScanState) -> Tuple[List[Slot], bool]:
         """The slots the shape-wise pass visits, and whether vertex correspondence runs."""

@@ -267,3 +267,19 @@ def test_relabelling_outcome_counts_restored_and_wrongly_changed_identities():
     assert relabelling_outcome(found, true, registered)["correct_changed"] == 0
     registered[3, 1] = True  # a registered input moved to another position: a wrong change
     assert relabelling_outcome(found, true, registered)["correct_changed"] == 1
+
+
+@pytest.mark.slow
+def test_flagship_demo_restores_the_permuted_and_keeps_the_correct():
+    """``rmm-train experiment=full``'s database (built-in 12 x 6, 10% missing, 5% corrupt, 25%
+    permuted): one permuted identity has a corrupt slot, one correct identity two. Judged by their
+    scans, the corrupt slots neither block the restoration nor move; every change left has a gain."""
+    from rmm_torch.data import DataSettings, load_data
+    from rmm_torch.metrics import relabelling_outcome
+
+    data = load_data(DataSettings(missing_rate=0.1, corrupt_rate=0.05, permuted_rate=0.25))
+    db = data.database
+    result = RMMTrainer(RMMConfig(relabel=True)).fit(db)
+    outcome = relabelling_outcome(result.permutation, data.true_permutation, ~db.missing)
+    assert outcome == {"permuted": 3, "restored": 3, "correct": 9, "correct_changed": 0}
+    assert all(c.gain > rep.margin for rep in result.relabelling for c in rep.changes if c.accepted)

@@ -149,6 +149,7 @@ class PassReport:
     skipped: str = ""
     acceptance_rate: float = 0.0  # threshold accepting: accepted / proposed moves
     group_moves: list = field(default_factory=list)  # (position a, position b, identities moved)
+    undone: List[int] = field(default_factory=list)  # changes undone at the end (no gain left against the start)
 
     @property
     def changed(self) -> List[int]:
@@ -161,7 +162,8 @@ class PassReport:
 
 def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed: int,
                  settings: Optional[RelabelSettings] = None,
-                 registered: Optional[torch.Tensor] = None, interaction_rank=(0, 0)) -> PassReport:
+                 registered: Optional[torch.Tensor] = None, interaction_rank=(0, 0),
+                 pinned: Optional[torch.Tensor] = None) -> PassReport:
     """One pass over all identities in a fresh seeded random order (each sees the labelling as
     updated by those before it).
 
@@ -172,7 +174,14 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             estimates, which the energies replace by stand-ins (see ``RelabelSettings.stand_ins``).
         interaction_rank: (r2, r3) of the completion's interaction term, used by the consistent
             stand-ins ((0, 0): additive).
+        pinned: bool [d2, d3] in input order (None: none): inputs that keep their input position,
+            e.g. corrupt slots, whose scan is evidence of their label that E_C (which sees only a
+            stand-in there) cannot weigh.
     Returns a :class:`PassReport`; ``permutation`` is the new labelling.
+
+    At the end of the pass every change must still clear the evidence rule against the identity's
+    labels at the start of the pass, with every other identity at its final labels; the weakest
+    change that does not is undone, one at a time, until all do (``PassReport.undone``).
     """
     settings = settings or RelabelSettings()
     settings.validate()
@@ -182,6 +191,8 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     delta = settings.delta + settings.relative_delta * float(np.trace(G)) / (d2 * d3)
     current = perm.cpu().numpy().astype(np.int64).copy()
     has_data = np.ones((d2, d3), bool) if registered is None else registered.cpu().numpy().astype(bool)
+    pinned_np = np.zeros((d2, d3), bool) if pinned is None else pinned.cpu().numpy().astype(bool)
+    pins = [np.flatnonzero(row) for row in pinned_np]  # input u pinned: position u holds input u
 
     def energy(i):
         missing = ~has_data[i]
@@ -197,28 +208,29 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         missing = ~has_data[i]
         return missing_margin if missing.any() and not np.array_equal(missing[sigma], missing) else 0.0
 
-    def supported(i, f, cand, e0, e_cand):
-        """The evidence rule: ``cand`` replaces identity i's current labelling when it lowers
-        E_C + evidence by more than ``margin``. The missing inputs' evidence is charged against the
-        input labels, not the current ones, so an identity whose missing inputs an early pass moved
-        (while others were still mislabelled) can move on or back without paying it again. A change
-        that moves missing inputs must also fit identity i's registered shapes better."""
-        if np.array_equal(cand, current[i]):
+    def supported(i, f, base, cand, e_base, e_cand):
+        """The evidence rule: ``cand`` replaces identity i's labelling ``base`` when it lowers
+        E_C + evidence by more than ``margin`` and keeps the pinned inputs in place. The missing
+        inputs' evidence is charged against the input labels, not the current ones, so an identity
+        whose missing inputs an early pass moved (while others were still mislabelled) can move on
+        or back without paying it again. A change that moves missing inputs must also fit identity
+        i's registered shapes better."""
+        if np.array_equal(cand, base) or not np.array_equal(cand[pins[i]], pins[i]):
             return False
-        if not (e0 + evidence(i, current[i])) - (e_cand + evidence(i, cand)) > margin:
+        if not (e_base + evidence(i, base)) - (e_cand + evidence(i, cand)) > margin:
             return False
         missing = ~has_data[i]
-        if np.array_equal(missing[cand], missing[current[i]]):
+        if np.array_equal(missing[cand], missing[base]):
             return True
         if settings.stand_ins == "consistent":
             # E_C barely tells a missing input from a registered one at a similar position (a
             # stand-in fits wherever it goes, and a misplaced shape's error lies along the
             # expression mode, which log-det charges little); least squares does
-            return f.residual(cand) < f.residual(current[i])
+            return f.residual(cand) < f.residual(base)
         # additive stand-ins: the gain must also hold with the mean shape standing in
         zero = (np.zeros((d3, d2 * d3)), np.zeros((d3, d3)))
         plain = IdentityEnergy(G4, current, i, delta, missing, zero)
-        return (plain(current[i]) + evidence(i, current[i])) - (plain(cand) + evidence(i, cand)) > margin
+        return (plain(base) + evidence(i, base)) - (plain(cand) + evidence(i, cand)) > margin
 
     rng = np.random.default_rng(seed)
     report = PassReport(perm.clone())
@@ -259,7 +271,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             e0 = f(current[i])
             cand, e_cand, n_eval = assignment_candidates(f, current[i])
             evaluations += n_eval + 1
-            if supported(i, f, cand, e0, e_cand):
+            if supported(i, f, current[i], cand, e0, e_cand):
                 current[i], moved = cand, True
         if not moved:
             break
@@ -267,14 +279,31 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         f = energy(i)
         best, e0, e_best, n_eval = threshold_accepting(f, current[i], tau0, rng, settings, stats)
         evaluations += n_eval
-        accepted = supported(i, f, best, e0, e_best)
+        accepted = supported(i, f, current[i], best, e0, e_best)
         if accepted:
             current[i] = best
         report.changes.append(IdentityChange(i, start[i].tolist(), current[i].tolist(), e0, e_best, margin,
                                              not np.array_equal(current[i], start[i]), n_eval))
     if settings.group_moves:
-        current, report.group_moves, n_eval = group_moves(G4, current, has_data, delta, margin)
+        # only identities with no missing (or pinned) input take part
+        current, report.group_moves, n_eval = group_moves(G4, current, has_data & ~pinned_np, delta, margin)
         evaluations += n_eval
+    # every change must hold against the start of the pass with the others at their final labels
+    # (a sweep's or group's move can lose its gain once others moved): undo the weakest that does not
+    for _ in range(d2):
+        weakest = None
+        for i in np.flatnonzero((current != start).any(1)).tolist():
+            f = energy(i)
+            e_start, e_now = f(start[i]), f(current[i])
+            evaluations += 2
+            if not supported(i, f, start[i], current[i], e_start, e_now):
+                gain = e_start - e_now
+                if weakest is None or gain < weakest[0]:
+                    weakest = (gain, i)
+        if weakest is None:
+            break
+        current[weakest[1]] = start[weakest[1]]
+        report.undone.append(weakest[1])
     for change in report.changes:
         # what the pass did to the identity, measured with every other identity at its final labels
         # (sweeps, threshold accepting and group moves together)
