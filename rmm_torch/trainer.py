@@ -127,14 +127,10 @@ class RMMTrainer:
                 estimate.shapes = relabelled.shapes
                 if relabelled.changed and (~db.registered).any():
                     estimate = self._estimate(db)  # chosen under the old labels: choose again
-            scans, initial = ScanState(), estimate.shapes
-            if cfg.use_scans and db.corrupt.any():
-                scans = prepare_scans(db, initial, cfg.scans)
-                if cfg.scans.fit and scans.scans:
-                    initial = fit_scans(db, initial, scans, cfg.scans)
-            elif db.corrupt.any():
+            if db.corrupt.any() and not cfg.use_scans:
                 log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
                          int(db.corrupt.sum()))
+            scans, initial = self._scans(db, estimate.shapes)
             shapes, history = self._shape_wise(db, initial, scans, resume, fingerprint)
             model = MultilinearModel.from_tensor(shapes, db.faces)
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimate.name)
@@ -147,14 +143,23 @@ class RMMTrainer:
             self.logger.validation(estimate.report)
         return estimate
 
+    def _scans(self, db: FaceDatabase, initial: torch.Tensor) -> Tuple[ScanState, torch.Tensor]:
+        """Stage 3 on the estimate ``initial`` [d2, d3, n, 3]: the used scans' state, and the
+        estimate with the fitted corrupt slots replaced by their fits."""
+        cfg = self.config
+        if not (cfg.use_scans and db.corrupt.any()):
+            return ScanState(), initial
+        scans = prepare_scans(db, initial, cfg.scans)
+        if cfg.scans.fit and scans.scans:
+            initial = fit_scans(db, initial, scans, cfg.scans)
+        return scans, initial
+
     def _scanned(self, db: FaceDatabase, initial: torch.Tensor) -> Optional[torch.Tensor]:
         """[d2, d3, n, 3] the corrupt slots fitted to their scans in the input labelling (NaN
-        elsewhere), the evidence relabelling judges them by; None without usable scans or fits."""
-        cfg = self.config
-        if not (cfg.use_scans and cfg.scans.fit and db.corrupt.any()):
+        elsewhere), the evidence relabelling judges them by; None without fits."""
+        scans, fitted = self._scans(db, initial)
+        if not scans.fits:
             return None
-        scans = prepare_scans(db, initial, cfg.scans)
-        fitted = fit_scans(db, initial, scans, cfg.scans) if scans.scans else initial
         out = torch.full_like(initial, float("nan"))
         for slot in scans.fits:
             out[slot] = fitted[slot]
