@@ -122,15 +122,21 @@ def test_consistent_stand_ins_equal_an_explicit_refit_per_candidate(rank):
         assert abs(f(sigma) - _compactness(L)) <= 1e-10 * abs(_compactness(L))
 
 
-def test_planted_permutations_are_restored_and_correct_labels_kept():
+def planted(permuted_ids=(1, 4, 6, 9, 13)):
+    """(X [16, 6, d1] in true labels, true permutation, centred Gram of the permuted data): input
+    slot (i, u) of the data holds true expression true[i, u]."""
     X = low_rank_tensor(d2=16, d3=6, seed=2)
     d2, d3, _ = X.shape
     g = torch.Generator().manual_seed(3)
     true = torch.arange(d3).repeat(d2, 1)
-    for i in (1, 4, 6, 9, 13):
+    for i in permuted_ids:
         true[i] = torch.randperm(d3, generator=g)
-    data = permuted(X, true)  # input slot (i, u) holds true expression true[i, u]
-    G = centred_gram(data)
+    return X, true, centred_gram(permuted(X, true))
+
+
+def test_planted_permutations_are_restored_and_correct_labels_kept():
+    X, true, G = planted()
+    d2, d3, _ = X.shape
     perm = torch.arange(d3).repeat(d2, 1)
     changed = set()
     for seed in range(5):  # passes until one changes nothing, as the trainer does
@@ -233,13 +239,8 @@ def test_reported_gain_is_the_whole_passs_measured_gain():
     """Every change a pass reports carries the E_C gain it measured: E_C with the identity at its
     input labels minus E_C at its new ones, every other identity at its final labels (it was 0.0 for
     identities moved by the sweeps before threshold accepting, which found nothing more)."""
-    X = low_rank_tensor(d2=16, d3=6, seed=2)
+    X, _, G = planted()
     d2, d3, _ = X.shape
-    g = torch.Generator().manual_seed(3)
-    true = torch.arange(d3).repeat(d2, 1)
-    for i in (1, 4, 6, 9, 13):
-        true[i] = torch.randperm(d3, generator=g)
-    G = centred_gram(permuted(X, true))
     start = torch.arange(d3).repeat(d2, 1)
     report = relabel_pass(G, start, d2, d3, seed=0)
     settings = RelabelSettings()
