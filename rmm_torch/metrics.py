@@ -242,9 +242,10 @@ def relabelling_outcome(found: torch.Tensor, true_permutation: torch.Tensor,
 
     ``found`` [d2, d3]: the input expression at each position; ``true_permutation`` [d2, d3]: the
     true expression of each input slot; ``registered`` bool [d2, d3] (input order): only these inputs
-    are judged. Returns ``permuted`` (identities whose input labels were wrong), ``restored`` (of
-    those, now right), ``correct`` (identities whose input labels were right) and
-    ``correct_changed`` (of those, now wrong).
+    are judged (pass the registered and corrupt ones: a missing input has nothing to tell its
+    label). Returns ``permuted`` (identities whose input labels were wrong), ``restored`` (of those,
+    now right), ``correct`` (identities whose input labels were right) and ``correct_changed`` (of
+    those, now wrong).
     """
     t = torch.gather(true_permutation, 1, found)  # true expression at each position
     judged = torch.ones_like(t, dtype=torch.bool) if registered is None else torch.gather(registered, 1, found)

@@ -102,7 +102,8 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
         if true_permutation is not None:
             from ..metrics import relabelling_outcome
 
-            metrics["relabelling_outcome"] = relabelling_outcome(perm, true_permutation, db.registered)
+            # a corrupt input's scan is evidence of its label: judged like a registered one
+            metrics["relabelling_outcome"] = relabelling_outcome(perm, true_permutation, ~db.missing)
     estimate = result.in_input_order()  # the truth is in the input labelling
     if truth is not None and not torch.equal(estimate[db.registered], db.shapes[db.registered]):
         # vertex correspondence moved registered shapes
