@@ -29,8 +29,12 @@ class RuntimeSettings:
     """How a run executes, not what it computes (may change when a run is resumed).
 
     Attributes:
-        threads: torch's intra-op threads during :meth:`RMMTrainer.fit` (restored afterwards);
-            None leaves torch's setting as it is.
+        threads: torch's intra-op threads during :meth:`RMMTrainer.fit` (restored afterwards).
+            None (default) chooses at the start of the fit: torch's own count on an idle machine,
+            one thread less per other runnable process, at least one (:func:`auto_threads`). The
+            work is many small torch calls, and torch's threads wait for cores that busy
+            processes hold: beside two busy processes a Surrey-model fit took 10.2x its idle time
+            with 2 threads and 2.0x with 1 (README, ``scripts/bench_threads.py``).
         checkpoint: file written atomically after every outer iteration of the shape-wise pass
             (:mod:`rmm_torch.checkpoint`); ``fit(db, resume_from=...)`` continues from it.
     """
@@ -40,7 +44,19 @@ class RuntimeSettings:
 
     def validate(self) -> None:
         if self.threads is not None and self.threads < 1:
-            raise ValueError(f"runtime.threads must be >= 1 (or null for torch's default), got {self.threads}")
+            raise ValueError(f"runtime.threads must be >= 1 (or null to choose by the machine's load), "
+                             f"got {self.threads}")
+
+
+def auto_threads(default: int) -> int:
+    """``default`` (torch's thread count) less the processes running beside this one now, at least 1
+    (read from /proc/loadavg's count of runnable tasks; ``default`` where that cannot be read)."""
+    try:
+        with open("/proc/loadavg") as fh:
+            running = int(fh.read().split()[3].split("/")[0])
+    except (OSError, ValueError, IndexError):
+        return default
+    return max(1, min(default, default - (running - 1)))
 
 
 def _merge(default, value, path: str):

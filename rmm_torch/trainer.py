@@ -25,7 +25,7 @@ import torch
 
 from . import checkpoint
 from .completion import ValidationReport
-from .config import RMMConfig, RuntimeSettings
+from .config import RMMConfig, RuntimeSettings, auto_threads
 from .database import FaceDatabase, to_input_order
 from .logger import RunLogger
 from .model import MultilinearModel
@@ -76,18 +76,21 @@ class RMMResult:
 
 
 class _Threads:
-    """torch's intra-op thread count set for a block and restored after it."""
+    """torch's intra-op thread count set for a block (``runtime.threads``, or chosen by the load)
+    and restored after it."""
 
     def __init__(self, runtime: RuntimeSettings):
         self.threads, self.before = runtime.threads, None
 
     def __enter__(self):
-        if self.threads is not None:
-            self.before = torch.get_num_threads()
-            torch.set_num_threads(self.threads)
+        self.before = torch.get_num_threads()
+        threads = self.threads if self.threads is not None else auto_threads(self.before)
+        if threads != self.before:
+            torch.set_num_threads(threads)
+            log.info("torch threads: %d (of %d) for this fit", threads, self.before)
 
     def __exit__(self, *exc):
-        if self.before is not None:
+        if torch.get_num_threads() != self.before:
             torch.set_num_threads(self.before)
 
 

@@ -93,3 +93,28 @@ def test_float32_optimisation_runs_and_returns_float64():
     assert res.shapes.dtype == torch.float64 and torch.isfinite(res.shapes).all()
     reg = syn.database.registered
     assert torch.equal(res.shapes[reg], syn.database.shapes[reg])
+
+
+def test_threads_follow_the_machines_load(monkeypatch, tmp_path):
+    """runtime.threads=None: torch's count on an idle machine, one less per other runnable process
+    (busy neighbours made 2 threads 10x slower), at least one; the caller's setting is restored."""
+    import builtins
+
+    from rmm_torch.config import auto_threads
+
+    real_open = builtins.open
+    loadavg = tmp_path / "loadavg"
+
+    def fake_open(path, *a, **k):
+        return real_open(loadavg, *a, **k) if path == "/proc/loadavg" else real_open(path, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", fake_open)
+    for running, expected in ((1, 2), (2, 1), (3, 1), (9, 1)):
+        loadavg.write_text(f"0.5 0.5 0.5 {running}/100 1234\n")
+        assert auto_threads(2) == expected
+    loadavg.write_text("garbage\n")
+    assert auto_threads(2) == 2
+    before = torch.get_num_threads()
+    syn = make_database(None, 5, 3, missing_rate=0.2, seed=1)
+    RMMTrainer(RMMConfig(runtime={"threads": 1})).fit(syn.database)
+    assert torch.get_num_threads() == before
