@@ -10,6 +10,7 @@ Nested settings can be given as objects or as dicts, which are merged onto the d
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -31,7 +32,7 @@ class RuntimeSettings:
     Attributes:
         threads: torch's intra-op threads during :meth:`RMMTrainer.fit` (restored afterwards).
             None (default) chooses at the start of the fit: torch's own count on an idle machine,
-            one thread less per other runnable process, at least one (:func:`auto_threads`). The
+            one thread less per other running process, at least one (:func:`auto_threads`). The
             work is many small torch calls, and torch's threads wait for cores that busy
             processes hold: beside two busy processes a Surrey-model fit took 10.2x its idle time
             with 2 threads and 2.0x with 1 (README, ``scripts/bench_threads.py``).
@@ -49,14 +50,28 @@ class RuntimeSettings:
 
 
 def auto_threads(default: int) -> int:
-    """``default`` (torch's thread count) less the processes running beside this one now, at least 1
-    (read from /proc/loadavg's count of runnable tasks; ``default`` where that cannot be read)."""
+    """``default`` (torch's thread count) less the other processes running now, at least 1.
+
+    Other processes, not tasks: /proc/loadavg's runnable count includes this process's own torch
+    threads, which would make the choice depend on whether they happened to be spinning. Reads
+    each process's state from /proc/<pid>/stat; ``default`` where /proc cannot be read.
+    """
+    own = os.getpid()
     try:
-        with open("/proc/loadavg") as fh:
-            running = int(fh.read().split()[3].split("/")[0])
-    except (OSError, ValueError, IndexError):
+        pids = [int(name) for name in os.listdir("/proc") if name.isdigit()]
+    except OSError:
         return default
-    return max(1, min(default, default - (running - 1)))
+    running = 0
+    for pid in pids:
+        if pid == own:
+            continue
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                state = fh.read().rsplit(")", 1)[1].split()[0]  # the name may hold spaces and ')'
+        except (OSError, IndexError):
+            continue  # gone meanwhile, or not readable
+        running += state == "R"
+    return max(1, min(default, default - running))
 
 
 def _merge(default, value, path: str):

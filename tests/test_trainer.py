@@ -96,24 +96,32 @@ def test_float32_optimisation_runs_and_returns_float64():
 
 
 def test_threads_follow_the_machines_load(monkeypatch, tmp_path):
-    """runtime.threads=None: torch's count on an idle machine, one less per other runnable process
+    """runtime.threads=None: torch's count on an idle machine, one less per other running process
     (busy neighbours made 2 threads 10x slower), at least one; the caller's setting is restored."""
     import builtins
+    import os
 
     from rmm_torch.config import auto_threads
 
-    real_open = builtins.open
-    loadavg = tmp_path / "loadavg"
+    proc = tmp_path / "proc"
+    real_open, real_listdir = builtins.open, os.listdir
 
-    def fake_open(path, *a, **k):
-        return real_open(loadavg, *a, **k) if path == "/proc/loadavg" else real_open(path, *a, **k)
+    def make(states):
+        for child in proc.glob("*"):
+            (child / "stat").unlink()
+            child.rmdir()
+        proc.mkdir(exist_ok=True)
+        for pid, state in enumerate(states, start=100):
+            (proc / str(pid)).mkdir()
+            (proc / str(pid) / "stat").write_text(f"{pid} (odd name) x) {state} 1 1 1\n")
 
-    monkeypatch.setattr(builtins, "open", fake_open)
-    for running, expected in ((1, 2), (2, 1), (3, 1), (9, 1)):
-        loadavg.write_text(f"0.5 0.5 0.5 {running}/100 1234\n")
-        assert auto_threads(2) == expected
-    loadavg.write_text("garbage\n")
-    assert auto_threads(2) == 2
+    monkeypatch.setattr(os, "listdir", lambda p: real_listdir(proc) if p == "/proc" else real_listdir(p))
+    monkeypatch.setattr(builtins, "open", lambda p, *a, **k: real_open(
+        str(p).replace("/proc", str(proc), 1) if str(p).startswith("/proc/") else p, *a, **k))
+    for states, expected in (("SS", 2), ("RS", 1), ("RRS", 1), ("RRRRR", 1), ("", 2)):
+        make(states)
+        assert auto_threads(2) == expected, states
+    monkeypatch.undo()
     before = torch.get_num_threads()
     syn = make_database(None, 5, 3, missing_rate=0.2, seed=1)
     RMMTrainer(RMMConfig(runtime={"threads": 1})).fit(syn.database)
