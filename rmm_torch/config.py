@@ -76,8 +76,10 @@ def auto_threads(default: int) -> int:
 
 def _merge(default, value, path: str):
     """``value`` (a settings object, a dict of overrides or None) merged onto ``default``."""
-    if value is None or dataclasses.is_dataclass(value) and not isinstance(value, dict):
-        return default if value is None else value
+    if value is None:
+        return default
+    if dataclasses.is_dataclass(value):
+        return value
     if not isinstance(value, dict):
         raise TypeError(f"{path} must be a {type(default).__name__} or a dict, got {type(value).__name__}")
     known = {f.name: f for f in dataclasses.fields(default)}

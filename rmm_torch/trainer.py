@@ -123,9 +123,12 @@ class RMMTrainer:
             resume = checkpoint.load(resume_from, cfg, fingerprint, db.source) if resume_from is not None else None
             estimate = self._estimate(db)
             perm, passes = torch.arange(db.num_expressions).repeat(db.num_identities, 1), []
+            # with relabelling, the scan stage runs first in the input labelling (the corrupt slots'
+            # evidence); it is redone below only if the labels changed
+            scanned = self._scans(db, estimate.shapes) if cfg.relabel else None
             if cfg.relabel:
                 relabelled = relabel(db, estimate, cfg.relabelling, cfg.outer_iterations, cfg.seed, self.logger,
-                                     self._scanned(db, estimate.shapes))
+                                     self._evidence(*scanned))
                 db, perm, passes = relabelled.database, relabelled.permutation, relabelled.passes
                 estimate.shapes = relabelled.shapes
                 if relabelled.changed and (~db.registered).any():
@@ -133,7 +136,9 @@ class RMMTrainer:
             if db.corrupt.any() and not cfg.use_scans:
                 log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
                          int(db.corrupt.sum()))
-            scans, initial = self._scans(db, estimate.shapes)
+            if scanned is None or relabelled.changed:
+                scanned = self._scans(db, estimate.shapes)
+            scans, initial = scanned
             shapes, history = self._shape_wise(db, initial, scans, resume, fingerprint)
             model = MultilinearModel.from_tensor(shapes, db.faces)
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimate.name)
@@ -157,13 +162,13 @@ class RMMTrainer:
             initial = fit_scans(db, initial, scans, cfg.scans)
         return scans, initial
 
-    def _scanned(self, db: FaceDatabase, initial: torch.Tensor) -> Optional[torch.Tensor]:
-        """[d2, d3, n, 3] the corrupt slots fitted to their scans in the input labelling (NaN
-        elsewhere), the evidence relabelling judges them by; None without fits."""
-        scans, fitted = self._scans(db, initial)
+    @staticmethod
+    def _evidence(scans: ScanState, fitted: torch.Tensor) -> Optional[torch.Tensor]:
+        """[d2, d3, n, 3] the corrupt slots fitted to their scans (NaN elsewhere), the evidence
+        relabelling judges them by; None without fits."""
         if not scans.fits:
             return None
-        out = torch.full_like(initial, float("nan"))
+        out = torch.full_like(fitted, float("nan"))
         for slot in scans.fits:
             out[slot] = fitted[slot]
         return out
