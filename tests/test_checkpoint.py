@@ -14,7 +14,10 @@ RMM_TRAIN = [sys.executable, "-m", "rmm_torch.cli.train"]
 
 
 def paper(**kw):
+    """The paper's settings, short L-BFGS runs, one thread: a resumed run equals the uninterrupted
+    one at the same thread count (the default count follows the load, which changes between runs)."""
     kw["shape_wise"] = {"lbfgs": {"max_eval": 10}, **kw.get("shape_wise", {})}
+    kw["runtime"] = {"threads": 1, **kw.get("runtime", {})}
     return RMMConfig.paper(**kw)
 
 
@@ -48,7 +51,8 @@ def test_checkpoint_must_match_database_and_settings(tmp_path):
 
 def test_cli_run_killed_after_first_checkpoint_resumes_to_the_same_result(tmp_path):
     args = ["trainer=paper", "data.identities=16", "data.expressions=6", "data.missing_rate=0.3",
-            "trainer.outer_iterations=5", "trainer.shape_wise.lbfgs.max_eval=30", "metrics.specificity_samples=50"]
+            "trainer.outer_iterations=5", "trainer.shape_wise.lbfgs.max_eval=30", "metrics.specificity_samples=50",
+            "trainer.runtime.threads=1"]
     done = subprocess.run(RMM_TRAIN + args + [f"hydra.run.dir={tmp_path / 'full'}"], capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr

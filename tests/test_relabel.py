@@ -172,7 +172,7 @@ def test_group_move_reunites_a_group_with_two_expressions_exchanged():
 
 def test_trainer_relabels_builtin_faces_with_missing_shapes_and_is_deterministic():
     syn = make_database(None, 30, 6, missing_rate=0.1, permuted_rate=0.5, seed=4, performance_noise=0.25)
-    cfg = RMMConfig(relabel=True, seed=2)
+    cfg = RMMConfig(relabel=True, seed=2, runtime={"threads": 1})  # bit-identical at one thread count
     r1 = RMMTrainer(cfg).fit(syn.database)
     r2 = RMMTrainer(cfg).fit(syn.database)
     assert torch.equal(r1.permutation, r2.permutation) and torch.equal(r1.shapes, r2.shapes)

@@ -34,7 +34,8 @@ def test_paper_rmm_beats_avs_on_low_rank_and_keeps_registered():
 
 def test_fixed_seed_reproduces_exactly():
     db, _ = low_rank_db(seed=4)
-    cfg = RMMConfig.paper(outer_iterations=2, shape_wise={"energy_scale": "gradient"}, seed=7)
+    cfg = RMMConfig.paper(outer_iterations=2, shape_wise={"energy_scale": "gradient"}, seed=7,
+                          runtime={"threads": 1})  # bit-identical at one thread count
     a = RMMTrainer(cfg).fit(db).shapes
     b = RMMTrainer(cfg).fit(db).shapes
     assert torch.equal(a, b)
