@@ -83,7 +83,12 @@ def test_bad_settings_are_a_data_error_naming_them(override, message):
 
 
 def test_cli_bad_setting_is_one_line_and_exit_2(tmp_path):
-    for args, message in ((["data.missing_rate=1.5"], "data.missing_rate"), (["data=reference_layout"], "data.root")):
+    """Out-of-range values (the settings' own checks) and what Hydra cannot compose (a wrong type,
+    an unknown key or option: Hydra's multi-line report and exit 1 before) alike."""
+    for args, message in ((["data.missing_rate=1.5"], "data.missing_rate"), (["data=reference_layout"], "data.root"),
+                          (["trainer.seed=abc"], "'abc' of type 'str' could not be converted to Integer"),
+                          (["trainer.nosuch=1"], "Key 'nosuch' not in 'RMMConfig'"),
+                          (["experiment=nosuch"], "correspondence, corrupt, full, missing, relabel")):
         proc = subprocess.run([sys.executable, "-m", "rmm_torch.cli.train", *args, f"hydra.run.dir={tmp_path}"],
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 2, proc.stderr

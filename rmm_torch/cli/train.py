@@ -15,6 +15,7 @@ import os
 import shutil
 import sys
 from pathlib import Path
+from typing import List, Optional
 
 import hydra
 import torch
@@ -243,10 +244,40 @@ def _to_log_files(message: str) -> None:
             handler.handle(record)
 
 
+def override_error(overrides: List[str]) -> Optional[str]:
+    """Why Hydra cannot compose the configuration with ``overrides`` (a wrong type, an unknown key or
+    option, a syntax error), in one line; None when it can. Hydra would print a multi-line report and
+    exit 1; the project's convention for a bad setting is one line and exit 2."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            compose(config_name="config", overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        parts = []
+        for err in (exc, exc.__cause__):
+            if err is None:
+                continue
+            text = str(err).split("\nConfig search path:")[0].replace("\n\t", ", ").replace(":, ", ": ")
+            lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(
+                ("full_key:", "object_type=", "See https://", "Set the environment"))]
+            parts.append(" ".join(lines))
+        return "; ".join(p for p in parts if p)
+    return None
+
+
 def main() -> None:
     if not (CONF_DIR / "config.yaml").is_file():
         print(f"rmm-train: error: configuration folder {CONF_DIR} not found (reinstall rmm_torch)", file=sys.stderr)
         sys.exit(2)
+    args = sys.argv[1:]
+    if not any(a.startswith("-") for a in args):  # a plain run (flags: --help, --multirun, ... go to Hydra)
+        problem = override_error(args)
+        if problem:
+            print(f"rmm-train: error: {problem}", file=sys.stderr)
+            sys.exit(2)
     torch.set_default_dtype(torch.float64)
     _hydra_main()
 
