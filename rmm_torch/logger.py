@@ -51,7 +51,18 @@ class RunLogger:
         log.info("relabelling pass %d: %d identities relabelled (%s), %d candidates in %.2f s (%.1f us each), "
                  "margin %.3g", index, len(changed), names, report.evaluations, report.seconds,
                  1e6 * report.seconds_per_candidate, report.margin)
+        if report.left_alone:
+            held = ", ".join(f"{db.identity_name(i)} ({drop:.2f})" for i, drop in report.left_alone[:8])
+            log.info("relabelling pass %d: E_C prefers other labels for %d identities, but their shapes fit the "
+                     "other identities' expressions hardly better (misfit drop below %.2f: %s%s); E_C cannot "
+                     "tell at this size, labels left alone", index, len(report.left_alone),
+                     report.misfit_drop, held, "…" if len(report.left_alone) > 8 else "")
+        if report.misfit_moves:
+            log.info("relabelling pass %d: %d identities took their least-misfit labelling, which E_C supports "
+                     "too (%s)", index, len(report.misfit_moves),
+                     ", ".join(db.identity_name(i) for i in report.misfit_moves[:8]))
         self.scalar("relabel/identities_changed", len(changed), index)
+        self.scalar("relabel/identities_left_alone", len(report.left_alone), index)
         self.scalar("relabel/acceptance_rate", report.acceptance_rate, index)
         self.scalar("relabel/initial_threshold", report.tau0, index)
         self.scalar("relabel/margin", report.margin, index)

@@ -233,6 +233,8 @@ def test_bad_relabel_settings():
         RelabelSettings(margin_factor=-1).validate()
     with pytest.raises(ValueError):
         RelabelSettings(levels=0).validate()
+    with pytest.raises(ValueError, match="misfit_drop"):
+        RelabelSettings(misfit_drop=1.0).validate()
 
 
 def test_reported_gain_is_the_whole_passs_measured_gain():
@@ -254,6 +256,45 @@ def test_reported_gain_is_the_whole_passs_measured_gain():
         expected = labelled_compactness(G, back, d2, d3, delta) - labelled_compactness(G, final, d2, d3, delta)
         assert c.gain == pytest.approx(expected, rel=1e-6, abs=1e-9) and c.gain > 0
         assert c.after == final[c.identity].tolist()
+
+
+@pytest.mark.parametrize("seed,spatial", [(1, 0.0), (2, 1.0)])
+def test_small_databases_keep_their_correct_identities(seed, spatial):
+    """Built-in 12 x 6, 25% permuted (the harder variant too): E_C alone moved 4 and 6 of the 9
+    correctly labelled identities (misfit rule off); with the rule none moves, and E_C's preferences
+    that it overrules are reported as left alone, with their misfit drops."""
+    from rmm_torch.metrics import relabelling_outcome
+
+    syn = make_database(None, 12, 6, permuted_rate=0.25, seed=seed, performance_noise=0.25, spatial_variation=spatial)
+    db = syn.database
+    outcomes, left = {}, {}
+    for drop in (0.0, 0.3):
+        cfg = RMMConfig(relabel=True, seed=seed, outer_iterations=0, runtime={"threads": 1},
+                        relabelling={"misfit_drop": drop})
+        result = RMMTrainer(cfg).fit(db)
+        outcomes[drop] = relabelling_outcome(result.permutation, syn.true_permutation)
+        left[drop] = [entry for rep in result.relabelling for entry in rep.left_alone]
+    assert outcomes[0.0]["correct_changed"] >= 4 and left[0.0] == []
+    assert outcomes[0.3]["correct_changed"] == 0
+    assert outcomes[0.3]["restored"] >= outcomes[0.0]["restored"] >= 1
+    assert len(left[0.3]) >= 4 and all(not d >= 0.3 for _, d in left[0.3])
+
+
+def test_expression_misfit_is_the_distance_to_the_others_median():
+    """The misfit rule's measure on a tensor with known answers: identity 0's two expressions
+    exchanged misfit by exactly twice the squared distance of the two median offsets."""
+    from rmm_torch.relabel.passes import ExpressionMisfit
+
+    offsets = np.zeros((5, 2, 3))
+    offsets[:, 0, 0], offsets[:, 1, 0] = -1.0, 1.0  # every identity: expression 0 at -1, 1 at +1
+    offsets[3, 0, 0] = 7.0  # one outlier the median ignores
+    judged = np.ones((5, 2), bool)
+    labels = np.tile(np.arange(2), (5, 1))
+    f = ExpressionMisfit(offsets, judged, labels, 0)
+    assert f(np.array([0, 1])) == 0.0 and f(np.array([1, 0])) == pytest.approx(4.0)
+    assert f.drop(np.array([1, 0]), np.array([0, 1])) == pytest.approx(1.0)
+    judged[0, 1] = False  # identity 0's second input has no data: only the first is measured
+    assert ExpressionMisfit(offsets, judged, labels, 0)(np.array([1, 0])) == pytest.approx(4.0)
 
 
 def test_relabelling_outcome_counts_restored_and_wrongly_changed_identities():

@@ -24,6 +24,19 @@ measured on the data in every pass. A mislabelled identity gains about what a la
 correct one; a correct identity gains nothing or, on small noisy databases, a fraction of it. With
 too few identities to estimate that scale (``min_identities``) the pass changes nothing and says so.
 
+**Misfit rule** (not in the paper): at small sizes E_C alone moves correctly labelled identities
+(Surrey-model 12x6, expressions varying per identity in space: 12 of 27 correct identities moved,
+some onto labellings whose shapes fit the others' expressions *worse*). So at the end of a pass
+every change must also lower identity i's expression misfit (:class:`~.misfit.ExpressionMisfit`:
+the mean squared distance of its expression offsets to the per-coordinate median of the other
+identities' offsets at each position, the others at their final labels) by at least
+``misfit_drop`` of its value; a change that does not is undone and reported
+(``PassReport.left_alone``): E_C prefers it, but the identity's shapes give no independent sign of
+a label error. Before that, each identity is offered its least-misfit labelling (an assignment
+problem), taken where E_C supports it too (``misfit_candidates``): where E_C's own search lands on a
+wrong labelling of a mislabelled identity, the misfit's is more often right (harder variant, 12x6,
+six seeds: 4 -> 9 of 18 restored).
+
 **Missing inputs** have no data that could tell their label. By default
 (:class:`ConsistentIdentityEnergy`) each candidate's missing inputs stand for the shapes predicted
 from the identity's registered inputs *in that candidate's positions* (the completion's additive +
@@ -47,6 +60,7 @@ import numpy as np
 import torch
 
 from .energy import ConsistentIdentityEnergy, IdentityEnergy, virtual_shapes
+from .misfit import ExpressionMisfit, misfit_offsets
 from .search import neighbour, assignment_candidates, group_moves, threshold_accepting
 
 log = logging.getLogger(__name__)
@@ -87,6 +101,13 @@ class RelabelSettings:
             to the smallest eigenvalues, which are performance noise; a floor at 0.1% of the mean (the default) makes E_C prefer
             the true labels where the noise alone decided before (Surrey-model 30x17 at 100%
             permuted: 0.90 restored with 0, 1.00 with 1e-3; see the README). 0 is the original.
+        misfit_drop: the misfit rule (module docstring): the least relative drop of an identity's
+            expression misfit for a change to stand; 0 turns the rule off (E_C alone, as the paper).
+            Needs the shapes (``relabel_pass(shapes=...)``).
+        misfit_candidates: offer each identity its least-misfit labelling at the end of a pass
+            (taken where the evidence rule, E_C against the pass's start, and the misfit rule hold).
+        misfit_coordinates: the misfit is measured on at most this many coordinates (a fixed
+            random subset), which keeps it O(d2 d3 misfit_coordinates) on large meshes.
     """
 
     levels: int = 10
@@ -101,6 +122,9 @@ class RelabelSettings:
     relative_delta: float = 1e-3
     stand_ins: str = "consistent"
     group_moves: bool = True
+    misfit_drop: float = 0.3
+    misfit_candidates: bool = True
+    misfit_coordinates: int = 3000
 
     def validate(self) -> None:
         if self.neighbours not in NEIGHBOURS:
@@ -111,6 +135,10 @@ class RelabelSettings:
             raise ValueError(f"relabel stand_ins must be one of {STAND_INS}, got '{self.stand_ins}'")
         if self.margin_factor < 0:
             raise ValueError(f"relabel margin_factor must be >= 0, got {self.margin_factor}")
+        if not 0 <= self.misfit_drop < 1:
+            raise ValueError(f"relabel misfit_drop must be in [0, 1), got {self.misfit_drop}")
+        if self.misfit_coordinates < 1:
+            raise ValueError(f"relabel misfit_coordinates must be >= 1, got {self.misfit_coordinates}")
 
 
 @dataclass
@@ -150,6 +178,10 @@ class PassReport:
     acceptance_rate: float = 0.0  # threshold accepting: accepted / proposed moves
     group_moves: list = field(default_factory=list)  # (position a, position b, identities moved)
     undone: List[int] = field(default_factory=list)  # changes undone at the end (no gain left against the start)
+    # changes E_C preferred that the misfit rule undid: (identity, relative misfit drop)
+    left_alone: List[tuple] = field(default_factory=list)
+    misfit_drop: float = 0.0  # the rule's threshold in this pass (0: not applied)
+    misfit_moves: List[int] = field(default_factory=list)  # identities given their least-misfit labelling
 
     @property
     def changed(self) -> List[int]:
@@ -163,7 +195,7 @@ class PassReport:
 def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed: int,
                  settings: Optional[RelabelSettings] = None,
                  registered: Optional[torch.Tensor] = None, interaction_rank=(0, 0),
-                 pinned: Optional[torch.Tensor] = None) -> PassReport:
+                 pinned: Optional[torch.Tensor] = None, shapes: Optional[torch.Tensor] = None) -> PassReport:
     """One pass over all identities in a fresh seeded random order (each sees the labelling as
     updated by those before it).
 
@@ -177,11 +209,16 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         pinned: bool [d2, d3] in input order (None: none): inputs that keep their input position,
             e.g. corrupt slots, whose scan is evidence of their label that E_C (which sees only a
             stand-in there) cannot weigh.
+        shapes: [d2, d3, d1] the complete current tensor in input order (the shapes behind
+            ``gram``), for the misfit rule (None: the rule is not applied).
     Returns a :class:`PassReport`; ``permutation`` is the new labelling.
 
     At the end of the pass every change must still clear the evidence rule against the identity's
     labels at the start of the pass, with every other identity at its final labels; the weakest
-    change that does not is undone, one at a time, until all do (``PassReport.undone``).
+    change that does not is undone, one at a time, until all do (``PassReport.undone``); then every
+    change must pass the misfit rule against the others' final labels, the weakest failing one
+    undone at a time (``PassReport.left_alone``), after each identity was offered its least-misfit
+    labelling (``PassReport.misfit_moves``).
     """
     settings = settings or RelabelSettings()
     settings.validate()
@@ -304,6 +341,30 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             break
         current[weakest[1]] = start[weakest[1]]
         report.undone.append(weakest[1])
+    if shapes is not None and settings.misfit_drop > 0:
+        offsets = misfit_offsets(shapes, settings.misfit_coordinates, seed)
+        report.misfit_drop = settings.misfit_drop
+        for i in (rng.permutation(d2).tolist() if settings.misfit_candidates else []):
+            misfit = ExpressionMisfit(offsets, has_data, current, i)
+            cand = misfit.best()
+            if np.array_equal(cand, current[i]) or not misfit(cand) < misfit(current[i]):
+                continue
+            f = energy(i)
+            evaluations += 2
+            if misfit.drop(start[i], cand) >= settings.misfit_drop and \
+                    supported(i, f, start[i], cand, f(start[i]), f(cand)):
+                current[i] = cand
+                report.misfit_moves.append(i)
+        for _ in range(d2):
+            weakest = None
+            for i in np.flatnonzero((current != start).any(1)).tolist():
+                drop = ExpressionMisfit(offsets, has_data, current, i).drop(start[i], current[i])
+                if not drop >= settings.misfit_drop and (weakest is None or not drop >= weakest[0]):
+                    weakest = (drop, i)  # nan (nothing to measure) counts as no drop
+            if weakest is None:
+                break
+            current[weakest[1]] = start[weakest[1]]
+            report.left_alone.append((weakest[1], weakest[0]))
     for change in report.changes:
         # what the pass did to the identity, measured with every other identity at its final labels
         # (sweeps, threshold accepting and group moves together)

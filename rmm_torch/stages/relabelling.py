@@ -58,7 +58,7 @@ def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettin
         gram = centred_gram(inputs.reshape(d2, d3, -1))
         rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
                            registered=db.registered | judged, interaction_rank=estimate.interaction_rank,
-                           pinned=db.corrupt & ~judged)
+                           pinned=db.corrupt & ~judged, shapes=inputs.reshape(d2, d3, -1))
         out.passes.append(rep)
         logger.relabel_pass(it + 1, rep, db)
         if rep.skipped:
