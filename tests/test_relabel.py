@@ -258,11 +258,12 @@ def test_reported_gain_is_the_whole_passs_measured_gain():
         assert c.after == final[c.identity].tolist()
 
 
-@pytest.mark.parametrize("seed,spatial", [(1, 0.0), (2, 1.0)])
+@pytest.mark.parametrize("seed,spatial", [(1, 0.0), (2, 0.0), (1, 1.0)])
 def test_small_databases_keep_their_correct_identities(seed, spatial):
-    """Built-in 12 x 6, 25% permuted (the harder variant too): E_C alone moved 4 and 6 of the 9
-    correctly labelled identities (misfit rule off); with the rule none moves, and E_C's preferences
-    that it overrules are reported as left alone, with their misfit drops."""
+    """Built-in 12 x 6, 25% permuted (the harder variant too): E_C alone (misfit rule off) moved 4, 2
+    and 6 of the 9 correctly labelled identities and restored 2, 2 and 1 of the 3 permuted; with the
+    rule none moves, at least as many are restored (3, 3, 2), and E_C's preferences that it
+    overrules are reported as left alone, with their misfit drops."""
     from rmm_torch.metrics import relabelling_outcome
 
     syn = make_database(None, 12, 6, permuted_rate=0.25, seed=seed, performance_noise=0.25, spatial_variation=spatial)
@@ -274,10 +275,10 @@ def test_small_databases_keep_their_correct_identities(seed, spatial):
         result = RMMTrainer(cfg).fit(db)
         outcomes[drop] = relabelling_outcome(result.permutation, syn.true_permutation)
         left[drop] = [entry for rep in result.relabelling for entry in rep.left_alone]
-    assert outcomes[0.0]["correct_changed"] >= 4 and left[0.0] == []
+    assert outcomes[0.0]["correct_changed"] >= 2 and left[0.0] == []
     assert outcomes[0.3]["correct_changed"] == 0
-    assert outcomes[0.3]["restored"] >= outcomes[0.0]["restored"] >= 1
-    assert len(left[0.3]) >= 4 and all(not d >= 0.3 for _, d in left[0.3])
+    assert outcomes[0.3]["restored"] > outcomes[0.0]["restored"]
+    assert left[0.3] and all(not d >= 0.3 for _, d in left[0.3])
 
 
 def test_expression_misfit_is_the_distance_to_the_others_median():
@@ -290,11 +291,19 @@ def test_expression_misfit_is_the_distance_to_the_others_median():
     offsets[3, 0, 0] = 7.0  # one outlier the median ignores
     judged = np.ones((5, 2), bool)
     labels = np.tile(np.arange(2), (5, 1))
-    f = ExpressionMisfit(offsets, judged, labels, 0)
+    f = ExpressionMisfit(offsets, judged, labels, 0, weighted=False)
     assert f(np.array([0, 1])) == 0.0 and f(np.array([1, 0])) == pytest.approx(4.0)
     assert f.drop(np.array([1, 0]), np.array([0, 1])) == pytest.approx(1.0)
+    assert np.array_equal(f.best(), [0, 1])
     judged[0, 1] = False  # identity 0's second input has no data: only the first is measured
-    assert ExpressionMisfit(offsets, judged, labels, 0)(np.array([1, 0])) == pytest.approx(4.0)
+    assert ExpressionMisfit(offsets, judged, labels, 0, weighted=False)(np.array([1, 0])) == pytest.approx(4.0)
+    # weighted: each coordinate by 1 / (the others' MAD^2 pooled over positions + 0.1% of its mean)
+    offsets[3, 0, 0] = -1.0
+    offsets[1:, :, 1] = np.array([0.0, 2.0, -2.0, 4.0])[:, None]  # median 1, MAD 2 in coordinate 1
+    judged[:] = True
+    w = ExpressionMisfit(offsets, judged, labels, 0).weight
+    floor = 1e-3 * 4.0 / 3  # the mean pooled spread is (0 + 4 + 0) / 3
+    assert w == pytest.approx([1 / floor, 1 / (4.0 + floor), 1 / floor])
 
 
 def test_relabelling_outcome_counts_restored_and_wrongly_changed_identities():

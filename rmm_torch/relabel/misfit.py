@@ -10,44 +10,115 @@ drops by most of its value when its labels are restored; a correct one has littl
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 import torch
+
+
+class MisfitTable:
+    """The other identities' expression offsets by position under one labelling, sorted per
+    coordinate, so that each identity's leave-one-out medians cost one comparison pass
+    (O(d2 d3 k)) instead of a median each; and the coordinate weights.
+
+    ``offsets`` [d2, d3, k] (input order, a subset of coordinates), ``judged`` bool [d2, d3] (input
+    order: inputs with data of their own), ``labels`` [d2, d3] (the input at each position).
+    """
+
+    def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, weighted: bool = True):
+        d2, d3, k = offsets.shape
+        rows = np.arange(d2)[:, None]
+        self.at = offsets[rows, labels]  # [d2, d3, k] by position
+        self.has = judged[rows, labels]  # [d2, d3]
+        self.sorted = np.sort(np.where(self.has[..., None], self.at, np.inf), axis=0)  # no data sorts last
+        self.count = self.has.sum(0)  # [d3]
+        self.weight = np.ones(k)
+        if weighted:
+            # coordinates where identities differ most (per-identity ways of moving a region) say
+            # least about the label: weight each by 1 / its spread across the identities (MAD^2,
+            # pooled over positions), floored at 0.1% of the mean spread
+            median = _sorted_median(self.sorted, self.count)
+            dev = np.sort(np.where(self.has[..., None], np.abs(self.at - median), np.inf), axis=0)
+            spread = _sorted_median(dev, self.count) ** 2  # [d3, k]
+            ok = self.count > 0
+            pooled = spread[ok].mean(0) if ok.any() else np.ones(k)
+            self.weight = 1.0 / (pooled + 1e-3 * max(float(pooled.mean()), 1e-12))
+
+    def median_without(self, i: int) -> np.ndarray:
+        """[d3, k] per-coordinate median over the identities other than i at each position (NaN
+        where none of them has data)."""
+        d2 = self.sorted.shape[0]
+        own = self.has[i]
+        rank = (self.sorted < self.at[i][None]).sum(0)  # identity i's place in each sorted column
+        rank[~own] = d2 + 1  # nothing to remove where i has no data
+        m = (self.count - own)[:, None]  # values left per position
+        lo, hi = (m - 1) // 2, m // 2
+
+        def value(j):  # the j-th smallest remaining value: sorted index j, or j + 1 past i's place
+            idx = np.clip(j + (j >= rank), 0, d2 - 1)
+            return np.take_along_axis(self.sorted, idx[None], axis=0)[0]
+
+        with np.errstate(invalid="ignore"):
+            out = 0.5 * (value(np.broadcast_to(lo, rank.shape)) + value(np.broadcast_to(hi, rank.shape)))
+        out[np.broadcast_to(m == 0, out.shape)] = np.nan
+        return out
+
+
+def _sorted_median(sorted_values: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """[d3, k] median of the first ``count[e]`` values of each sorted column [m, d3, k]."""
+    m = sorted_values.shape[0]
+    lo = np.clip((count - 1) // 2, 0, m - 1)[None, :, None]
+    hi = np.clip(count // 2, 0, m - 1)[None, :, None]
+    idx = np.broadcast_to(lo, (1,) + sorted_values.shape[1:])
+    a = np.take_along_axis(sorted_values, idx, axis=0)[0]
+    b = np.take_along_axis(sorted_values, np.broadcast_to(hi, idx.shape), axis=0)[0]
+    out = np.where((count % 2 == 1)[:, None], a, 0.5 * (a + b))
+    out[count == 0] = np.nan
+    return out
 
 
 class ExpressionMisfit:
     """Identity i's expression misfit under a labelling: the mean over its judged inputs of the
     squared distance of the input's expression offset (shape minus the identity's mean shape) to the
-    per-coordinate median of the other identities' offsets at the input's position.
+    per-coordinate median of the other identities' offsets at the input's position, each coordinate
+    weighted by the inverse of the identities' spread there (``weighted``).
 
     ``offsets`` [d2, d3, k] (input order, a subset of coordinates), ``judged`` bool [d2, d3] (input
     order: inputs with data of their own). The medians are the others' at ``labels`` [d2, d3]; a
-    median is robust to the few others still mislabelled there.
+    median is robust to the few others still mislabelled there. ``table``: a :class:`MisfitTable`
+    of the same arguments, to share between identities.
     """
 
-    def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, i: int):
-        d2, d3, _ = offsets.shape
-        others = [b for b in range(d2) if b != i]
-        at = np.stack([offsets[b][labels[b]] for b in others])  # [d2 - 1, d3, k] by position
-        at[~np.stack([judged[b][labels[b]] for b in others])] = np.nan
-        self.median = np.nanmedian(at, axis=0)  # [d3, k]; NaN where no other has data
+    def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, i: int, weighted: bool = True,
+                 table: Optional[MisfitTable] = None):
+        table = table if table is not None else MisfitTable(offsets, judged, labels, weighted)
+        self.median = table.median_without(i)
+        self.weight = table.weight
         self.offsets, self.judged = offsets[i], judged[i]
 
     def __call__(self, sigma: np.ndarray) -> float:
         keep = self.judged[sigma] & np.isfinite(self.median).all(1)
         if not keep.any():
             return float("nan")
-        return float(((self.offsets[sigma[keep]] - self.median[keep]) ** 2).sum(1).mean())
+        return float((((self.offsets[sigma[keep]] - self.median[keep]) ** 2) * self.weight).sum(1).mean())
 
-    def best(self) -> np.ndarray:
+    def best(self, keep: Optional[np.ndarray] = None) -> np.ndarray:
         """The labelling [d3] of least misfit (a linear assignment problem: input u at position e
-        costs |offset_u - median_e|^2; inputs without data, and positions no other identity has
-        data at, cost nothing)."""
+        costs |offset_u - median_e|^2 weighted; positions no other identity has data at cost
+        nothing). Inputs without data cost nothing where labelling ``keep`` [d3] puts them and a
+        hair more elsewhere, so that they move only to make room (moving one is a change the
+        evidence rules charge for)."""
         from scipy.optimize import linear_sum_assignment
 
         median = np.nan_to_num(self.median)
-        cost = ((self.offsets[:, None, :] - median[None]) ** 2).sum(-1)  # [input u, position e]
-        cost[~self.judged] = 0.0
+        cost = (((self.offsets[:, None, :] - median[None]) ** 2) * self.weight).sum(-1)  # [input u, position e]
         cost[:, ~np.isfinite(self.median).all(1)] = 0.0
+        hair = 1e-9 * max(float(cost[self.judged].mean()) if self.judged.any() else 1.0, 1e-30)
+        cost[~self.judged] = hair
+        if keep is not None:
+            for e, u in enumerate(keep):
+                if not self.judged[u]:
+                    cost[u, e] = 0.0
         rows, cols = linear_sum_assignment(cost)
         out = np.empty(len(rows), dtype=np.int64)
         out[cols] = rows

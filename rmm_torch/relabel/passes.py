@@ -28,14 +28,15 @@ too few identities to estimate that scale (``min_identities``) the pass changes 
 (Surrey-model 12x6, expressions varying per identity in space: 12 of 27 correct identities moved,
 some onto labellings whose shapes fit the others' expressions *worse*). So at the end of a pass
 every change must also lower identity i's expression misfit (:class:`~.misfit.ExpressionMisfit`:
-the mean squared distance of its expression offsets to the per-coordinate median of the other
-identities' offsets at each position, the others at their final labels) by at least
+the weighted mean squared distance of its expression offsets to the per-coordinate median of the
+other identities' offsets at each position, the others at their final labels) by at least
 ``misfit_drop`` of its value; a change that does not is undone and reported
 (``PassReport.left_alone``): E_C prefers it, but the identity's shapes give no independent sign of
-a label error. Before that, each identity is offered its least-misfit labelling (an assignment
-problem), taken where E_C supports it too (``misfit_candidates``): where E_C's own search lands on a
-wrong labelling of a mislabelled identity, the misfit's is more often right (harder variant, 12x6,
-six seeds: 4 -> 9 of 18 restored).
+a label error. Then, in rounds until none moves, each identity is offered its least-misfit labelling
+(an assignment problem), taken where it clears the misfit rule and E_C's evidence rule against the
+pass's start (``misfit_candidates``, ``PassReport.misfit_moves``): where E_C's own search lands on a
+wrong labelling of a mislabelled identity, or a group move relabels most identities at once, the
+misfit's labelling is more often right (harder variant, 20x6, seeds 1-3: 6 -> 13 of 15 restored).
 
 **Missing inputs** have no data that could tell their label. By default
 (:class:`ConsistentIdentityEnergy`) each candidate's missing inputs stand for the shapes predicted
@@ -60,7 +61,7 @@ import numpy as np
 import torch
 
 from .energy import ConsistentIdentityEnergy, IdentityEnergy, virtual_shapes
-from .misfit import ExpressionMisfit, misfit_offsets
+from .misfit import ExpressionMisfit, MisfitTable, misfit_offsets
 from .search import neighbour, assignment_candidates, group_moves, threshold_accepting
 
 log = logging.getLogger(__name__)
@@ -344,27 +345,40 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     if shapes is not None and settings.misfit_drop > 0:
         offsets = misfit_offsets(shapes, settings.misfit_coordinates, seed)
         report.misfit_drop = settings.misfit_drop
-        for i in (rng.permutation(d2).tolist() if settings.misfit_candidates else []):
-            misfit = ExpressionMisfit(offsets, has_data, current, i)
-            cand = misfit.best()
-            if np.array_equal(cand, current[i]) or not misfit(cand) < misfit(current[i]):
-                continue
-            f = energy(i)
-            evaluations += 2
-            if misfit.drop(start[i], cand) >= settings.misfit_drop and \
-                    supported(i, f, start[i], cand, f(start[i]), f(cand)):
-                current[i] = cand
-                report.misfit_moves.append(i)
+        # first undo what E_C changed without the misfit's support (a wrong group move can relabel
+        # most identities, and the medians would follow it): all failing changes at once, then again
+        # with the medians of what is left, until every change left holds
         for _ in range(d2):
-            weakest = None
+            table = MisfitTable(offsets, has_data, current)
+            failing = []
             for i in np.flatnonzero((current != start).any(1)).tolist():
-                drop = ExpressionMisfit(offsets, has_data, current, i).drop(start[i], current[i])
-                if not drop >= settings.misfit_drop and (weakest is None or not drop >= weakest[0]):
-                    weakest = (drop, i)  # nan (nothing to measure) counts as no drop
-            if weakest is None:
+                drop = ExpressionMisfit(offsets, has_data, current, i, table=table).drop(start[i], current[i])
+                if not drop >= settings.misfit_drop:  # nan (nothing to measure) counts as no drop
+                    failing.append((i, drop))
+            if not failing:
                 break
-            current[weakest[1]] = start[weakest[1]]
-            report.left_alone.append((weakest[1], weakest[0]))
+            for i, drop in failing:
+                current[i] = start[i]
+                report.left_alone.append((i, drop))
+        # rounds until none moves: each restored identity sharpens the medians the others are judged by
+        for _ in range(settings.sweeps if settings.misfit_candidates else 0):
+            moved = False
+            table = MisfitTable(offsets, has_data, current)
+            for i in rng.permutation(d2).tolist():
+                misfit = ExpressionMisfit(offsets, has_data, current, i, table=table)
+                cand = misfit.best(keep=start[i])
+                if np.array_equal(cand, current[i]) or not misfit(cand) < misfit(current[i]):
+                    continue
+                f = energy(i)
+                evaluations += 2
+                if misfit.drop(start[i], cand) >= settings.misfit_drop and \
+                        supported(i, f, start[i], cand, f(start[i]), f(cand)):
+                    current[i], moved = cand, True
+                    table = MisfitTable(offsets, has_data, current)
+                    if i not in report.misfit_moves:
+                        report.misfit_moves.append(i)
+            if not moved:
+                break
     for change in report.changes:
         # what the pass did to the identity, measured with every other identity at its final labels
         # (sweeps, threshold accepting and group moves together)

@@ -1,0 +1,76 @@
+"""Does the default completion choose the interaction term where some rank would pay?
+
+    python scripts/bench_completion_choice.py --sfm ../shared/data/sfm_face_3448.npz [--seeds 1]
+
+For Surrey-model databases (``--cases``: identities x expressions @ missing share) drawn by
+:func:`rmm_torch.synthetic.make_database`, plain and harder variant (``spatial_variation=1``,
+expressions that differ per identity in space), every estimator on the self-validation's rank grid
+completes the hidden shapes and is scored against the truth (median over the missing shapes of their
+mean per-vertex error, mm). Reported per case: the additive fit's error, the best rank's error
+and rank (an oracle: it sees the truth), what the default (``RMMConfig()``'s self-validated choice,
+no ground truth) chose, its true error and its own estimate of it, and two checks: "pays" (the best
+rank beats the additive fit by 10%) implies "chose interaction", and the estimate lies within 25%
+of the true error (both the median per-vertex errors the self-validation estimates).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+
+import numpy as np
+
+from rmm_torch import RMMConfig, RMMTrainer
+from rmm_torch.completion import Estimator, complete
+from rmm_torch.metrics import completion_errors
+from rmm_torch.synthetic import load_sfm, make_database
+
+CASES = "30x7@0.1,30x7@0.4,40x7@0.05,20x17@0.25,12x6@0.1,50x7@0.25"
+
+
+def grid(d2: int, d3: int):
+    """The self-validation's rank grid (rmm_torch.completion.SelfValidator._search)."""
+    grid2 = sorted({r for r in [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64] if r < d2 - 1 and r <= 24} | {d2 - 1})
+    return [(r2, r3) for r2 in grid2 for r3 in range(1, d3)]
+
+
+def shape_error(shapes, truth, missing):
+    return float(np.median(completion_errors(shapes, truth, missing)["per_shape_mean"]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sfm", default="../shared/data/sfm_face_3448.npz")
+    ap.add_argument("--cases", default=CASES)
+    ap.add_argument("--seeds", default="1")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    source = load_sfm(args.sfm)
+    print(f"{'case':>12} {'variant':>7} {'seed':>4} {'additive':>8} {'best rank':>16} {'default':>18} "
+          f"{'true':>6} {'est':>6} {'pays->chose':>11} {'est/true':>8}", flush=True)
+    for case in args.cases.split(","):
+        size, rate = case.split("@")
+        d2, d3 = (int(v) for v in size.split("x"))
+        for variant, spatial in (("plain", 0.0), ("harder", 1.0)):
+            for seed in (int(s) for s in args.seeds.split(",")):
+                syn = make_database(source, d2, d3, missing_rate=float(rate), seed=seed, performance_noise=0.25,
+                                    spatial_variation=spatial)
+                db, truth, missing = syn.database, syn.truth, syn.database.missing
+                additive = shape_error(complete(db, Estimator("additive")), truth, missing)
+                scores = {r: shape_error(complete(db, Estimator("interaction", r)), truth, missing)
+                          for r in grid(d2, d3)}
+                best_rank = min(scores, key=scores.get)
+                result = RMMTrainer(RMMConfig(seed=seed, runtime={"threads": 1})).fit(db)
+                chosen = str(result.validation.chosen) if result.validation else result.estimator
+                true = shape_error(result.shapes, truth, missing)
+                true_median = completion_errors(result.shapes, truth, missing)["median"]
+                est = result.validation.estimated_median_error if result.validation else float("nan")
+                pays = scores[best_rank] < 0.9 * additive
+                ok = (not pays) or chosen.startswith("interaction")
+                print(f"{size + '@' + rate:>12} {variant:>7} {seed:>4} {additive:8.3f} "
+                      f"{str(best_rank):>8} {scores[best_rank]:7.3f} {chosen:>18} {true:6.3f} {est:6.3f} "
+                      f"{('yes' if pays else 'no') + '->' + ('ok' if ok else 'MISS'):>11} "
+                      f"{est / true_median:8.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
