@@ -31,6 +31,10 @@ def test_experiment_composes_and_runs(name, tmp_path):
     assert saved["data"]["missing_rate"] == cfg.data.missing_rate
     if cfg.trainer.relabel:
         assert "relabelling" in saved and "permutation" in saved
+        names = {f"Id_{i + 1}_Exp*" for i in range(8)}
+        for rep in saved["relabelling"]:  # what the misfit rule did, by identity name
+            assert set(rep["left_alone"]) <= names and set(rep["least_misfit_labelling"]) <= names
+            assert all(not drop >= 0.3 for drop in rep["left_alone"].values())
         outcome = saved["relabelling_outcome"]
         assert outcome["permuted"] + outcome["correct"] == 8 and 0 <= outcome["restored"] <= outcome["permuted"]
         # the written collection lists, expression-major, the input file now at each position

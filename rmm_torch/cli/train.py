@@ -97,7 +97,10 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
             "skipped": rep.skipped, "margin": rep.margin, "missing_margin": rep.missing_margin,
             "candidates": rep.evaluations, "seconds": rep.seconds,
             "changed": {db.identity_name(c.identity): {
-                "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted}}
+                "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted},
+            # E_C preferred other labels for these, but their misfit did not drop enough (its drop)
+            "left_alone": {db.identity_name(i): drop for i, drop in rep.left_alone},
+            "least_misfit_labelling": [db.identity_name(i) for i in rep.misfit_moves]}
             for rep in result.relabelling]
         metrics["permutation"] = perm.tolist()
         if true_permutation is not None:
@@ -213,6 +216,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         skipped = next((rep.skipped for rep in result.relabelling if rep.skipped), "")
         summary.append(f"  relabelling: {skipped}" if skipped else
                        f"  relabelled identities: {len(changed)} of {db.num_identities}")
+        held = sorted({i for rep in result.relabelling for i, _ in rep.left_alone} - set(changed))
+        if held:
+            summary.append(f"  left alone: {len(held)} {'identity' if len(held) == 1 else 'identities'} for which E_C "
+                           f"preferred other labels that the shapes do not support (E_C cannot tell at this size; "
+                           f"metrics.json 'left_alone')")
         if "relabelling_outcome" in metrics:
             o = metrics["relabelling_outcome"]
             summary.append(f"  against the truth: {o['restored']} of {o['permuted']} permuted identities restored, "
