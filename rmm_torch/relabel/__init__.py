@@ -3,6 +3,7 @@ Algorithm 2, rmm-spec section 7), evaluated on the Gram matrix of the centred sh
 
 - :mod:`.energy`: E_C of one identity's labelling with the others fixed (cheap candidates);
 - :mod:`.search`: assignment candidates, transposition descent, threshold accepting, group moves;
+- :mod:`.misfit`: the misfit rule's measure (distance to the other identities' median expressions);
 - :mod:`.passes`: one pass over all identities and its evidence rules (:class:`RelabelSettings`).
 
 The stage that repeats passes until the labels settle is :mod:`rmm_torch.stages.relabelling`.

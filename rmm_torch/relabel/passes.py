@@ -94,7 +94,8 @@ class RelabelSettings:
         group_moves: end each pass with :func:`group_moves` (two positions exchanged in a whole
             group of identities at once).
         sweeps: at most this many sweeps of assignment-problem moves (:func:`assignment_candidates`)
-            before the threshold-accepting search, until no identity moves.
+            before the threshold-accepting search, until no identity moves; also the most rounds of
+            least-misfit labellings at the end of a pass.
         delta: delta_2 = delta_3 of E_C.
         relative_delta: added to ``delta`` as a share of the mean squared norm of the centred
             shapes (the mean eigenvalue of D2 and of D3). With coordinates in mm that mean is
@@ -217,9 +218,9 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     At the end of the pass every change must still clear the evidence rule against the identity's
     labels at the start of the pass, with every other identity at its final labels; the weakest
     change that does not is undone, one at a time, until all do (``PassReport.undone``); then every
-    change must pass the misfit rule against the others' final labels, the weakest failing one
-    undone at a time (``PassReport.left_alone``), after each identity was offered its least-misfit
-    labelling (``PassReport.misfit_moves``).
+    change must pass the misfit rule against the others' final labels (the failing ones undone
+    together, again until all left hold: ``PassReport.left_alone``), and then each identity is
+    offered its least-misfit labelling, in rounds (``PassReport.misfit_moves``).
     """
     settings = settings or RelabelSettings()
     settings.validate()
