@@ -17,9 +17,9 @@ import torch
 
 
 class MisfitTable:
-    """The other identities' expression offsets by position under one labelling, sorted per
-    coordinate, so that each identity's leave-one-out medians cost one comparison pass
-    (O(d2 d3 k)) instead of a median each; and the coordinate weights.
+    """All identities' expression offsets by position under one labelling, sorted per coordinate,
+    so that each identity's leave-one-out medians (the others' median) cost one comparison pass
+    (O(d2 d3 k)) instead of a median each; and the coordinate weights, from all identities.
 
     ``offsets`` [d2, d3, k] (input order, a subset of coordinates), ``judged`` bool [d2, d3] (input
     order: inputs with data of their own), ``labels`` [d2, d3] (the input at each position).
