@@ -330,7 +330,7 @@ def test_flagship_demo_restores_the_permuted_and_keeps_the_correct():
 
     data = load_data(DataSettings(missing_rate=0.1, corrupt_rate=0.05, permuted_rate=0.25))
     db = data.database
-    result = RMMTrainer(RMMConfig(relabel=True)).fit(db)
+    result = RMMTrainer(RMMConfig(relabel=True, runtime={"threads": 1})).fit(db)  # one thread: reproducible
     outcome = relabelling_outcome(result.permutation, data.true_permutation, ~db.missing)
     assert outcome == {"permuted": 3, "restored": 3, "correct": 9, "correct_changed": 0}
     assert all(c.gain > rep.margin for rep in result.relabelling for c in rep.changes if c.accepted)
