@@ -273,6 +273,13 @@ def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float 
     return out
 
 
+def rank_grid(d2: int, d3: int, max_rank: int = 24) -> Tuple[List[int], List[int]]:
+    """The interaction ranks self-validation searches: r2 on a doubling grid up to ``max_rank``
+    (and d2 - 1), r3 = 1 .. d3 - 1."""
+    grid2 = sorted({r for r in [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64] if r < d2 - 1 and r <= max_rank} | {d2 - 1})
+    return grid2, list(range(1, d3))
+
+
 @dataclass
 class ValidationReport:
     """What self-validation measured."""
@@ -368,9 +375,7 @@ class SelfValidator:
         full expression mode with r2 on a doubling grid), then a local coordinate search around
         the best of those."""
         d2, d3 = self.db.registered.shape
-        grid2 = sorted({r for r in [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64] if r < d2 - 1 and r <= max_rank}
-                       | {d2 - 1})
-        grid3 = list(range(1, d3))
+        grid2, grid3 = rank_grid(d2, d3, max_rank)
         best = Estimator("interaction", (0, 0))
         best_err = self.rms_error(best)
         if d2 < 2 or d3 < 2:

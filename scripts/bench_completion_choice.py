@@ -20,7 +20,7 @@ import logging
 import numpy as np
 
 from rmm_torch import RMMConfig, RMMTrainer
-from rmm_torch.completion import Estimator, complete
+from rmm_torch.completion import Estimator, complete, rank_grid
 from rmm_torch.metrics import completion_errors
 from rmm_torch.synthetic import load_sfm, make_database
 
@@ -28,9 +28,9 @@ CASES = "30x7@0.1,30x7@0.4,40x7@0.05,20x17@0.25,12x6@0.1,50x7@0.25"
 
 
 def grid(d2: int, d3: int):
-    """The self-validation's rank grid (rmm_torch.completion.SelfValidator._search)."""
-    grid2 = sorted({r for r in [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64] if r < d2 - 1 and r <= 24} | {d2 - 1})
-    return [(r2, r3) for r2 in grid2 for r3 in range(1, d3)]
+    """Every (r2, r3) on the self-validation's rank grid."""
+    grid2, grid3 = rank_grid(d2, d3)
+    return [(r2, r3) for r2 in grid2 for r3 in grid3]
 
 
 def shape_error(shapes, truth, missing):

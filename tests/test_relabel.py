@@ -284,7 +284,7 @@ def test_small_databases_keep_their_correct_identities(seed, spatial):
 def test_expression_misfit_is_the_distance_to_the_others_median():
     """The misfit rule's measure on a tensor with known answers: identity 0's two expressions
     exchanged misfit by exactly twice the squared distance of the two median offsets."""
-    from rmm_torch.relabel.passes import ExpressionMisfit
+    from rmm_torch.relabel.misfit import ExpressionMisfit
 
     offsets = np.zeros((5, 2, 3))
     offsets[:, 0, 0], offsets[:, 1, 0] = -1.0, 1.0  # every identity: expression 0 at -1, 1 at +1

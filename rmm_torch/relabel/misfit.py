@@ -27,6 +27,7 @@ class MisfitTable:
 
     def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, weighted: bool = True):
         d2, d3, k = offsets.shape
+        self.offsets, self.judged = offsets, judged
         rows = np.arange(d2)[:, None]
         self.at = offsets[rows, labels]  # [d2, d3, k] by position
         self.has = judged[rows, labels]  # [d2, d3]
@@ -43,6 +44,10 @@ class MisfitTable:
             ok = self.count > 0
             pooled = spread[ok].mean(0) if ok.any() else np.ones(k)
             self.weight = 1.0 / (pooled + 1e-3 * max(float(pooled.mean()), 1e-12))
+
+    def misfit(self, i: int) -> "ExpressionMisfit":
+        """Identity i's misfit against the others in this table."""
+        return ExpressionMisfit(self.offsets, self.judged, None, i, table=self)
 
     def median_without(self, i: int) -> np.ndarray:
         """[d3, k] per-coordinate median over the identities other than i at each position (NaN
@@ -86,11 +91,11 @@ class ExpressionMisfit:
     ``offsets`` [d2, d3, k] (input order, a subset of coordinates), ``judged`` bool [d2, d3] (input
     order: inputs with data of their own). The medians are the others' at ``labels`` [d2, d3]; a
     median is robust to the few others still mislabelled there. ``table``: a :class:`MisfitTable`
-    of the same arguments, to share between identities.
+    of the same arguments, shared between identities (``table.misfit(i)``; ``labels`` then unused).
     """
 
-    def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, i: int, weighted: bool = True,
-                 table: Optional[MisfitTable] = None):
+    def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: Optional[np.ndarray], i: int,
+                 weighted: bool = True, table: Optional[MisfitTable] = None):
         table = table if table is not None else MisfitTable(offsets, judged, labels, weighted)
         self.median = table.median_without(i)
         self.weight = table.weight

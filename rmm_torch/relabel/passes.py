@@ -61,7 +61,7 @@ import numpy as np
 import torch
 
 from .energy import ConsistentIdentityEnergy, IdentityEnergy, virtual_shapes
-from .misfit import ExpressionMisfit, MisfitTable, misfit_offsets
+from .misfit import MisfitTable, misfit_offsets
 from .search import neighbour, assignment_candidates, group_moves, threshold_accepting
 
 log = logging.getLogger(__name__)
@@ -353,7 +353,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             table = MisfitTable(offsets, has_data, current)
             failing = []
             for i in np.flatnonzero((current != start).any(1)).tolist():
-                drop = ExpressionMisfit(offsets, has_data, current, i, table=table).drop(start[i], current[i])
+                drop = table.misfit(i).drop(start[i], current[i])
                 if not drop >= settings.misfit_drop:  # nan (nothing to measure) counts as no drop
                     failing.append((i, drop))
             if not failing:
@@ -366,7 +366,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             moved = False
             table = MisfitTable(offsets, has_data, current)
             for i in rng.permutation(d2).tolist():
-                misfit = ExpressionMisfit(offsets, has_data, current, i, table=table)
+                misfit = table.misfit(i)
                 cand = misfit.best(keep=start[i])
                 if np.array_equal(cand, current[i]) or not misfit(cand) < misfit(current[i]):
                     continue
