@@ -145,10 +145,10 @@ class RMMConfig:
     def paper(cls, **overrides) -> "RMMConfig":
         """The original tool's completion: AVS initialisation, 10 shape-wise L-BFGS passes of
         E_C + 20 E_R^1 (+ 0.002 E_D for corrupt slots, after a landmark similarity and ICP, no
-        subspace fit) with 50 evaluations per shape, raw energy scale. ``overrides``: fields of
+        subspace or surface fit, the result mapped back by the transform) with 50 evaluations per shape, raw energy scale. ``overrides``: fields of
         RMMConfig; a dict for a settings group is merged onto the paper's values of that group."""
         base = cls(completion="rmm", shape_wise=ShapeWiseSettings(refine_missing=True, energy_scale="none"),
-                   scans=ScanSettings(fit=False, scale=True))
+                   scans=ScanSettings(fit=False, surface=False, frame="scan", scale=True))
         changes = {key: _merge(getattr(base, key), value, key) if isinstance(value, dict) else value
                    for key, value in overrides.items()}
         return dataclasses.replace(base, **changes)

@@ -55,8 +55,10 @@ class RMMResult:
     transforms: per used corrupt slot (i, e) of the result's labelling, the final model -> scan transform.
     data_energy: per used corrupt slot (result's labelling), E_D (without w_D, mm^2) of the final shape.
     relabelling: one report per relabelling pass (:class:`rmm_torch.relabel.PassReport`).
-    scan_fits: per fitted corrupt slot (result's labelling), the subspace fit's ``sigma_mm``,
-        ``inlier_share``, ``movement_mm`` (mean vertex move from the initial estimate) and ``components``.
+    scan_fits: per fitted corrupt slot (result's labelling): ``subspace`` and ``surface`` (each fit's
+        ``sigma_mm``, ``inlier_share``, ``movement_mm``, ``components``, where it ran), ``frame``,
+        ``alignment_motion_mm``, ``scan_distance_mm`` (median nearest-scan-vertex distance),
+        ``coverage`` (share of the template within rho of the scan) and ``landmark_residuals_mm``.
     """
 
     shapes: torch.Tensor
@@ -158,7 +160,7 @@ class RMMTrainer:
         if not (cfg.use_scans and db.corrupt.any()):
             return ScanState(), initial
         scans = prepare_scans(db, initial, cfg.scans)
-        if cfg.scans.fit and scans.scans:
+        if (cfg.scans.fit or cfg.scans.surface) and scans.scans:
             initial = fit_scans(db, initial, scans, cfg.scans)
         return scans, initial
 

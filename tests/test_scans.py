@@ -109,7 +109,8 @@ def test_corrupt_slot_reconstructed_much_better_than_avs_and_than_ignoring_the_s
     assert used < 0.6 * ignored  # the scans pay for themselves (measured 0.015 against 0.046 mm)
     assert set(result.transforms) == set(db.scans) and all(np.isfinite(list(result.data_energy.values())))
     assert set(result.scan_fits) == set(db.scans)
-    assert all(f["inlier_share"] > 0.5 and f["components"] >= 1 for f in result.scan_fits.values())
+    assert all(f["subspace"]["inlier_share"] > 0.5 and f["subspace"]["components"] >= 1
+               for f in result.scan_fits.values())
     assert torch.equal(result.shapes[db.registered], db.shapes[db.registered])
     # the paper's corrupt branch (E_C + w_D E_D + w_R E_R after the fit) runs when asked for
     refined = RMMTrainer(RMMConfig(scans={"refine": True}, **cfg)).fit(db)
@@ -233,3 +234,55 @@ def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(cap
         result = RMMTrainer(RMMConfig(completion="additive", outer_iterations=1, shape_wise={"lbfgs": {"max_eval": 5}})).fit(syn.database)
     assert "no residual subspace" in caplog.text
     assert not result.scan_fits and result.history and "E_D_mean" in result.history[0]
+
+
+def test_surface_fit_brings_a_smooth_normal_offset_onto_the_scan_and_keeps_the_correspondence():
+    from rmm_torch.scans import fit_surface, smooth_basis, vertex_normals
+
+    src = builtin_face_model()
+    base = torch.from_numpy(src.mean)
+    normals = torch.from_numpy(vertex_normals(src.mean, src.faces))
+    centre = base[base[:, 2].argmax()]  # a 2 mm bump along the normals around the nose tip
+    width = 0.3 * float((base.max(0).values - base.min(0).values).norm())
+    bump = 2.0 * torch.exp(-((base - centre) ** 2).sum(1) / (2 * width ** 2))
+    truth = base + bump[:, None] * normals  # the same correspondence as the base: only the normal part differs
+    scan = PreparedScan(dense_scan_of(truth.numpy(), src.faces, density=8.0))
+    basis = smooth_basis(src.faces, base.shape[0], 60)
+    fit = fit_surface(scan, base, torch.from_numpy(src.faces), Similarity.identity(), basis)
+    start_error = float((base - truth).norm(dim=1).mean())
+    error = (fit.shape - truth).norm(dim=1)
+    assert start_error > 0.5
+    assert float(error.mean()) < 0.4 * start_error  # vertices, not only the surface (measured 0.32; the border worst)
+    assert fit.inlier_share > 0.9 and fit.movement > 0.5 * start_error
+    # discrepancy principle: a start that already explains the scan better than its noise stays put
+    still = fit_surface(scan, base, torch.from_numpy(src.faces), Similarity.identity(), basis, noise=10.0)
+    assert still.movement == 0.0 and torch.allclose(still.shape, base)
+    with pytest.raises(ValueError, match="at least 4 vertices"):
+        smooth_basis(np.zeros((1, 3), dtype=np.int64), 3)
+
+
+def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
+    syn = make_database(None, 8, 4, corrupt_rate=0.1, seed=3)
+    db = syn.database
+    cfg = dict(outer_iterations=0, estimate={"validation_folds": 3})
+    scan_frame = RMMTrainer(RMMConfig(scans={"frame": "scan"}, **cfg)).fit(db)
+    default = RMMTrainer(RMMConfig(**cfg)).fit(db)  # "auto": each slot by how far its alignment moves it
+    for slot, report in scan_frame.scan_fits.items():
+        assert report["frame"] == "scan" and report["alignment_motion_mm"] > 1.0  # the simulated scans are moved
+        assert default.scan_fits[slot]["frame"] == ("model" if report["alignment_motion_mm"] <= 2.0 else "scan")
+        assert 0.5 < report["coverage"] <= 1.0 and report["scan_distance_mm"] < 5.0
+        names = report["landmark_residuals_mm"]
+        assert len(names) == 13 and all(v is None or v >= 0 for v in names.values())
+    # "model": the fitted shape stays where the scan puts it, and the transform is the identity
+    model_frame = RMMTrainer(RMMConfig(scans={"frame": "model"}, **cfg)).fit(db)
+    for (i, e), report in model_frame.scan_fits.items():
+        assert report["frame"] == "model"
+        T = model_frame.transforms[(i, e)]
+        assert T.s == 1.0 and torch.equal(T.R, torch.eye(3, dtype=torch.float64)) and not T.t.any()
+        on_scan = scan_frame.transforms[(i, e)].apply(scan_frame.shapes[i, e])
+        assert torch.allclose(model_frame.shapes[i, e], on_scan, atol=1e-9)  # in the scan's coordinates
+        assert float((model_frame.shapes[i, e] - syn.truth[i, e]).norm(dim=1).mean()) > 1.0  # which are not the model's
+    surfaced = RMMTrainer(RMMConfig(scans={"surface": True}, **cfg)).fit(db)
+    assert all("surface" in r and r["surface"]["scan_noise_mm"] > 0 for r in surfaced.scan_fits.values())
+    auto = RMMTrainer(RMMConfig(scans={"same_frame_mm": 100.0}, **cfg)).fit(db)
+    assert all(r["frame"] == "model" for r in auto.scan_fits.values())

@@ -9,3 +9,4 @@ shape_wise:
 scans:
   fit: false
   scale: true
+  frame: scan

@@ -90,7 +90,7 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
     if result.transforms:  # keyed by the result's labelling; named by the input slot
         metrics["corrupt_scans"] = {db.slot_name(i, int(perm[i, e])): {
             "E_D_mm2": result.data_energy.get((i, e)), "model_to_scan": result.transforms[(i, e)].as_dict(),
-            **({"subspace_fit": result.scan_fits[(i, e)]} if (i, e) in result.scan_fits else {})}
+            **({"fit": result.scan_fits[(i, e)]} if (i, e) in result.scan_fits else {})}
             for (i, e) in sorted(result.transforms)}
     if result.relabelling:
         metrics["relabelling"] = [{

@@ -7,14 +7,15 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Dict, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 
 from ..completion import residual_subspace
 from ..database import FaceDatabase
 from ..errors import DataError
-from ..scans import DataTerm, PreparedScan, Similarity, fit_subspace, icp, landmark_alignment, overlap
+from ..scans import (DataTerm, PreparedScan, Similarity, fit_subspace, fit_surface, icp, landmark_alignment,
+                     mean_motion, overlap, scan_noise, smooth_basis)
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +43,33 @@ class ScanSettings:
             it off): point-to-plane E_D only informs the surface-normal part of a vertex's error,
             a third of it on Surrey-model data (README), and the prior recovers the rest.
         fit_components, fit_iterations: the subspace's size and the fit's rounds (ICP + solve).
+        surface: after the subspace fit (or from the completion where there is none), fit the
+            slot's surface to the scan by a smooth displacement field that keeps the estimate's
+            correspondence (:func:`rmm_torch.scans.fit_surface`: truncated point-to-plane, robust
+            landmarks, bending stiffness lowered step by step while the fit stays above the scan's
+            noise, a tangential prior). Not in the paper. Off by default: it brings the surface
+            onto the scan (normal error 0.48 -> 0.06 mm in scan coordinates on the real-face
+            self-validation) but not the correspondence, and measured it changed the median error
+            by less than 1% there (README).
+        surface_components, surface_stiffness, surface_tangential, landmark_sigma: the
+            displacement basis' size, the stiffness schedule, the tangential prior's weight and the
+            landmarks' noise (mm).
+        frame: where the scan's coordinates are. ``"scan"``: the scan has its own frame, and the
+            fitted shape is mapped back by the inverse of the estimated model -> scan transform.
+            ``"model"``: the scan is already in the database's frame (as the original example's
+            scan, and any scan a database's registrations were made on), and the fitted shape is
+            kept where the scan puts it: the transform estimated from the completion only finds
+            the correspondences, since its error is the completion's own rigid error (1.3 mm on
+            the original example). ``"auto"`` (default): ``"model"`` when the transform moves the
+            estimate by at most ``same_frame_mm`` on average, else ``"scan"``. Measured (README):
+            on the example's real scan the alignment moves the estimate by 1.29 mm and ``"model"``
+            makes the covered region's mean error 1.16 mm instead of 1.56 (scans ignored: 1.50);
+            simulated scans moved by 2.3-5.6 mm were all judged ``"scan"``. ``RMMConfig.paper()``
+            uses ``"scan"``, as the original does.
         refine: after the fit, also run the shape-wise E_C + w_D E_D + w_R E_R pass on the corrupt
-            slots (they always get it when they were not fitted: ``fit`` off, or no residual
-            subspace). Off by default: on Surrey-model data it drags the fit away (README).
+            slots (they always get it when they were not fitted: ``fit`` and ``surface`` off, or no
+            residual subspace without ``surface``). Off by default: on Surrey-model data it drags
+            the fit away (README).
     """
 
     rho: float = 5.0
@@ -54,6 +79,13 @@ class ScanSettings:
     fit: bool = True
     fit_components: int = 50
     fit_iterations: int = 10
+    surface: bool = False
+    surface_components: int = 200
+    surface_stiffness: List[float] = field(default_factory=lambda: [100.0, 30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01])
+    surface_tangential: float = 1.0
+    landmark_sigma: float = 1.0
+    frame: str = "auto"
+    same_frame_mm: float = 2.0
     refine: bool = False
 
     def validate(self) -> None:
@@ -65,6 +97,19 @@ class ScanSettings:
             raise ValueError(f"scans.min_overlap must lie in [0, 1], got {self.min_overlap}")
         if self.fit_components < 1 or self.fit_iterations < 1:
             raise ValueError("scans.fit_components and scans.fit_iterations must be >= 1")
+        if self.surface_components < 1:
+            raise ValueError(f"scans.surface_components must be >= 1, got {self.surface_components}")
+        if not self.surface_stiffness or any(a < 0 for a in self.surface_stiffness):
+            raise ValueError(f"scans.surface_stiffness must be a non-empty list of values >= 0, "
+                             f"got {list(self.surface_stiffness)}")
+        if self.surface_tangential < 0:
+            raise ValueError(f"scans.surface_tangential must be >= 0, got {self.surface_tangential}")
+        if self.landmark_sigma <= 0:
+            raise ValueError(f"scans.landmark_sigma must be > 0 (mm), got {self.landmark_sigma}")
+        if self.frame not in ("auto", "model", "scan"):
+            raise ValueError(f"scans.frame must be 'auto', 'model' or 'scan', got '{self.frame}'")
+        if self.same_frame_mm < 0:
+            raise ValueError(f"scans.same_frame_mm must be >= 0 (mm), got {self.same_frame_mm}")
 
 
 @dataclass
@@ -114,24 +159,81 @@ def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSetting
 
 
 def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, settings: ScanSettings) -> torch.Tensor:
-    """The subspace fit of every used corrupt slot: returns ``initial`` [d2, d3, n, 3] with those
-    slots replaced by their fits (a new tensor); their transforms, E_D and reports go into ``state``."""
-    basis, variances = residual_subspace(db, settings.fit_components)
-    if basis.shape[0] == 0:
-        log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
-                    "additive); the corrupt slots go through the shape-wise E_C + E_D + E_R pass instead",
-                    db.source)
+    """Fit every used corrupt slot to its scan: the subspace fit (``settings.fit``), then the
+    surface fit (``settings.surface``). Returns ``initial`` [d2, d3, n, 3] with those slots
+    replaced by their fits (a new tensor); transforms, E_D and reports go into ``state``. A slot
+    kept in the scan's frame (``settings.frame``) gets the identity transform from then on."""
+    basis = variances = None
+    if settings.fit:
+        basis, variances = residual_subspace(db, settings.fit_components)
+        if basis.shape[0] == 0:
+            log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
+                        "additive); %s", db.source, "the subspace fit is skipped" if settings.surface else
+                        "the corrupt slots go through the shape-wise E_C + E_D + E_R pass instead")
+            basis = None
+    if basis is None and not settings.surface:
         return initial
+    smooth = smooth_basis(db.faces, db.num_vertices, settings.surface_components) if settings.surface else None
     initial = initial.clone()
     for (i, e), scan in sorted(state.scans.items()):
-        fit = fit_subspace(scan, initial[i, e], basis, variances, state.transforms[(i, e)],
-                           settings.fit_iterations, settings.rho)
-        state.transforms[(i, e)] = fit.transform
-        initial[i, e] = fit.shape.to(initial.dtype)
-        state.data_energy[(i, e)] = DataTerm(scan, fit.transform, settings.rho).value_and_grad(fit.shape)[0]
-        state.fits[(i, e)] = {"sigma_mm": fit.sigma, "inlier_share": fit.inlier_share,
-                              "movement_mm": fit.movement, "components": int(basis.shape[0])}
-        log.info("%s: subspace fit to %s (%d components): moved %.2f mm on average, noise %.2f mm, "
-                 "%.0f%% of the template within %.1f mm", db.slot_name(i, e), scan.name, basis.shape[0],
-                 fit.movement, fit.sigma, 100 * fit.inlier_share, settings.rho)
+        slot = db.slot_name(i, e)
+        shape, transform, report = initial[i, e].to(torch.float64), state.transforms[(i, e)], {}
+        if basis is not None:
+            fit = fit_subspace(scan, shape, basis, variances, transform, settings.fit_iterations, settings.rho)
+            shape, transform = fit.shape, fit.transform
+            report["subspace"] = {"sigma_mm": fit.sigma, "inlier_share": fit.inlier_share,
+                                  "movement_mm": fit.movement, "components": int(basis.shape[0])}
+            log.info("%s: subspace fit to %s (%d components): moved %.2f mm on average, noise %.2f mm, "
+                     "%.0f%% of the template within %.1f mm", slot, scan.name, basis.shape[0],
+                     fit.movement, fit.sigma, 100 * fit.inlier_share, settings.rho)
+        motion = mean_motion(transform, shape)
+        frame = settings.frame if settings.frame != "auto" else \
+            ("model" if motion <= settings.same_frame_mm else "scan")
+        if smooth is not None:
+            noise = scan_noise(scan)
+            surf = fit_surface(scan, shape, db.faces, transform, smooth, db.landmark_indices,
+                               tuple(settings.surface_stiffness), rho=settings.rho,
+                               landmark_sigma=settings.landmark_sigma, tangential=settings.surface_tangential,
+                               noise=noise, rounds=2)
+            on_scan = surf.shape
+            report["surface"] = {"sigma_mm": surf.sigma, "scan_noise_mm": noise, "inlier_share": surf.inlier_share,
+                                 "movement_mm": surf.movement, "components": int(smooth[0].shape[1])}
+            log.info("%s: surface fit to %s: moved %.2f mm on average, noise %.2f mm, %.0f%% of the template "
+                     "paired with the scan", slot, scan.name, surf.movement, surf.sigma, 100 * surf.inlier_share)
+        else:
+            on_scan = transform.apply(shape)
+        if frame == "model":
+            shape, transform = on_scan, Similarity.identity()
+        else:
+            shape = transform.inverse_apply(on_scan)
+        d, _ = scan.nearest(transform.apply(shape))
+        residuals = landmark_residuals(scan, transform.apply(shape), db.landmark_indices)
+        report.update({
+            "frame": frame, "alignment_motion_mm": motion,
+            "scan_distance_mm": float(d.median()),
+            "coverage": float((d <= settings.rho).double().mean()),
+            "landmark_residuals_mm": {name: (None if r != r else float(r))
+                                      for name, r in zip(landmark_names(residuals.numel()), residuals.tolist())}})
+        state.transforms[(i, e)] = transform
+        initial[i, e] = shape.to(initial.dtype)
+        state.data_energy[(i, e)] = DataTerm(scan, transform, settings.rho).value_and_grad(shape)[0]
+        state.fits[(i, e)] = report
+        log.info("%s: %s frame (the alignment moves the estimate by %.2f mm), median distance to the scan "
+                 "%.2f mm, %.0f%% of the template within %.1f mm of it", slot, frame, motion,
+                 report["scan_distance_mm"], 100 * report["coverage"], settings.rho)
     return initial
+
+
+def landmark_residuals(scan: PreparedScan, on_scan: torch.Tensor, landmark_indices) -> torch.Tensor:
+    """[L] distances (mm) of the shape's landmark vertices (``on_scan`` [n, 3], scan coordinates)
+    to the scan's landmarks, NaN where absent."""
+    if scan.landmarks is None or landmark_indices is None:
+        return torch.zeros(0, dtype=torch.float64)
+    return (on_scan.reshape(-1, 3)[landmark_indices] - scan.landmarks).norm(dim=1)
+
+
+def landmark_names(count: int):
+    """The original tool's landmark names when there are 13 of them, else 'landmark_<k>'."""
+    from ..database import LANDMARK_NAMES
+
+    return LANDMARK_NAMES if count == len(LANDMARK_NAMES) else [f"landmark_{k}" for k in range(count)]
