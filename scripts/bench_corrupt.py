@@ -18,7 +18,8 @@ per-vertex error in the scans' valid regions (mm):
                per corrupt slot; RMMConfig(scans={"refine": True}))
     rmm        the paper: AVS, similarity alignment, then the shape-wise pass (RMMConfig.paper())
 
-Writes corrupt.csv, corrupt.png (median vs rate, paper Fig. 8) and corrupt_cumulative.png
+``--spatial-variation 1`` draws the generator's harder variant (expressions that differ per identity
+and in space, out of the blendshapes' span). Writes corrupt.csv, corrupt.png (median vs rate, paper Fig. 8) and corrupt_cumulative.png
 (cumulative per-vertex error at the first rate of each set, paper Fig. 7).
 """
 from __future__ import annotations
@@ -67,6 +68,8 @@ def main():
     ap.add_argument("--iterations", type=int, default=10, help="outer iterations of the shape-wise pass")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--performance-noise", type=float, default=0.25)
+    ap.add_argument("--spatial-variation", type=float, default=0.0,
+                    help="1 = the harder variant: expressions that differ per identity and in space")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     source = load_sfm(args.sfm)
@@ -79,7 +82,7 @@ def main():
         d2, d3 = (int(v) for v in spec.split("x"))
         for rate in (float(r) for r in args.rates.split(",")):
             syn = make_database(source, d2, d3, corrupt_rate=rate, seed=args.seed,
-                                performance_noise=args.performance_noise)
+                                performance_noise=args.performance_noise, spatial_variation=args.spatial_variation)
             slots, mask = valid_region_mask(syn.valid, d2, d3, syn.truth.shape[2])
             cells = []
             for m in methods:

@@ -5,10 +5,15 @@
 Each registered shape in turn becomes a corrupt slot whose scan is simulated from its own shape
 (rmm_torch.synthetic.with_simulated_scan: resampled, occluded, noisy, spiked, moved; the example's
 real missing shapes and real corrupt scan stay as they are), and is reconstructed by each method.
-Prints the median valid-region error per shape and the median over shapes (mm). Methods:
+Prints, per shape and as the median over shapes, the median valid-region error (mm) and its parts
+along the true surface normal and along the surface (tangential: the correspondence), as
+"total (n normal, t tangential)". ``--in-model-frame`` simulates scans that are already in the
+database's frame (no motion), as the example's real scan is. Methods:
 
     ignored    RMMConfig(use_scans=False): the slot completed as if missing
-    default    RMMConfig(): rigid alignment, ICP and the subspace fit to the scan
+    default    RMMConfig(): alignment, ICP, the subspace fit; the frame judged per scan ("auto")
+    scan_frame RMMConfig(scans={"frame": "scan"}): the same, always mapped back by the transform
+    surface    RMMConfig(scans={"surface": True}): the default plus the surface fit
     halrtc_mm  rmm_torch.baselines.halrtc_mm (paper section 5.2)
     rmm        RMMConfig.paper(outer_iterations=--iterations)
 """
@@ -18,12 +23,13 @@ import argparse
 import logging
 
 import numpy as np
+import torch
 
 from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer, baselines
-from rmm_torch.metrics import vertex_distances
+from rmm_torch.scans import vertex_normals
 from rmm_torch.synthetic import with_simulated_scan
 
-METHODS = ("ignored", "default", "halrtc_mm", "rmm")
+METHODS = ("ignored", "default", "scan_frame", "surface", "halrtc_mm", "rmm")
 
 
 def reconstruct(name, db, i, e, iterations):
@@ -31,6 +37,10 @@ def reconstruct(name, db, i, e, iterations):
         return baselines.halrtc_mm(db)[i, e]
     if name == "ignored":
         cfg = RMMConfig(use_scans=False)
+    elif name == "scan_frame":
+        cfg = RMMConfig(scans={"frame": "scan"})
+    elif name == "surface":
+        cfg = RMMConfig(scans={"surface": True})
     elif name == "default":
         cfg = RMMConfig()
     elif name == "rmm":
@@ -46,24 +56,38 @@ def main():
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--iterations", type=int, default=3, help="outer iterations of the paper's shape-wise pass")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--in-model-frame", action="store_true", help="simulated scans not moved")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     db = FaceDatabase.from_reference_layout(args.root)
     methods = args.methods.split(",")
     rng = np.random.default_rng(args.seed)
     rows = []
-    print(f"{'slot':>14} " + " ".join(f"{m:>10}" for m in methods), flush=True)
+    motion = dict(rotation_deg=0.0, translation=0.0) if args.in_model_frame else {}
+    print(f"{'slot':>14} " + " ".join(f"{m:>22}" for m in methods), flush=True)
     for i, e in db.registered.nonzero().tolist():
         truth = db.shapes[i, e]
-        trial, valid = with_simulated_scan(db, i, e, rng)
+        normals = torch.from_numpy(vertex_normals(truth.numpy(), db.faces.numpy()))
+        trial, valid = with_simulated_scan(db, i, e, rng, **motion)
         row = {}
         for m in methods:
-            dist = vertex_distances(reconstruct(m, trial, i, e, args.iterations)[None], truth[None])[0]
-            row[m] = float(dist[valid].median())
+            row[m] = error_parts(reconstruct(m, trial, i, e, args.iterations), truth, normals, valid)
         rows.append(row)
-        print(f"{db.slot_name(i, e):>14} " + " ".join(f"{row[m]:10.3f}" for m in methods), flush=True)
-    print(f"{'median':>14} " + " ".join(f"{np.median([r[m] for r in rows]):10.3f}" for m in methods))
+        print(f"{db.slot_name(i, e):>14} " + " ".join(f"{fmt(row[m]):>22}" for m in methods), flush=True)
+    print(f"{'median':>14} " + " ".join(f"{fmt(np.median([r[m] for r in rows], axis=0)):>22}" for m in methods))
 
+
+def error_parts(estimate, truth, normals, valid):
+    """(total, normal, tangential) medians over the valid vertices (mm)."""
+    d = estimate - truth
+    along = (d * normals).sum(1, keepdim=True)
+    v = torch.from_numpy(valid)
+    return (float(d.norm(dim=1)[v].median()), float(along.abs()[v].median()),
+            float((d - along * normals).norm(dim=1)[v].median()))
+
+
+def fmt(parts):
+    return "%.3f (n%.2f t%.2f)" % tuple(parts)
 
 if __name__ == "__main__":
     main()

@@ -269,7 +269,7 @@ def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
     default = RMMTrainer(RMMConfig(**cfg)).fit(db)  # "auto": each slot by how far its alignment moves it
     for slot, report in scan_frame.scan_fits.items():
         assert report["frame"] == "scan" and report["alignment_motion_mm"] > 1.0  # the simulated scans are moved
-        assert default.scan_fits[slot]["frame"] == ("model" if report["alignment_motion_mm"] <= 2.0 else "scan")
+        assert default.scan_fits[slot]["frame"] == ("model" if report["alignment_motion_mm"] <= 1.5 else "scan")
         assert 0.5 < report["coverage"] <= 1.0 and report["scan_distance_mm"] < 5.0
         names = report["landmark_residuals_mm"]
         assert len(names) == 13 and all(v is None or v >= 0 for v in names.values())

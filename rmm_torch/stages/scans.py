@@ -61,11 +61,12 @@ class ScanSettings:
             kept where the scan puts it: the transform estimated from the completion only finds
             the correspondences, since its error is the completion's own rigid error (1.3 mm on
             the original example). ``"auto"`` (default): ``"model"`` when the transform moves the
-            estimate by at most ``same_frame_mm`` on average, else ``"scan"``. Measured (README):
-            on the example's real scan the alignment moves the estimate by 1.29 mm and ``"model"``
-            makes the covered region's mean error 1.16 mm instead of 1.56 (scans ignored: 1.50);
-            simulated scans moved by 2.3-5.6 mm were all judged ``"scan"``. ``RMMConfig.paper()``
-            uses ``"scan"``, as the original does.
+            estimate by at most ``same_frame_mm`` on average, else ``"scan"``. The threshold is
+            about twice the completion's rigid error measured by leave-one-out Procrustes on the
+            example (0.4-0.9 mm); a scan misjudged either way carries a rigid error of that size.
+            Measured (README): on the example's real scan the alignment moves the estimate by
+            1.29 mm and ``"model"`` makes the covered region's mean error 1.16 mm instead of 1.56
+            (scans ignored: 1.50). ``RMMConfig.paper()`` uses ``"scan"``, as the original does.
         refine: after the fit, also run the shape-wise E_C + w_D E_D + w_R E_R pass on the corrupt
             slots (they always get it when they were not fitted: ``fit`` and ``surface`` off, or no
             residual subspace without ``surface``). Off by default: on Surrey-model data it drags
@@ -85,7 +86,7 @@ class ScanSettings:
     surface_tangential: float = 1.0
     landmark_sigma: float = 1.0
     frame: str = "auto"
-    same_frame_mm: float = 2.0
+    same_frame_mm: float = 1.5
     refine: bool = False
 
     def validate(self) -> None:
