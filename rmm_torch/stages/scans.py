@@ -48,9 +48,10 @@ class ScanSettings:
             correspondence (:func:`rmm_torch.scans.fit_surface`: truncated point-to-plane, robust
             landmarks, bending stiffness lowered step by step while the fit stays above the scan's
             noise, a tangential prior). Not in the paper. Off by default: it brings the surface
-            onto the scan (normal error 0.48 -> 0.06 mm in scan coordinates on the real-face
-            self-validation) but not the correspondence, and measured it changed the median error
-            by less than 1% there (README).
+            onto the scan (normal error 0.17-0.22 -> 0.06 mm in a prototype on scans simulated in
+            the model frame) but not the correspondence, and with the noise rule it changed
+            nothing on the real-face self-validation, the harder Surrey generator or the real slot
+            (README).
         surface_components, surface_stiffness, surface_tangential, landmark_sigma: the
             displacement basis' size, the stiffness schedule, the tangential prior's weight and the
             landmarks' noise (mm).
@@ -64,9 +65,9 @@ class ScanSettings:
             estimate by at most ``same_frame_mm`` on average, else ``"scan"``. The threshold is
             about twice the completion's rigid error measured by leave-one-out Procrustes on the
             example (0.4-0.9 mm); a scan misjudged either way carries a rigid error of that size.
-            Measured (README): on the example's real scan the alignment moves the estimate by
-            1.29 mm and ``"model"`` makes the covered region's mean error 1.16 mm instead of 1.56
-            (scans ignored: 1.50). ``RMMConfig.paper()`` uses ``"scan"``, as the original does.
+            Measured (README): on the example's real scan the alignment moves the subspace fit by
+            0.69 mm (the scan-free completion by 1.29 mm), and ``"model"`` makes the covered
+            region's mean error 1.16 mm instead of 1.56 (scans ignored: 1.50). ``RMMConfig.paper()`` uses ``"scan"``, as the original does.
         refine: after the fit, also run the shape-wise E_C + w_D E_D + w_R E_R pass on the corrupt
             slots (they always get it when they were not fitted: ``fit`` and ``surface`` off, or no
             residual subspace without ``surface``). Off by default: on Surrey-model data it drags
