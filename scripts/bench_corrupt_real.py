@@ -28,6 +28,7 @@ CONFIGS = {
     "scan_frame": dict(scans={"frame": "scan"}),
     "surface": dict(scans={"surface": True}),
     "surface_only": dict(scans={"fit": False, "surface": True}),
+    "surface_no_noise_rule": dict(scans={"surface": True, "surface_noise": 0.0}),
     "rmm": dict(completion="rmm"),
 }
 

@@ -58,6 +58,7 @@ def test_nested_settings_from_dicts_and_objects():
     (dict(correspondence={"domain": [0.1, 1.2]}), "domain"),
     (dict(scans={"frame": "world"}), "scans.frame"), (dict(scans={"surface_stiffness": [1.0, -1.0]}), "surface_stiffness"),
     (dict(scans={"landmark_sigma": 0.0}), "landmark_sigma"), (dict(scans={"same_frame_mm": -1.0}), "same_frame_mm"),
+    (dict(scans={"surface_noise": -0.1}), "surface_noise"),
 ])
 def test_out_of_range_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):

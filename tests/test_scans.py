@@ -284,5 +284,10 @@ def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
         assert float((model_frame.shapes[i, e] - syn.truth[i, e]).norm(dim=1).mean()) > 1.0  # which are not the model's
     surfaced = RMMTrainer(RMMConfig(scans={"surface": True}, **cfg)).fit(db)
     assert all("surface" in r and r["surface"]["scan_noise_mm"] > 0 for r in surfaced.scan_fits.values())
+    # the built-in face's scans are sparse: the noise rule keeps the surface fit from following
+    # their sampling, and without it (surface_noise=0) the fit moves
+    assert all(r["surface"]["movement_mm"] == 0.0 for r in surfaced.scan_fits.values())
+    unruled = RMMTrainer(RMMConfig(scans={"surface": True, "surface_noise": 0.0}, **cfg)).fit(db)
+    assert all(r["surface"]["movement_mm"] > 0.05 for r in unruled.scan_fits.values())
     auto = RMMTrainer(RMMConfig(scans={"same_frame_mm": 100.0}, **cfg)).fit(db)
     assert all(r["frame"] == "model" for r in auto.scan_fits.values())

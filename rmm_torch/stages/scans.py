@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 
@@ -55,6 +55,12 @@ class ScanSettings:
         surface_components, surface_stiffness, surface_tangential, landmark_sigma: the
             displacement basis' size, the stiffness schedule, the tangential prior's weight and the
             landmarks' noise (mm).
+        surface_noise: the noise (mm) below which the surface fit's residual must not go (the
+            discrepancy rule); None (default) estimates it from each scan
+            (:func:`rmm_torch.scans.scan_noise`), 0 turns the rule off. Off, the fit follows a
+            sparse scan's sampling (Surrey-model 30x7: 0.123 -> 0.233 mm) but reaches 1.06 mm on
+            the example's noise-free real scan, where the estimate (0.12 mm, the mesh's
+            curvature) stops it at once (README).
         frame: where the scan's coordinates are. ``"scan"``: the scan has its own frame, and the
             fitted shape is mapped back by the inverse of the estimated model -> scan transform.
             ``"model"``: the scan is already in the database's frame (as the original example's
@@ -86,6 +92,7 @@ class ScanSettings:
     surface_stiffness: List[float] = field(default_factory=lambda: [100.0, 30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01])
     surface_tangential: float = 1.0
     landmark_sigma: float = 1.0
+    surface_noise: Optional[float] = None
     frame: str = "auto"
     same_frame_mm: float = 1.5
     refine: bool = False
@@ -106,6 +113,8 @@ class ScanSettings:
                              f"got {list(self.surface_stiffness)}")
         if self.surface_tangential < 0:
             raise ValueError(f"scans.surface_tangential must be >= 0, got {self.surface_tangential}")
+        if self.surface_noise is not None and self.surface_noise < 0:
+            raise ValueError(f"scans.surface_noise must be >= 0 (mm) or null, got {self.surface_noise}")
         if self.landmark_sigma <= 0:
             raise ValueError(f"scans.landmark_sigma must be > 0 (mm), got {self.landmark_sigma}")
         if self.frame not in ("auto", "model", "scan"):
@@ -192,11 +201,11 @@ def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, setting
         frame = settings.frame if settings.frame != "auto" else \
             ("model" if motion <= settings.same_frame_mm else "scan")
         if smooth is not None:
-            noise = scan_noise(scan)
+            noise = scan_noise(scan) if settings.surface_noise is None else settings.surface_noise
             surf = fit_surface(scan, shape, db.faces, transform, smooth, db.landmark_indices,
                                tuple(settings.surface_stiffness), rho=settings.rho,
                                landmark_sigma=settings.landmark_sigma, tangential=settings.surface_tangential,
-                               noise=noise, rounds=2)
+                               noise=noise or None, rounds=2)
             on_scan = surf.shape
             report["surface"] = {"sigma_mm": surf.sigma, "scan_noise_mm": noise, "inlier_share": surf.inlier_share,
                                  "movement_mm": surf.movement, "components": int(smooth[0].shape[1])}
