@@ -320,7 +320,6 @@ def fit_subspace(scan: PreparedScan, base: torch.Tensor, basis: torch.Tensor, va
     return SubspaceFit(x, transform, c, sigma, share, movement)
 
 
-
 # ---------------------------------------------------------------------------------- surface fit
 _SMOOTH_BASES: dict = {}
 
@@ -414,7 +413,8 @@ def fit_surface(scan: PreparedScan, start: torch.Tensor, faces: torch.Tensor, tr
     returned unchanged). Without it, the fit of a sparse scan follows its sampling (measured on the
     built-in 576-vertex face: 0.03 -> 0.43 mm). K is also capped at m / 20 for a scan of m points.
 
-    Cost per round: one kd-tree query O(n log m) plus O(n K^2) (about 0.2 s at n = 5996, K = 200).
+    Cost per round: one kd-tree query O(n log m) plus O(n K^2): about 0.3 s at n = 5996, K = 200,
+    so 6 s per slot for the stage's 9 stiffness levels x 2 rounds when the noise rule does not stop it.
     """
     start = start.detach().to("cpu", torch.float64).reshape(-1, 3)
     n = start.shape[0]
@@ -424,7 +424,6 @@ def fit_surface(scan: PreparedScan, start: torch.Tensor, faces: torch.Tensor, tr
     y0 = transform.apply(start).numpy()
     normals = vertex_normals(start.numpy(), faces.cpu().numpy()) @ transform.R.numpy().T
     lm_ids = lm_pos = None
-    present = None
     if landmark_indices is not None and scan.landmarks is not None:
         present = torch.isfinite(scan.landmarks).all(1)
         if bool(present.any()):
@@ -482,12 +481,17 @@ def fit_surface(scan: PreparedScan, start: torch.Tensor, faces: torch.Tensor, tr
             state = pairs(C)
     sigma, share, distance = (state[5], state[6], state[7]) if state is not None else (float("nan"), 0.0, float("nan"))
     y = y0 + Phi @ C
-    residuals = torch.full((0 if scan.landmarks is None else scan.landmarks.shape[0],), float("nan"),
-                           dtype=torch.float64)
-    if lm_ids is not None:
-        residuals[present] = torch.from_numpy(np.linalg.norm(y[lm_ids] - lm_pos, axis=1))
+    residuals = landmark_residuals(scan, torch.from_numpy(y), landmark_indices)
     movement = float(np.linalg.norm(y - y0, axis=1).mean())
     return SurfaceFit(torch.from_numpy(y), share, sigma, residuals, distance, movement)
+
+
+def landmark_residuals(scan: PreparedScan, on_scan: torch.Tensor, landmark_indices) -> torch.Tensor:
+    """[L] distances (mm) of a shape's landmark vertices (``on_scan`` [n, 3], scan coordinates)
+    to the scan's landmarks, NaN where absent; empty without landmarks."""
+    if scan.landmarks is None or landmark_indices is None:
+        return torch.zeros(0, dtype=torch.float64)
+    return (on_scan.reshape(-1, 3)[landmark_indices] - scan.landmarks).norm(dim=1)
 
 
 def scan_noise(scan: PreparedScan, k: int = 12, sample: int = 2000, seed: int = 0) -> float:

@@ -15,7 +15,7 @@ from ..completion import residual_subspace
 from ..database import FaceDatabase
 from ..errors import DataError
 from ..scans import (DataTerm, PreparedScan, Similarity, fit_subspace, fit_surface, icp, landmark_alignment,
-                     mean_motion, overlap, scan_noise, smooth_basis)
+                     landmark_residuals, mean_motion, overlap, scan_noise, smooth_basis)
 
 log = logging.getLogger(__name__)
 
@@ -233,14 +233,6 @@ def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, setting
                  "%.2f mm, %.0f%% of the template within %.1f mm of it", slot, frame, motion,
                  report["scan_distance_mm"], 100 * report["coverage"], settings.rho)
     return initial
-
-
-def landmark_residuals(scan: PreparedScan, on_scan: torch.Tensor, landmark_indices) -> torch.Tensor:
-    """[L] distances (mm) of the shape's landmark vertices (``on_scan`` [n, 3], scan coordinates)
-    to the scan's landmarks, NaN where absent."""
-    if scan.landmarks is None or landmark_indices is None:
-        return torch.zeros(0, dtype=torch.float64)
-    return (on_scan.reshape(-1, 3)[landmark_indices] - scan.landmarks).norm(dim=1)
 
 
 def landmark_names(count: int):
