@@ -47,6 +47,21 @@ def rank_for_variance(eigenvalues: torch.Tensor, variance: float) -> int:
     return int(torch.searchsorted(cum, torch.tensor(variance - 1e-12, dtype=cum.dtype)).item()) + 1
 
 
+def _ranks(var_id, var_exp, d2: int, d3: int, ranks, variance) -> Tuple[int, int]:
+    if ranks is not None and variance is not None:
+        raise ValueError("give ranks or variance, not both")
+    if ranks is not None:
+        m2, m3 = int(ranks[0]), int(ranks[1])
+        if not (1 <= m2 <= d2 and 1 <= m3 <= d3):
+            raise ValueError(f"ranks {tuple(ranks)} outside 1..{d2} x 1..{d3}")
+        return m2, m3
+    if variance is not None:
+        if not 0 < variance <= 1:
+            raise ValueError(f"variance must be in (0, 1], got {variance}")
+        return rank_for_variance(var_id, variance), rank_for_variance(var_exp, variance)
+    return d2, d3
+
+
 class MultilinearModel(nn.Module):
     """f(w_id, w_exp) = mean + core x2 w_id x3 w_exp.
 
@@ -54,10 +69,17 @@ class MultilinearModel(nn.Module):
         mean [n, 3]; core [m2, m3, n, 3]; U_id [d2, m2]; U_exp [d3, m3] (training coefficients:
         decoding (U_id[i], U_exp[e]) gives training shape (i, e) at full rank);
         var_id [d2], var_exp [d3]: eigenvalues of the mode covariances D2, D3 (all of them, mm^2);
-        faces [F, 3].
+        faces [F, 3]; landmark_indices [L] template vertex ids of the landmarks (``LANDMARK_NAMES``
+        order) or None: what :func:`rmm_torch.fitting.fit_scan` places the model on a scan with.
+
+    Truncation (the one place it is decided): :meth:`from_tensor` keeps ``ranks`` = (m2, m3)
+    components, or per mode the fewest explaining ``variance`` of D2's / D3's eigenvalues, or all
+    (full rank, every training shape reproduced exactly); :meth:`truncated` cuts a learned model
+    down the same way. HOSVD truncation keeps the leading slices of the core: components are sorted
+    by their eigenvalue, so a truncated model is a sub-model of the full one.
     """
 
-    def __init__(self, mean, core, U_id, U_exp, var_id, var_exp, faces):
+    def __init__(self, mean, core, U_id, U_exp, var_id, var_exp, faces, landmark_indices=None):
         super().__init__()
         self.register_buffer("mean", torch.as_tensor(mean))
         self.register_buffer("core", torch.as_tensor(core))
@@ -66,6 +88,12 @@ class MultilinearModel(nn.Module):
         self.register_buffer("var_id", torch.as_tensor(var_id))
         self.register_buffer("var_exp", torch.as_tensor(var_exp))
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.long))
+        if landmark_indices is not None:
+            landmark_indices = torch.as_tensor(landmark_indices, dtype=torch.long).reshape(-1)
+            if landmark_indices.numel() and (int(landmark_indices.min()) < 0
+                                             or int(landmark_indices.max()) >= self.mean.shape[0]):
+                raise DataError(f"model: a landmark vertex id is outside 0..{self.mean.shape[0] - 1}")
+        self.register_buffer("landmark_indices", landmark_indices)
 
     @property
     def ranks(self) -> Tuple[int, int]:
@@ -77,7 +105,7 @@ class MultilinearModel(nn.Module):
 
     @classmethod
     def from_tensor(cls, shapes: torch.Tensor, faces: torch.Tensor, ranks: Optional[Tuple[int, int]] = None,
-                    variance: Optional[float] = None) -> "MultilinearModel":
+                    variance: Optional[float] = None, landmark_indices=None) -> "MultilinearModel":
         """HOSVD of the centred tensor.
 
         Args:
@@ -86,9 +114,8 @@ class MultilinearModel(nn.Module):
             ranks: (m2, m3) components kept; or
             variance: keep, per mode, the fewest components explaining this share (e.g. 0.95).
             With neither, full rank (exact reproduction of the training shapes).
+        landmark_indices: [L] template vertex ids of the landmarks, kept with the model.
         """
-        if ranks is not None and variance is not None:
-            raise ValueError("give ranks or variance, not both")
         shapes = torch.as_tensor(shapes)
         if shapes.ndim != 4 or shapes.shape[-1] != 3:
             raise DataError(f"model: shapes must be [d2, d3, n, 3], got {tuple(shapes.shape)}")
@@ -101,19 +128,22 @@ class MultilinearModel(nn.Module):
         D2, D3 = mode_covariances(centred)
         var_id, U2 = sorted_eigh(D2)
         var_exp, U3 = sorted_eigh(D3)
-        if ranks is not None:
-            m2, m3 = int(ranks[0]), int(ranks[1])
-            if not (1 <= m2 <= d2 and 1 <= m3 <= d3):
-                raise ValueError(f"ranks {ranks} outside 1..{d2} x 1..{d3}")
-        elif variance is not None:
-            if not 0 < variance <= 1:
-                raise ValueError(f"variance must be in (0, 1], got {variance}")
-            m2, m3 = rank_for_variance(var_id, variance), rank_for_variance(var_exp, variance)
-        else:
-            m2, m3 = d2, d3
+        m2, m3 = _ranks(var_id, var_exp, d2, d3, ranks, variance)
         U2, U3 = U2[:, :m2], U3[:, :m3]
         core = torch.einsum("ied,ip,eq->pqd", centred, U2, U3).reshape(m2, m3, n, 3)
-        return cls(mean.reshape(n, 3), core, U2, U3, var_id, var_exp, faces)
+        return cls(mean.reshape(n, 3), core, U2, U3, var_id, var_exp, faces, landmark_indices)
+
+    def truncated(self, ranks: Optional[Tuple[int, int]] = None, variance: Optional[float] = None) -> "MultilinearModel":
+        """The model cut down to ``ranks`` = (m2, m3) or per mode to the fewest components explaining
+        ``variance`` (as :meth:`from_tensor`, which gives the same model from the data)."""
+        if (ranks is None) == (variance is None):
+            raise ValueError("give ranks or variance (one of them)")
+        d2, d3 = self.U_id.shape[0], self.U_exp.shape[0]
+        m2, m3 = _ranks(self.var_id, self.var_exp, d2, d3, ranks, variance)
+        if m2 > self.ranks[0] or m3 > self.ranks[1]:
+            raise ValueError(f"ranks ({m2}, {m3}) exceed this model's {self.ranks}")
+        return MultilinearModel(self.mean, self.core[:m2, :m3].clone(), self.U_id[:, :m2], self.U_exp[:, :m3],
+                                self.var_id, self.var_exp, self.faces, self.landmark_indices)
 
     def forward(self, w_id: torch.Tensor, w_exp: torch.Tensor) -> torch.Tensor:
         """Decode coefficients (paper eq. 2).
@@ -151,7 +181,8 @@ class MultilinearModel(nn.Module):
         return self(*self.sample_coefficients(k, generator))
 
     def save(self, path) -> None:
-        """Save as ``.npz`` with keys mean, core, U_id, U_exp, var_id, var_exp, faces, format_version."""
+        """Save as ``.npz`` with keys mean, core, U_id, U_exp, var_id, var_exp, faces, format_version
+        and, when known, landmark_indices."""
         import io
 
         from .io.atomic import atomic_write_bytes
@@ -159,7 +190,8 @@ class MultilinearModel(nn.Module):
         buf = io.BytesIO()
         np.savez(buf, format_version=FORMAT_VERSION,
                  **{k: getattr(self, k).detach().cpu().numpy()
-                    for k in ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces")})
+                    for k in ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces", "landmark_indices")
+                    if getattr(self, k) is not None})
         atomic_write_bytes(path, buf.getvalue())
 
     @classmethod
@@ -176,4 +208,8 @@ class MultilinearModel(nn.Module):
         absent = [k for k in keys if k not in arr]
         if absent:
             raise DataError(f"{path}: not a rmm_torch model (keys {absent} absent)")
-        return cls(*(torch.from_numpy(arr[k]) for k in keys))
+        try:
+            return cls(*(torch.from_numpy(arr[k]) for k in keys),
+                       torch.from_numpy(arr["landmark_indices"]) if "landmark_indices" in arr else None)
+        except DataError as exc:
+            raise DataError(f"{path}: {exc}") from None

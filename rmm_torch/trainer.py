@@ -142,7 +142,7 @@ class RMMTrainer:
                 scanned = self._scans(db, estimate.shapes)
             scans, initial = scanned
             shapes, history = self._shape_wise(db, initial, scans, resume, fingerprint)
-            model = MultilinearModel.from_tensor(shapes, db.faces)
+            model = MultilinearModel.from_tensor(shapes, db.faces, landmark_indices=db.landmark_indices)
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimate.name)
         return RMMResult(shapes, perm, model, history, estimate.report, estimate.name, dict(scans.transforms),
                          dict(scans.data_energy), passes, dict(scans.fits))
