@@ -105,8 +105,9 @@ def vertex_normals(vertices: np.ndarray, faces: Optional[np.ndarray] = None, k: 
         kk = min(k, len(v))
         _, idx = cKDTree(v).query(v[bad], k=kk)
         nb = v[np.atleast_2d(idx)] - v[np.atleast_2d(idx)].mean(1, keepdims=True)
-        _, _, vt = np.linalg.svd(nb, full_matrices=False)
-        normals[bad] = vt[:, -1]
+        # the plane's normal: the 3 x 3 scatter's least eigenvector (eigh of [m, 3, 3], not an SVD of [m, k, 3])
+        _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", nb, nb))
+        normals[bad] = vecs[:, :, 0]
         length = np.linalg.norm(normals, axis=1)
     return normals / np.maximum(length, 1e-300)[:, None]
 
