@@ -320,7 +320,7 @@ def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
 def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.ndarray, rng: np.random.Generator,
                   name: str = "scan", occluder: Optional[str] = None, density: float = 2.0,
                   noise: float = 0.3, outlier_rate: float = 0.01, rotation_deg: float = 3.0,
-                  translation: float = 3.0, landmark_noise: float = 1.0) -> Tuple[Scan, np.ndarray]:
+                  translation: float = 3.0, landmark_noise: float = 1.0, return_motion: bool = False):
     """A corrupt scan of ``shape`` [n, 3] (y up, z towards the viewer) and its valid region.
 
     The surface is resampled (area-weighted random points, ``density`` x n of them, so there is
@@ -330,7 +330,9 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
     ``outlier_rate`` of them spikes of 5-20 mm, and the whole scan is moved by a small rigid
     motion. Landmarks: the template landmarks, moved, with ``landmark_noise`` mm noise, NaN where
     occluded. Returns (Scan, valid [n] bool: template vertices not occluded and within
-    max(2 mm, median template edge) of clean scan data, where the scan can be trusted).
+    max(2 mm, median template edge) of clean scan data, where the scan can be trusted); with
+    ``return_motion`` also the rigid motion applied, shape frame -> scan frame, as a
+    :class:`rmm_torch.scans.Similarity` (what a scan fit's pose should find).
     """
     from scipy.spatial import cKDTree
 
@@ -382,6 +384,11 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
     edges = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)
     valid = (~inside(v)) & (d < max(2.0, float(np.median(edges))))
     scan = Scan(torch.from_numpy(move(out)), None, torch.from_numpy(landmarks), name)
+    if return_motion:
+        from .scans import Similarity
+
+        motion = Similarity(1.0, torch.from_numpy(R), torch.from_numpy(centre_v - R @ centre_v + t))
+        return scan, valid, motion
     return scan, valid
 
 
