@@ -274,6 +274,9 @@ def fit_registered(model: MultilinearModel, targets: torch.Tensor, mask: Optiona
         raise DataError(f"fit_registered: a target has fewer than {least} vertices with weight > 0")
     prior = _prior(model, dtype, device)
     parts, done = [], 0
+    M = model.ranks[0] * model.ranks[1]
+    if mask is not None:  # a Gram matrix per target: at most ~200 MB of them at a time
+        chunk = max(1, min(chunk, int(2.5e7 // (M * M))))
     with torch.no_grad():
         for lo in range(0, B, chunk):
             part, its = _fit_registered_chunk(model, y[lo:lo + chunk].detach(), weights[lo:lo + chunk].detach(),

@@ -126,7 +126,9 @@ def cumulative_error_figure(curves: Dict[str, Dict[str, list]], path: Path, titl
 
 
 def error_faces_figure(shapes: np.ndarray, errors: np.ndarray, faces: np.ndarray, names: Sequence[str], path: Path,
-                       vmax: Optional[float] = None) -> Path:
+                       vmax: Optional[float] = None,
+                       title: str = "completed shapes, frontal view, coloured by distance to the truth",
+                       label: str = "per-vertex error (mm)") -> Path:
     """Frontal (x, y) renderings of ``shapes`` [k, n, 3] coloured by per-vertex ``errors`` [k, n] (mm)."""
     plt = _plt()
     k = len(shapes)
@@ -138,9 +140,9 @@ def error_faces_figure(shapes: np.ndarray, errors: np.ndarray, faces: np.ndarray
         im = ax.tripcolor(v[:, 0], v[:, 1], faces, facecolors=face_err, cmap="viridis", vmin=0, vmax=vmax)
         ax.set_aspect("equal")
         ax.set_axis_off()
-        ax.set_title(f"{name}\nmedian error {np.median(err):.2f} mm", fontsize=9)
-    fig.colorbar(im, ax=list(axes[0]), label="per-vertex error (mm)", shrink=0.85)
-    fig.suptitle("completed shapes, frontal view, coloured by distance to the truth", fontsize=10, y=1.06)
+        ax.set_title(f"{name}\nmedian {np.median(err):.2f} mm", fontsize=9)
+    fig.colorbar(im, ax=list(axes[0]), label=label, shrink=0.85)
+    fig.suptitle(title, fontsize=10, y=1.06)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path

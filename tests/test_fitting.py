@@ -222,8 +222,9 @@ def test_rmm_fit_writes_the_fit_of_a_scan_and_of_a_registered_mesh(tmp_path, fac
     out = json.loads((tmp_path / "reg" / "fit.json").read_text())
     assert out["fitted_as"] == "registered" and out["mean_residual_mm"] < 0.01
     r = _rmm_fit(tmp_path / "model.npz", tmp_path / "face.off", "--as-scan", "--landmarks", tmp_path / "face.tlmk",
-                 "--out", tmp_path / "scan", cwd=tmp_path)
+                 "--out", tmp_path / "scan", "--figure", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    assert (tmp_path / "scan" / "fit.png").stat().st_size > 1000
     z = np.load(tmp_path / "scan" / "fit.npz")
     assert z["w_id"].shape == (model.ranks[0],) and z["rotation"].shape == (3, 3)
     from rmm_torch.io.mesh import read_mesh

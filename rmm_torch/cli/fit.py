@@ -52,6 +52,8 @@ def _parser() -> argparse.ArgumentParser:
                     "(default: fit_registered's 0 for registered meshes, fit_scan's 10 for scans)")
     ap.add_argument("--iterations", type=int, help="rounds (scans) or joint steps (registered)")
     ap.add_argument("--as-scan", action="store_true", help="fit a mesh in the model's topology as a raw scan")
+    ap.add_argument("--figure", action="store_true", help="also write fit.png: the mean face on the scan's "
+                    "landmarks and the fit, frontal view, coloured by distance to the scan")
     return ap
 
 
@@ -111,6 +113,8 @@ def run(args) -> dict:
                  residuals=fit.residuals[0].detach().numpy())
         (tmp / "fit.npz").write_bytes(buf.getvalue())
         (tmp / "fit.json").write_text(json.dumps(result, indent=2))
+        if args.figure:
+            _figure(model, fit, vertices, tmp / "fit.png", scan_path.name)
     lines = [f"rmm-fit: {scan_path.name} fitted as {kind} in {seconds:.2f} s (model ranks {model.ranks})"]
     if kind == "registered":
         lines.append(f"  residual: mean {report['mean_residual_mm']:.3f} mm, median {report['median_residual_mm']:.3f} mm")
@@ -121,9 +125,29 @@ def run(args) -> dict:
                      f"{report['rounds']} rounds")
         if lm:
             lines.append(f"  landmark residuals: mean {np.mean(lm):.2f} mm, max {np.max(lm):.2f} mm ({len(lm)} landmarks)")
-    lines.append(f"  wrote {out}/: fit.off, fit_on_scan.off, fit.npz, fit.json")
+    lines.append(f"  wrote {out}/: fit.off, fit_on_scan.off, fit.npz, fit.json" + (", fit.png" if args.figure else ""))
     print("\n".join(lines))
     return result
+
+
+def _figure(model, fit, scan_vertices: np.ndarray, path: Path, name: str) -> None:
+    """Before / after: the model's mean face placed by the fit's pose, and the fit, coloured by the
+    distance of each vertex to the nearest scan point (the scan's frame). The scale ends at twice the
+    mean face's median, so where the scan has a hole the colour saturates."""
+    from scipy.spatial import cKDTree
+
+    from ..report import error_faces_figure
+
+    tree = cKDTree(scan_vertices)
+    mu_id, _, mu_exp, _ = model.coefficient_distribution()
+    T = fit.transform(0)
+    before = T.apply(model(mu_id, mu_exp).detach().to(torch.float64)).numpy()
+    after = fit.posed()[0].detach().numpy()
+    errors = np.stack([tree.query(before)[0], tree.query(after)[0]])
+    error_faces_figure(np.stack([before, after]), errors, model.faces.numpy(),
+                       ["mean face", "fit"], path, vmax=float(max(np.quantile(errors[0], 0.5) * 2, 0.5)),
+                       title=f"{name}: frontal view, coloured by distance to the nearest scan point",
+                       label="distance to the scan (mm)")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
