@@ -516,6 +516,8 @@ class _ScanTerms:
             lid, lpos = self.landmarks
             parts.append((y[lid] - lpos).reshape(-1))
             weights.append((lm_weights / self.landmark_sigma ** 2).repeat_interleave(3))
+        if not parts:
+            return y.new_zeros(1, 0), y.new_zeros(1, 0)
         return torch.cat(parts)[None], torch.cat(weights)[None]
 
     def energy(self, params, pairs, lm_weights) -> torch.Tensor:
@@ -585,6 +587,13 @@ def fit_scan(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Seq
     Args:
         scan: the scan (vertices [m, 3], optional faces, landmarks [13, 3] with NaN rows absent).
         landmark_indices: [13] template vertex ids of the landmarks (default: the model's own).
+        start: a previous :class:`Fit` (its coefficients and pose) to start from, e.g. the last
+            frame's when tracking; no landmark-only start then.
+        refine_pose: False keeps the pose (``transform`` or the landmarks') fixed: a scan already
+            in the model's frame.
+        tangential_weight: w > 0 adds w times the tangential part of each pair's offset (w = 1:
+            point-to-point). Off by default: measured worse on held-out Surrey-model scans (README,
+            "Using a learned model").
     Returns:
         :class:`Fit` with B = 1 and ``report[0]``: ``scan_distance_mm`` (median point-to-plane
         distance over accepted pairs), ``coverage`` (share of model vertices with an accepted pair), ``noise_mm``,
@@ -669,9 +678,7 @@ def fit_scan(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Seq
             sigma = state["sigma"]
         w_id, w_exp, s, R, t = params
         energy = terms.energy(params, None if state is None else
-                              _pair_terms(state, sigma, tangential_weight, device, dtype),
-                              landmark_weights(params)) if (state is not None or landmarks is not None) \
-            else _prior_terms(w_id, w_exp, prior, prior_weight, pose)[2]
+                              _pair_terms(state, sigma, tangential_weight, device, dtype), landmark_weights(params))
     shapes = model(w_id, w_exp)
     n = model.num_vertices
     residuals = torch.full((1, n), float("nan"), dtype=dtype, device=device)
