@@ -218,8 +218,8 @@ def fit_registered(model: MultilinearModel, targets: torch.Tensor, mask: Optiona
     Starts: the model's mean expression and its ``starts`` first training expressions (default all),
     each improved by 3 alternations of exact mode solves (and a weighted Procrustes step for the
     pose); the best start then alternates until E changes by less than ``tolerance`` (relative), at
-    most ``iterations`` times. The bilinear problem has local minima (measured: 2 of 7 starts of a
-    held-out Surrey-model face ended 6% and 1% above the best). The alternation runs in the core's
+    most ``iterations`` times. The bilinear problem has local minima (measured on two held-out
+    Surrey-model faces: one of 7 starts ended 6% above the best on one, one 1% on the other). The alternation runs in the core's
     Gram space (:class:`_GramSpace`), so an alternation costs O((m2 m3)^2), not O(m2 m3 n): many
     are cheap; joint Gauss-Newton steps were tried and converged no faster (the gauge w_id c,
     w_exp / c makes the joint Hessian singular without the prior).
