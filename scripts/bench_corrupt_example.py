@@ -15,6 +15,8 @@ database's frame (no motion), as the example's real scan is. Methods:
     scan_frame RMMConfig(scans={"frame": "scan"}): the same, always mapped back by the transform
     surface    RMMConfig(scans={"surface": True}): the default plus the surface fit
     halrtc_mm  rmm_torch.baselines.halrtc_mm (paper section 5.2)
+    fit_scan   rmm_torch.fitting.fit_scan of the model learned from the completion with the scan
+               ignored (the slot held out), its shape in the model's frame
     rmm        RMMConfig.paper(outer_iterations=--iterations)
 """
 from __future__ import annotations
@@ -29,12 +31,16 @@ from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer, baselines
 from rmm_torch.scans import vertex_normals
 from rmm_torch.synthetic import with_simulated_scan
 
-METHODS = ("ignored", "default", "scan_frame", "surface", "halrtc_mm", "rmm")
+METHODS = ("ignored", "default", "scan_frame", "surface", "halrtc_mm", "rmm", "fit_scan")
 
 
 def reconstruct(name, db, i, e, iterations):
     if name == "halrtc_mm":
         return baselines.halrtc_mm(db)[i, e]
+    if name == "fit_scan":
+        from rmm_torch.fitting import fit_scan
+
+        return fit_scan(RMMTrainer(RMMConfig(use_scans=False)).fit(db).model, db.scans[(i, e)]).shapes[0]
     if name == "ignored":
         cfg = RMMConfig(use_scans=False)
     elif name == "scan_frame":
