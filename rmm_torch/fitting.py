@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from .database import LANDMARK_NAMES, Scan
+from .energies import mesh_boundary_vertices
 from .errors import DataError
 from .model import MultilinearModel
 from .scans import RHO, PreparedScan, Similarity, fit_similarity
@@ -475,15 +476,6 @@ def _implicit_step(model, w_id, w_exp, s, R, t, y, weights, pose, noise, prior_w
 
 
 # ---------------------------------------------------------------------------------- scan fit
-def _boundary_vertices(faces: np.ndarray, count: int) -> np.ndarray:
-    """bool [count]: vertices on an edge that only one triangle has (the scan's border and holes)."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, times = np.unique(e, axis=0, return_counts=True)
-    out = np.zeros(count, dtype=bool)
-    out[uniq[times == 1].ravel()] = True
-    return out
-
-
 def _model_landmarks(model: MultilinearModel, landmark_indices) -> Optional[torch.Tensor]:
     ids = landmark_indices if landmark_indices is not None else getattr(model, "landmark_indices", None)
     if ids is None:
@@ -622,7 +614,7 @@ def fit_scan(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Seq
     mu_id, _, mu_exp, _ = prior
     w_id, w_exp = mu_id[None].clone(), mu_exp[None].clone()
     faces = model.faces.cpu().numpy()
-    border = (_boundary_vertices(scan.faces.numpy(), len(prepared.vertices))
+    border = (mesh_boundary_vertices(scan.faces.numpy(), len(prepared.vertices))
               if scan.faces is not None and len(scan.faces) else None)
     if transform is None and start is not None:
         transform = start.transform(0)
