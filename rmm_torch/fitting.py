@@ -396,10 +396,10 @@ def _fit_registered_chunk(model, y, weights, pose, prior_weight, noise, iteratio
     w_exp = torch.cat(candidates).repeat(B, 1)                          # [B*S, m3], target-major
     w_id = mu_id.expand(B * S, -1).clone()
     (w_id, w_exp, *_), _ = run(w_id, w_exp, y.repeat_interleave(S, 0), weights.repeat_interleave(S, 0), 3, 0.0)
-    params = _registered_energy(model, w_id, w_exp, *_initial_pose(model, w_id, w_exp, y, weights, pose, S),
-                                y.repeat_interleave(S, 0), weights.repeat_interleave(S, 0), noise, prior_weight,
-                                prior).reshape(B, S)
-    best = torch.arange(B, device=device) * S + params.argmin(1)
+    E_starts = _registered_energy(model, w_id, w_exp, *_initial_pose(model, w_id, w_exp, y, weights, pose, S),
+                                  y.repeat_interleave(S, 0), weights.repeat_interleave(S, 0), noise, prior_weight,
+                                  prior).reshape(B, S)
+    best = torch.arange(B, device=device) * S + E_starts.argmin(1)
     result, done = run(w_id[best], w_exp[best], y, weights, iterations, tolerance)
     if pose != "none":  # pose and shape are coupled: alternation creeps, joint steps finish (measured: 3e-4 rad left)
         parts = [_joint_steps(model, *(v[lo:lo + 16] for v in result), y[lo:lo + 16], weights[lo:lo + 16], pose,
@@ -536,8 +536,8 @@ class _ScanTerms:
             rows.append(J[0].reshape(-1, J.shape[-1]))
         r, w = self.residuals(params, pairs, lm_weights)
         H, g = _normal_equations(torch.cat(rows)[None], r, w)
-        ph, pg, _ = _prior_terms(w_id, w_exp, self.prior, self.prior_weight, self.pose)
-        E = self.energy(params, pairs, lm_weights)
+        ph, pg, prior_value = _prior_terms(w_id, w_exp, self.prior, self.prior_weight, self.pose)
+        E = (w * r * r).sum(1) + prior_value  # the energy at params, from the rows already built
         for _ in range(8):
             cand = _step(w_id, w_exp, s, R, t, _lm_solve(H, g + pg, ph, damping), centre, self.pose)
             E_new = self.energy(cand, pairs, lm_weights)
