@@ -179,9 +179,11 @@ def group_moves(G4: np.ndarray, perm: np.ndarray, registered: np.ndarray, delta:
                     break
             if e_trial is None:
                 continue
-            # every identity moved must clear the single-identity margin
-            net = energy - e_trial - margin * int((trial != perm).any(1).sum())
-            if net > 0 and (best is None or net > best[0]):
+            # every identity moved must clear the single-identity margin; a descent back to the
+            # start moves no one, and its rounding-level "gain" is no move (seen with numpy 2.4)
+            moved = int((trial != perm).any(1).sum())
+            net = energy - e_trial - margin * moved
+            if moved and net > 0 and (best is None or net > best[0]):
                 best = (net, a, b, trial)
         if best is None:
             break
