@@ -337,6 +337,20 @@ class SelfValidator:
         self._cache[est] = err
         return err
 
+    def replace(self, i: int, e: int, shape: torch.Tensor) -> None:
+        """Put ``shape`` [n, 3] into registered slot (i, e): its row of the centred shapes and its row
+        and column of the Gram matrix, O(N d1) instead of a new O(N^2 d1) Gram matrix. The offset
+        ``mean`` is kept; the estimators are shift-equivariant (their weights sum to one per slot),
+        so the predictions equal those of a validator built afresh (tested)."""
+        r = int(self.obs_index[i, e])
+        if r < 0:
+            raise ValueError(f"slot ({i}, {e}) is not registered")
+        self.obs_flat[r] = shape.reshape(-1).to(self.obs_flat.dtype) - self.mean
+        row = self.obs_flat @ self.obs_flat[r]
+        self.gram[r, :] = row
+        self.gram[:, r] = row
+        self._cache.clear()
+
     def predict_hidden(self, est: Estimator, hide: torch.Tensor) -> torch.Tensor:
         """[H, d1] the registered shapes in ``hide`` (bool [d2, d3], slot order) completed by ``est``
         from the other registered shapes, centred like ``obs_flat`` (add ``mean`` for coordinates)."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Dict, Optional, Sequence, Tuple
 
+import numpy as np
 import torch
 
 from .model import mode_covariances, sorted_eigh
@@ -45,19 +46,56 @@ def completion_errors(estimate: torch.Tensor, truth: torch.Tensor, slots: torch.
             "count": int(slots.sum())}
 
 
+def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, candidates: int = 4) -> np.ndarray:
+    """Distance [m] of each point [m, 3] to a triangle mesh (vertices [n, 3], faces [f, 3]): exact
+    point-triangle distances (``trimesh.triangles.closest_point``, one vectorised call) over the
+    triangles incident to the ``candidates`` nearest vertices."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    _, near = cKDTree(vertices).query(points, k=candidates)
+    valence = np.bincount(faces.ravel(), minlength=len(vertices))
+    incident = np.full((len(vertices), valence.max()), -1)
+    order = np.argsort(faces.ravel(), kind="stable")
+    owner = faces.ravel()[order]
+    slot = np.arange(len(order)) - np.searchsorted(owner, owner)
+    incident[owner, slot] = order // 3
+    incident = np.where(incident < 0, incident[:, :1], incident)  # pad with a repeat
+    tris = incident[near].reshape(len(points), -1)  # [m, candidates * valence]
+    pts = np.repeat(points, tris.shape[1], axis=0)
+    cp = trimesh.triangles.closest_point(vertices[faces[tris.ravel()]], pts)
+    return np.linalg.norm(cp - pts, axis=1).reshape(len(points), -1).min(1)
+
+
 def correspondence_errors(estimate: torch.Tensor, inputs: torch.Tensor, truth: torch.Tensor,
-                          slots: torch.Tensor) -> Dict[str, list]:
+                          slots: torch.Tensor, faces: Optional[torch.Tensor] = None) -> Dict[str, list]:
     """Vertex-correspondence errors of the ``slots`` (bool [d2, d3]) of [d2, d3, n, 3] tensors.
 
-    Each estimate is first aligned rigidly (no scale) to its input shape. Per slot, slot order:
-    ``before``/``after``: mean distance of the input / the estimate to the true corresponding
-    vertex; ``moved``: mean distance of the estimate from its input (mm).
+    Each estimate is first aligned rigidly to its input shape, which takes out a rigid move the
+    method made: with ``faces``, to the input's *surface* (point-to-plane ICP,
+    :func:`rmm_torch.scans.icp`), so a shape that only slid over its surface is not moved (a
+    vertex-to-vertex Procrustes fit would turn it towards its old sampling and hide part of a
+    correction); without, by vertex-to-vertex Procrustes. Per slot, slot order: ``before``/``after``:
+    mean distance of the input / the estimate to the true corresponding vertex; ``moved``: mean
+    distance of the estimate from its input (mm); with ``faces`` also ``surface`` and
+    ``surface_max``: mean and largest distance of the estimate's vertices from the input's mesh
+    surface (:func:`surface_distance`).
     """
-    from .scans import fit_similarity
+    from .database import Scan
+    from .scans import PreparedScan, Similarity, fit_similarity, icp
 
     out = {"before": [], "after": [], "moved": []}
+    if faces is not None:
+        out["surface"], out["surface_max"] = [], []
     for i, e in slots.nonzero().tolist():
-        v = fit_similarity(estimate[i, e], inputs[i, e], scale=False).apply(estimate[i, e])
+        if faces is None:
+            v = fit_similarity(estimate[i, e], inputs[i, e], scale=False).apply(estimate[i, e])
+        else:
+            surface = PreparedScan(Scan(inputs[i, e], faces))
+            v = icp(surface, estimate[i, e], Similarity.identity(), iterations=10)[0].apply(estimate[i, e])
+            dist = surface_distance(v.numpy(), inputs[i, e].numpy(), np.asarray(faces))
+            out["surface"].append(float(dist.mean()))
+            out["surface_max"].append(float(dist.max()))
         out["before"].append(float((inputs[i, e] - truth[i, e]).norm(dim=1).mean()))
         out["after"].append(float((v - truth[i, e]).norm(dim=1).mean()))
         out["moved"].append(float((v - inputs[i, e]).norm(dim=1).mean()))
