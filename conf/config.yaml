@@ -42,7 +42,9 @@ hydra:
         trainer.completion=NAME            auto (default) | interaction | additive | two_way | avs | halrtc | rmm
         trainer.relabel=true               relabel mislabelled expressions
         trainer.use_scans=false            complete corrupt slots like missing ones
-        trainer.vertex_correspondence=true re-parametrise registered shapes over their surface
+        trainer.vertex_correspondence=true slide drifted registered shapes over their surface
+                                           towards what the other shapes predict
+                                           (trainer.correspondence.criterion=paper: the paper's E_C)
         trainer.outer_iterations=N         shape-wise passes (default 10)
         trainer.shape_wise.refine_missing=true   run the shape-wise pass after any completion
         trainer.seed=N, trainer.runtime.threads=N

@@ -105,8 +105,11 @@ class RMMConfig:
             ``outer_iterations``, until one changes nothing; the unknown slots are estimated again in
             each new labelling.
         use_scans: use the corrupt slots' scans; False completes those slots like missing ones.
-        vertex_correspondence: re-parametrise the registered shapes in the shape-wise pass (needs
-            the database's texture coordinates; without them a warning and no step).
+        vertex_correspondence: re-parametrise drifted registered shapes over their own surfaces
+            (needs the database's texture coordinates; without them a warning and no step): by
+            default before everything else, towards what the other shapes predict
+            (``correspondence.criterion="prediction"``); with ``criterion="paper"`` by E_C + w_R E_R
+            inside the shape-wise pass.
         outer_iterations: M of Algorithm 1 (original 10, paper 15).
         seed: seeds the shape order, the validation folds and the relabelling draws.
         device, dtype: torch device and dtype of the shape-wise pass (``float64`` recommended;
@@ -145,10 +148,12 @@ class RMMConfig:
     def paper(cls, **overrides) -> "RMMConfig":
         """The original tool's completion: AVS initialisation, 10 shape-wise L-BFGS passes of
         E_C + 20 E_R^1 (+ 0.002 E_D for corrupt slots, after a landmark similarity and ICP, no
-        subspace or surface fit, the result mapped back by the transform) with 50 evaluations per shape, raw energy scale. ``overrides``: fields of
+        subspace or surface fit, the result mapped back by the transform) with 50 evaluations per shape, raw energy scale;
+        vertex correspondence by the paper's criterion. ``overrides``: fields of
         RMMConfig; a dict for a settings group is merged onto the paper's values of that group."""
         base = cls(completion="rmm", shape_wise=ShapeWiseSettings(refine_missing=True, energy_scale="none"),
-                   scans=ScanSettings(fit=False, surface=False, frame="scan", scale=True))
+                   scans=ScanSettings(fit=False, surface=False, frame="scan", scale=True),
+                   correspondence=CorrespondenceSettings(criterion="paper"))
         changes = {key: _merge(getattr(base, key), value, key) if isinstance(value, dict) else value
                    for key, value in overrides.items()}
         return dataclasses.replace(base, **changes)

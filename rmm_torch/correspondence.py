@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 from .energies import boundary_edges
 from .errors import DataError
 from .optim import FunctionTerm, LBFGSSettings, lbfgs_minimise
-from .scans import fit_similarity
+from .scans import fit_similarity, vertex_normals
 
 #: kernel cut-off: phi(r) = 0 for r < 1e-6 (as the original)
 KERNEL_EPS = 1e-6
@@ -329,8 +329,32 @@ def mm_per_texture_unit(vertices: torch.Tensor, texcoords: torch.Tensor, faces: 
 
 @dataclass
 class CorrespondenceSettings:
-    """Vertex-correspondence step (rmm-spec 6.2 / 6.3).
+    """Vertex-correspondence step.
 
+    criterion: ``prediction`` (default, :mod:`rmm_torch.stages.correspondence`): each registered
+    shape slides over its own surface towards what the other shapes predict for it, and only when
+    it disagrees with that prediction by more than ``threshold`` times the prediction's own
+    tangential error (estimated over the database); ``paper`` (rmm-spec 6.2 / 6.3): E_C + w_R E_R
+    inside the shape-wise pass. Why the default: on full-rank data E_C's minimum is not at the true
+    correspondence (it slides shapes towards lower variance; README, "Vertex correspondence").
+
+    Settings of ``prediction``: iterations (outer iterations: predictions again from the corrected
+    shapes), modes (the re-parametrisation is z = sum of the ``modes`` smoothest vertex fields of the
+    template that vanish on its boundaries, :func:`interior_basis`: the smoothness prior, and a small L-BFGS problem),
+    registration_runs x registration_evals (L-BFGS runs per visit, each followed by re-expansion),
+    threshold, max_move (a registration that would leave the shape's vertices farther from the input
+    on average than ``max_move`` x its tangential disagreement at the start is undone: sliding onto
+    the prediction moves them by about that gap; a longer slide crosses features to meet a poor
+    prediction, or follows its identity's other shapes, which slid: measured, an outlier identity's
+    shapes slid 7-17 mm together over three iterations without it), min_gap_edges (a shape moves
+    only if its tangential disagreement also exceeds this share of the template's median edge
+    length: on exactly low-rank data the predictions' error is ~1e-3 mm, and twice that is no
+    correspondence error), boundary_share (a vertex slides at most this share of its texture-space
+    distance to the nearest mesh-boundary vertex: beyond a boundary the spline only extrapolates),
+    spline_stretch_limit (vertices where the spline's Jacobian exceeds this multiple of the mesh's
+    stretch do not slide, :func:`unfaithful_vertices`).
+
+    Settings of ``paper`` (rmm-spec 6.2 / 6.3):
     w_reg: w_R of E_R^0 (original code 20, paper 0.5). sub_runs x sub_run_evals: L-BFGS sub-runs
     per shape visit, with a rigid re-alignment to the mean of the other shapes after each (original
     5 x 10). neighbours: K of :class:`LocalSpline`. domain, outer_slack, max_offset: the box and
@@ -356,8 +380,33 @@ class CorrespondenceSettings:
     history: int = 5
     trust_mm: float = 0.1
     reference: str = "input"
+    criterion: str = "prediction"
+    iterations: int = 3
+    modes: int = 100
+    registration_runs: int = 2
+    registration_evals: int = 30
+    threshold: float = 2.0
+    max_move: float = 1.5
+    min_gap_edges: float = 0.05
+    boundary_share: float = 0.5
+    spline_stretch_limit: float = 1.5
 
     def validate(self) -> None:
+        if self.criterion not in ("prediction", "paper"):
+            raise ValueError(f"correspondence criterion must be 'prediction' or 'paper', got '{self.criterion}'")
+        if self.iterations < 1 or self.modes < 1 or self.registration_runs < 1 or self.registration_evals < 1:
+            raise ValueError("correspondence iterations, modes, registration_runs and registration_evals must be >= 1")
+        if not self.spline_stretch_limit > 1.0:
+            raise ValueError(f"correspondence spline_stretch_limit must be > 1, got {self.spline_stretch_limit}")
+        if not 0.0 < self.boundary_share < 1.0:
+            raise ValueError(f"correspondence boundary_share must lie in (0, 1), got {self.boundary_share}")
+        if self.min_gap_edges < 0.0:
+            raise ValueError(f"correspondence min_gap_edges must be >= 0, got {self.min_gap_edges}")
+        if not self.max_move > 0.0:
+            raise ValueError(f"correspondence max_move must be > 0, got {self.max_move}")
+        if not self.threshold > 1.0:
+            raise ValueError(f"correspondence threshold must be > 1 (a shape moves only when it disagrees with its "
+                             f"prediction by more than threshold x the prediction's error), got {self.threshold}")
         if self.sub_runs < 1 or self.sub_run_evals < 1 or self.neighbours < 3:
             raise ValueError("correspondence sub_runs and sub_run_evals must be >= 1, neighbours >= 3")
         if self.history < 1:
@@ -498,6 +547,132 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
             state.R, state.t = pose
             set_target()
     return {"energy_before": before, "energy_after": current, "accepted": accepted, "realigned": realigned,
+            "evaluations": evaluations[0]}
+
+
+# ---------------------------------------------------------------------------------- registration to a prediction
+def interior_basis(faces, n: int, modes: int, fixed: torch.Tensor) -> torch.Tensor:
+    """[n, k] the k = min(modes, free vertices - 2) smoothest vertex fields that vanish on the
+    ``fixed`` vertices (bool [n], the mesh boundaries): eigenvectors of the graph Laplacian with
+    Dirichlet conditions there, each scaled to unit RMS over all n. Across a boundary (the outer
+    one, the mouth, the eyes) the spline only extrapolates, so a vertex that slides over it leaves
+    the surface: a basis free at the boundary let outer vertices slide 13-19 mm off the surface
+    (12 x 7 Surrey-model sets). Shift-invert Lanczos with a fixed start."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import eigsh
+
+    from .energies import vertex_adjacency
+
+    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
+    free = np.flatnonzero(~np.asarray(fixed, dtype=bool))
+    if len(free) < 4:
+        raise DataError("vertex correspondence: fewer than 4 vertices are off the mesh boundary")
+    adj = vertex_adjacency(faces, n)
+    laplacian = (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsr()[free][:, free].tocsc()
+    k = min(modes, len(free) - 2)
+    values, vectors = eigsh(laplacian, k=k, sigma=-1e-2, which="LM", v0=np.full(len(free), 1.0 / np.sqrt(len(free))))
+    out = np.zeros((n, k))
+    out[free] = vectors[:, np.argsort(values)]
+    out *= np.sqrt(n) / np.linalg.norm(out, axis=0, keepdims=True)
+    return torch.from_numpy(out)
+
+
+def keep_on_the_surface(param: "Reparametrisation", control: torch.Tensor, fixed: torch.Tensor, share: float,
+                        unfaithful: torch.Tensor) -> None:
+    """Narrow ``param``'s box in place: a vertex slides at most ``share`` of its texture-space
+    distance to the nearest ``fixed`` (boundary) vertex, and ``unfaithful`` vertices
+    (:func:`unfaithful_vertices`) do not slide."""
+    p = control.cpu().numpy()
+    distance = torch.from_numpy(cKDTree(p[fixed.numpy()]).query(p)[0]).to(param.lower.dtype)
+    limit = (share * distance)[:, None].expand_as(param.lower).clone()
+    limit[unfaithful] = 0.0
+    param.lower = torch.minimum(param.lower, limit)
+    param.upper = torch.minimum(param.upper, limit)
+
+
+def unfaithful_vertices(basis: SplineBasis, reference: torch.Tensor, faces, limit: float) -> torch.Tensor:
+    """bool [n]: vertices where the thin-plate spline through ``reference`` [n, 3] is not a faithful
+    model of the mesh surface: the largest singular value of its Jacobian at the vertex exceeds
+    ``limit`` x the mesh's own stretch there (mean 3D / texture length of the incident edges).
+    On one Surrey-model face's spline 4% of the vertices exceed 3x (near the mouth and eyes), with
+    Jacobians up to 6-25x the stretch, and vertices sliding 0.001 texture units there moved 2-7 mm
+    off the surface; on the model's mean 35 of 3448 exceed 1.5x. O(n^2) once per database."""
+    f = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    v, p = reference.to(torch.float64).cpu().numpy(), basis.control.numpy()
+    ratio = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / np.maximum(np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1), 1e-12)
+    n = len(p)
+    total, count = np.zeros(n), np.zeros(n)
+    for c in (0, 1):
+        np.add.at(total, e[:, c], ratio)
+        np.add.at(count, e[:, c], 1.0)
+    stretch = torch.from_numpy(total / np.maximum(count, 1.0))
+    jacobian = basis.fit(reference).jacobian(basis.control)
+    return torch.linalg.svdvals(jacobian)[:, 0] > limit * stretch
+
+
+def tangential_disagreement(vertices: torch.Tensor, prediction: torch.Tensor, faces) -> Tuple[float, float]:
+    """(tangential, normal) mean distance (mm) of ``prediction`` [n, 3] from ``vertices`` [n, 3],
+    split along the shape's vertex normals. Sliding over the surface changes only the tangential
+    part, so that is the part of a disagreement a correspondence error can explain."""
+    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
+    normals = torch.from_numpy(vertex_normals(vertices.detach().cpu().numpy(), faces))
+    normals = normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-300)
+    d = (prediction - vertices).to(torch.float64)
+    along = (d * normals).sum(1)
+    tangential = (d - along[:, None] * normals).norm(dim=1)
+    return float(tangential.mean()), float(along.abs().mean())
+
+
+def register_to_prediction(state: RegisteredShape, problem: CorrespondenceProblem, prediction: torch.Tensor,
+                           basis: torch.Tensor) -> dict:
+    """Slide a registered shape over its own surface towards ``prediction`` [n, 3]: minimise the
+    mean squared distance |Phi(p + delta(z0 + B c)) - q|^2 / n over the coefficients c [k, 2] (mm)
+    of the smooth fields ``basis`` B [n, k] (:func:`interior_basis`), z0 the state's current free
+    variables. ``registration_runs`` L-BFGS runs of ``registration_evals`` evaluations, each followed
+    by re-expansion of the local spline where the parameters moved (:class:`LocalSpline`), and kept
+    only if the exactly re-evaluated distance went down. No rigid move: the surface stays where it is.
+
+    Cost per evaluation O(n K + n k). Updates ``state.z`` in place; returns {"distance_before",
+    "distance_after" (RMS, mm), "accepted", "evaluations"}.
+    """
+    cfg = problem.settings
+    param, control = problem.param, problem.basis.control
+    n = control.shape[0]
+    q = prediction.to(torch.float64)
+    z0 = state.z
+    evaluations = [0]
+
+    def energy(c: torch.Tensor, with_grad: bool = True):
+        zt = (z0 + basis @ c).requires_grad_(with_grad)
+        alpha = control + param(zt)
+        phi, vjp = state.local.value_and_vjp(alpha.detach())
+        d = phi @ state.R.T + state.t - q
+        value = float((d * d).sum()) / n
+        evaluations[0] += 1
+        if not with_grad:
+            return value, None
+        alpha.backward(vjp((2.0 / n) * d @ state.R))
+        return value, basis.T @ zt.grad
+
+    term, lbfgs = FunctionTerm(energy), LBFGSSettings(cfg.registration_evals, 10)
+    c = torch.zeros(basis.shape[1], 2, dtype=torch.float64)
+    before = current = energy(c, False)[0]
+    accepted = 0
+    for _ in range(cfg.registration_runs):
+        trial = c.clone()
+        lbfgs_minimise(term, trial, lbfgs, best_value=current)
+        trial = trial.detach()
+        previous = state.local.state_dict()
+        state.local.recentre(control + param(z0 + basis @ trial), problem.trust)
+        value = energy(trial, False)[0]
+        if value < current:
+            c, current, accepted = trial, value, accepted + 1
+        else:
+            state.local.load_state_dict(previous)
+            break
+    state.z = z0 + basis @ c
+    return {"distance_before": math.sqrt(before), "distance_after": math.sqrt(current), "accepted": accepted,
             "evaluations": evaluations[0]}
 
 

@@ -42,6 +42,14 @@ class RunLogger:
         """The self-validation's report (:class:`rmm_torch.completion.ValidationReport`)."""
         self.scalar("validation/estimated_median_error_mm", report.estimated_median_error, 0)
 
+    def correspondence(self, report) -> None:
+        """What the registration to predictions did (:class:`rmm_torch.stages.correspondence.CorrespondenceReport`)."""
+        for it in report.iterations:
+            self.scalar("correspondence/shapes_moved", len(it["moved"]), it["iteration"])
+            self.scalar("correspondence/prediction_error_mm", it["prediction_error_mm"], it["iteration"])
+        if report.moved:
+            self.scalar("correspondence/mean_movement_mm", sum(report.moved.values()) / len(report.moved), 0)
+
     def relabel_pass(self, index: int, report, db) -> None:
         """Relabelling pass ``index`` (1-based) with its :class:`rmm_torch.relabel.PassReport`."""
         if report.skipped:

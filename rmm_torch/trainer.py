@@ -1,6 +1,9 @@
 """RMMTrainer: complete a face database and learn its multilinear model, as a pipeline of stages
 (:mod:`rmm_torch.stages`):
 
+0. **vertex correspondence** (with ``vertex_correspondence`` and the default criterion
+   ``prediction``; :mod:`~rmm_torch.stages.correspondence`): drifted registered shapes slide over
+   their surfaces towards what the other shapes predict for them;
 1. **initial estimate** of every unregistered slot (:mod:`~rmm_torch.stages.initial`): by default
    the self-validated additive + multilinear-interaction estimator; ``completion="rmm"`` is the
    paper's AVS;
@@ -11,7 +14,7 @@
    ICP and the subspace fit, which replaces the slot's estimate;
 4. **shape-wise pass** (paper Algorithm 1; :mod:`~rmm_torch.stages.shapewise`) over the slots that
    take it, ``outer_iterations`` times, checkpointed after each; with ``vertex_correspondence``
-   the registered slots join it;
+   and ``correspondence.criterion="paper"`` the registered slots join it;
 5. **model**: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
 """
 from __future__ import annotations
@@ -31,6 +34,7 @@ from .logger import RunLogger
 from .model import MultilinearModel
 from .relabel import PassReport
 from .scans import Similarity
+from .stages.correspondence import CorrespondenceReport, register_to_predictions
 from .stages.initial import initial_estimate
 from .stages.relabelling import relabel
 from .stages.scans import ScanState, fit_scans, prepare_scans
@@ -59,6 +63,8 @@ class RMMResult:
         ``sigma_mm``, ``inlier_share``, ``movement_mm``, ``components``, where it ran), ``frame``,
         ``alignment_motion_mm``, ``scan_distance_mm`` (median nearest-scan-vertex distance),
         ``coverage`` (share of the template within rho of the scan) and ``landmark_residuals_mm``.
+    correspondence: what stage 0 did (:class:`rmm_torch.stages.correspondence.CorrespondenceReport`),
+        when it ran.
     """
 
     shapes: torch.Tensor
@@ -71,6 +77,7 @@ class RMMResult:
     data_energy: Dict[Slot, float] = field(default_factory=dict)
     relabelling: List[PassReport] = field(default_factory=list)
     scan_fits: Dict[Slot, dict] = field(default_factory=dict)
+    correspondence: Optional[CorrespondenceReport] = None
 
     def in_input_order(self) -> torch.Tensor:
         """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e]."""
@@ -123,6 +130,7 @@ class RMMTrainer:
             fingerprint = (checkpoint.database_fingerprint(db)
                            if cfg.runtime.checkpoint or resume_from is not None else None)
             resume = checkpoint.load(resume_from, cfg, fingerprint, db.source) if resume_from is not None else None
+            db, correspondence = self._correspondence(db)
             estimate = self._estimate(db)
             perm, passes = torch.arange(db.num_expressions).repeat(db.num_identities, 1), []
             # with relabelling, the scan stage runs first in the input labelling (the corrupt slots'
@@ -145,7 +153,21 @@ class RMMTrainer:
             model = MultilinearModel.from_tensor(shapes, db.faces, landmark_indices=db.landmark_indices)
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimate.name)
         return RMMResult(shapes, perm, model, history, estimate.report, estimate.name, dict(scans.transforms),
-                         dict(scans.data_energy), passes, dict(scans.fits))
+                         dict(scans.data_energy), passes, dict(scans.fits), correspondence)
+
+    def _correspondence(self, db: FaceDatabase) -> Tuple[FaceDatabase, Optional[CorrespondenceReport]]:
+        """Stage 0: the database with its drifted registered shapes re-parametrised (criterion
+        ``prediction``); unchanged otherwise."""
+        cfg = self.config
+        if not (cfg.vertex_correspondence and cfg.correspondence.criterion == "prediction"):
+            return db, None
+        if db.texcoords is None:
+            log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
+                        "registered shapes are kept as they are", db.source)
+            return db, None
+        db, report = register_to_predictions(db, cfg.correspondence, cfg.estimate, cfg.seed)
+        self.logger.correspondence(report)
+        return db, report
 
     def _estimate(self, db: FaceDatabase):
         estimate = initial_estimate(db, self.config.completion, self.config.estimate, self.config.seed)
@@ -181,7 +203,8 @@ class RMMTrainer:
         slots = [s for s in map(tuple, (~db.registered).nonzero().tolist())
                  if (cfg.refines_missing and not db.corrupt[s]) or  # scans: when asked, or when nothing else used them
                  (s in scans.scans and (cfg.scans.refine or s not in scans.fits))]
-        correspondence = cfg.vertex_correspondence and cfg.outer_iterations > 0
+        correspondence = (cfg.vertex_correspondence and cfg.correspondence.criterion == "paper"
+                          and cfg.outer_iterations > 0)
         if correspondence and db.texcoords is None:
             log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
                         "registered shapes are kept as they are", db.source)

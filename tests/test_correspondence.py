@@ -1,5 +1,5 @@
 """Vertex-correspondence optimisation: thin-plate splines, the local evaluator, constraints, the
-trainer step on a planted drift."""
+registration to predictions (the default criterion) and the paper's criterion on planted drifts."""
 import logging
 
 import numpy as np
@@ -7,8 +7,10 @@ import pytest
 import torch
 
 from rmm_torch import DataError, RMMConfig, RMMTrainer
-from rmm_torch.correspondence import (CorrespondenceProblem, CorrespondenceSettings, LocalSpline, Reparametrisation,
-                                      SplineBasis, boundary_loops, optimise_correspondence)
+from rmm_torch.correspondence import (CorrespondenceProblem, CorrespondenceSettings, LocalSpline, RegisteredShape,
+                                      Reparametrisation, SplineBasis, boundary_loops, interior_basis,
+                                      optimise_correspondence,
+                                      register_to_prediction, tangential_disagreement)
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
 from rmm_torch.metrics import correspondence_errors
 from rmm_torch.synthetic import builtin_face_model, make_database
@@ -139,9 +141,9 @@ def test_one_visit_lowers_the_energy_and_keeps_constraints():
     assert torch.allclose(state.R @ state.R.T, torch.eye(3, dtype=torch.float64), atol=1e-12)
 
 
-def test_trainer_reduces_planted_drift_in_a_low_rank_database():
-    """Known answer: a rank-(1, 1) database (one identity mode, one expression mode) in which one
-    shape slid over its surface; E_C is lowest when its correspondence is restored."""
+def _low_rank_drifted(drift_mm=3.0):
+    """A rank-(1, 1) database (one identity mode, one expression mode), 5 x 4, in which shape (1, 2)
+    slid over its surface; (database, truth [d2, d3, n, 3])."""
     from rmm_torch import FaceDatabase
     from rmm_torch.synthetic import simulate_drift
 
@@ -150,12 +152,122 @@ def test_trainer_reduces_planted_drift_in_a_low_rank_database():
     truth = np.stack([np.stack([src.mean + (i - 2) * 0.5 * src.identity_basis[0] + (e - 1.5) * 0.5 * src.blendshapes[0]
                                 for e in range(d3)]) for i in range(d2)])
     shapes = truth.copy()
-    shapes[1, 2] = simulate_drift(shapes[1:2, 2], src.texcoords, src.faces, np.random.default_rng(0), 3.0)[0]
+    shapes[1, 2] = simulate_drift(shapes[1:2, 2], src.texcoords, src.faces, np.random.default_rng(0), drift_mm)[0]
     db = FaceDatabase(torch.from_numpy(shapes), torch.ones(d2, d3, dtype=torch.bool), torch.from_numpy(src.faces),
                       texcoords=torch.from_numpy(src.texcoords))
-    result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=2)).fit(db)
+    return db, torch.from_numpy(truth)
 
-    corr = correspondence_errors(result.shapes, db.shapes, torch.from_numpy(truth), db.registered)
+
+def test_tangential_disagreement_splits_along_the_normals():
+    """Known answer on a plane z = 0: an offset (3, 4, 0) is tangential, (0, 0, 2) normal."""
+    g = torch.stack(torch.meshgrid(torch.arange(6.0), torch.arange(6.0), indexing="ij"), -1).reshape(-1, 2)
+    v = torch.cat([g, torch.zeros(36, 1)], 1).to(torch.float64)
+    faces = torch.tensor([[a, a + 1, a + 6] for a in range(36) if a % 6 < 5 and a < 30] +
+                         [[a + 1, a + 7, a + 6] for a in range(36) if a % 6 < 5 and a < 30])
+    t, n = tangential_disagreement(v, v + torch.tensor([3.0, 4.0, 2.0], dtype=torch.float64), faces)
+    assert t == pytest.approx(5.0) and n == pytest.approx(2.0)
+
+
+def test_registration_to_a_true_prediction_restores_the_correspondence_on_the_surface():
+    """Known answer: a drifted shape registered to its own true correspondence comes back to it,
+    and its vertices stay on its surface (the spline's; measured against the mesh's tangent planes)."""
+    db, truth = _low_rank_drifted()
+    settings = CorrespondenceSettings()
+    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None, settings)
+    fixed = torch.zeros(db.num_vertices, dtype=torch.bool)
+    fixed[torch.cat([problem.outer, problem.inner])] = True
+    basis = interior_basis(db.faces, db.num_vertices, settings.modes, fixed)
+    assert basis[fixed].abs().max() == 0.0 and basis.pow(2).mean(0).sub(1).abs().max() < 1e-9
+    state = RegisteredShape(problem.basis.fit(db.shapes[1, 2]), problem.basis.tree, settings.neighbours)
+    info = register_to_prediction(state, problem, truth[1, 2], basis)
+    after = state.vertices(problem.param)
+    before_err = float((db.shapes[1, 2] - truth[1, 2]).norm(dim=1).mean())
+    after_err = float((after - truth[1, 2]).norm(dim=1).mean())
+    assert before_err > 0.5 and after_err < 0.3 * before_err
+    assert info["distance_after"] < 0.3 * info["distance_before"] and info["accepted"] >= 1
+    shapes = db.shapes.clone()
+    shapes[1, 2] = after
+    corr = correspondence_errors(shapes, db.shapes, truth, db.registered, db.faces)
+    # the measure (distance to the nearest vertex's tangent plane) errs by the surface's curvature on
+    # this coarse mesh: the true shape, on the drifted shape's surface by construction, reads the same
+    exact = correspondence_errors(truth[None, None, ...][:, :, 1, 2], db.shapes[1:2, 2:3], truth[1:2, 2:3],
+                                  torch.ones(1, 1, dtype=torch.bool), db.faces)["surface"][0]
+    assert corr["surface"][1 * 4 + 2] < 1.2 * exact + 0.005 and max(corr["moved"][:6]) < 1e-9
+
+
+def test_default_criterion_moves_the_drifted_shape_and_leaves_the_others():
+    """Known answer: in the rank-(1, 1) database the other shapes predict the drifted one exactly;
+    it alone is moved, back towards its true correspondence."""
+    db, truth = _low_rank_drifted(4.0)
+    result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=1)).fit(db)
+    rep = result.correspondence
+    assert set(rep.moved) == {(1, 2)} and rep.skipped == ""
+    corr = correspondence_errors(result.shapes, db.shapes, truth, db.registered, db.faces)
+    assert corr["after"][1 * 4 + 2] < 0.3 * corr["before"][1 * 4 + 2]
+    assert max(m for k, m in enumerate(corr["moved"]) if k != 1 * 4 + 2) < 1e-9
+    assert not result.history or "correspondence_shapes" not in result.history[0]  # not in the shape-wise pass
+
+
+def test_default_criterion_moves_nothing_without_drift_or_when_moves_are_too_long(caplog):
+    """Undrifted shapes disagree with their predictions only by the predictions' error: nothing
+    moves. A drifted shape whose registration would move it farther than max_move x its gap is
+    left as it is and named."""
+    from rmm_torch.stages.correspondence import register_to_predictions
+    from rmm_torch.stages.initial import EstimateSettings
+
+    syn = make_database(builtin_face_model(), 10, 5, seed=3)
+    with caplog.at_level(logging.INFO):
+        out, rep = register_to_predictions(syn.database, CorrespondenceSettings(), EstimateSettings())
+    assert rep.moved == {} and torch.equal(out.shapes, syn.database.shapes)
+    assert "correspondence left as it is" in caplog.text and len(rep.iterations) == 1
+    db, _ = _low_rank_drifted(4.0)
+    out, rep = register_to_predictions(db, CorrespondenceSettings(max_move=0.05), EstimateSettings())
+    assert rep.moved == {} and rep.iterations[0]["rejected"] == [(1, 2)] and torch.equal(out.shapes, db.shapes)
+
+
+def test_default_criterion_on_a_tiny_database_says_so_and_moves_nothing(caplog):
+    from rmm_torch import FaceDatabase
+
+    db, _ = _low_rank_drifted()
+    tiny = FaceDatabase(db.shapes[:2, :2], torch.ones(2, 2, dtype=torch.bool), db.faces, texcoords=db.texcoords)
+    with caplog.at_level(logging.WARNING):
+        result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=0)).fit(tiny)
+    assert "too few to predict" in caplog.text and "too few" in result.correspondence.skipped
+    assert torch.equal(result.shapes, tiny.shapes)
+
+
+def test_validator_replace_equals_a_validator_built_afresh():
+    """The registration writes each moved shape back into the self-validation's Gram matrix; the
+    predictions must equal those of a validator built on the changed database."""
+    import dataclasses
+
+    from rmm_torch.completion import Estimator, SelfValidator
+
+    db = make_database(None, 8, 5, seed=1, missing_rate=0.1).database
+    validator = SelfValidator(db, seed=0)
+    slot = tuple(db.registered.nonzero()[3].tolist())
+    new = db.shapes[slot] + torch.randn(db.shapes[slot].shape, generator=torch.Generator().manual_seed(0),
+                                        dtype=torch.float64)
+    validator.replace(*slot, new)
+    shapes = db.shapes.clone()
+    shapes[slot] = new
+    fresh = SelfValidator(dataclasses.replace(db, shapes=shapes), seed=0)
+    hide = torch.zeros_like(db.registered)
+    hide[tuple(db.registered.nonzero()[10].tolist())] = True
+    for est in (Estimator("interaction", (0, 0)), Estimator("interaction", (2, 2)), Estimator("interaction", (3, 4))):
+        a = validator.predict_hidden(est, hide) + validator.mean
+        b = fresh.predict_hidden(est, hide) + fresh.mean
+        assert (a - b).abs().max() < 1e-9
+        assert validator.rms_error(est) == pytest.approx(fresh.rms_error(est), rel=1e-9)
+
+
+def test_paper_criterion_reduces_planted_drift_in_a_low_rank_database():
+    """Known answer: the rank-(1, 1) database; E_C is lowest when the correspondence is restored."""
+    db, truth = _low_rank_drifted()
+    d2, d3 = 5, 4
+    result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=2,
+                                  correspondence={"criterion": "paper"})).fit(db)
+    corr = correspondence_errors(result.shapes, db.shapes, truth, db.registered)
     before, after = corr["before"][1 * d3 + 2], corr["after"]
     assert before > 0.5
     assert after[1 * d3 + 2] < 0.7 * before
@@ -183,3 +295,11 @@ def test_bad_correspondence_settings_are_refused():
         RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence={"reference": "mean"}))
     with pytest.raises(ValueError, match="sub_runs"):
         RMMTrainer(RMMConfig(correspondence={"sub_runs": 0}))
+    with pytest.raises(ValueError, match="criterion"):
+        RMMTrainer(RMMConfig(correspondence={"criterion": "energy"}))
+    with pytest.raises(ValueError, match="threshold"):
+        RMMTrainer(RMMConfig(correspondence={"threshold": 1.0}))
+    with pytest.raises(ValueError, match="max_move"):
+        RMMTrainer(RMMConfig(correspondence={"max_move": 0}))
+    with pytest.raises(ValueError, match="modes"):
+        RMMTrainer(RMMConfig(correspondence={"modes": 0}))

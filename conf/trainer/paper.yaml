@@ -10,3 +10,5 @@ scans:
   fit: false
   scale: true
   frame: scan
+correspondence:
+  criterion: paper

@@ -92,6 +92,8 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
             "E_D_mm2": result.data_energy.get((i, e)), "model_to_scan": result.transforms[(i, e)].as_dict(),
             **({"fit": result.scan_fits[(i, e)]} if (i, e) in result.scan_fits else {})}
             for (i, e) in sorted(result.transforms)}
+    if result.correspondence is not None:
+        metrics["correspondence"] = result.correspondence.as_dict(db)
     if result.relabelling:
         metrics["relabelling"] = [{
             "skipped": rep.skipped, "margin": rep.margin, "missing_margin": rep.missing_margin,
@@ -111,8 +113,9 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
     estimate = result.in_input_order()  # the truth is in the input labelling
     if truth is not None and not torch.equal(estimate[db.registered], db.shapes[db.registered]):
         # vertex correspondence moved registered shapes
-        corr = correspondence_errors(estimate, db.shapes, truth, db.registered)
+        corr = correspondence_errors(estimate, db.shapes, truth, db.registered, db.faces)
         metrics["correspondence_error_mm"] = {"before": corr["before"], "after": corr["after"],
+                                              "surface_distance": corr["surface"],
                                               "mean_before": sum(corr["before"]) / len(corr["before"]),
                                               "mean_after": sum(corr["after"]) / len(corr["after"])}
     if truth is not None and (~db.registered).any():
@@ -211,6 +214,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         summary.append(f"  self-validated median completion error: {result.validation.estimated_median_error:.2f} mm")
     if "completion_error_mm" in metrics:
         summary.append(f"  true median completion error: {metrics['completion_error_mm']['median']:.2f} mm")
+    if result.correspondence is not None:
+        rep = result.correspondence
+        summary.append(f"  vertex correspondence: {rep.skipped}" if rep.skipped else
+                       f"  vertex correspondence: {len(rep.moved)} of {len(rep.disagreement)} registered shapes slid "
+                       f"towards their predictions in {len(rep.iterations)} iterations")
+    if "correspondence_error_mm" in metrics:
+        c = metrics["correspondence_error_mm"]
+        summary.append(f"  true correspondence error of the registered shapes: {c['mean_before']:.2f} -> "
+                       f"{c['mean_after']:.2f} mm")
     if result.relabelling:
         changed = sorted({c.identity for rep in result.relabelling for c in rep.changes if c.accepted})
         skipped = next((rep.skipped for rep in result.relabelling if rep.skipped), "")

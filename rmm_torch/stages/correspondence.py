@@ -1,0 +1,195 @@
+"""Stage 0, vertex correspondence by registration to predictions (``correspondence.criterion =
+"prediction"``, the default when ``vertex_correspondence`` is on).
+
+A registered shape whose vertices slid over its surface still has the right surface; only its
+correspondence is wrong. What the other shapes predict for its slot (the self-validated completion
+estimator, leave-one-out, :class:`rmm_torch.completion.SelfValidator`) carries the correspondence
+the database agrees on. Each outer iteration:
+
+1. predicts every registered shape from all the others and splits its disagreement with the
+   prediction along the shape's normals (:func:`rmm_torch.correspondence.tangential_disagreement`);
+2. estimates the prediction's own tangential error from the shapes not moved yet (a moved shape's
+   disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`);
+3. visits the registered shapes in a seeded order; a shape whose tangential disagreement with its
+   current prediction exceeds ``threshold`` times that error (and ``min_gap_edges`` of an edge) slides over its own surface towards
+   the prediction (:func:`rmm_torch.correspondence.register_to_prediction`, a thin-plate spline in
+   texture space, so the surface is kept) and is written back at once, so later predictions use it.
+
+Undrifted shapes disagree with their predictions only by the prediction's error, so they stay; when
+no shape disagrees clearly (a database too small to predict its shapes well, or no drift), nothing
+moves and the report says why. Runs before the initial estimate: every later stage sees the
+corrected shapes.
+
+Cost per visit at n = 3448 (Surrey model, 2 cores): one leave-one-out prediction (a Gram-space
+estimator solve, milliseconds) and, for a moved shape, its local spline (one O(n^2) far-field
+expansion) and ~75 evaluations of O(n K + n k).
+"""
+from __future__ import annotations
+
+import logging
+import statistics
+import time
+from dataclasses import dataclass, field, replace
+from typing import Dict, List, Optional, Tuple
+
+import torch
+
+from ..completion import SelfValidator
+from ..correspondence import (CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, interior_basis,
+                              keep_on_the_surface, register_to_prediction, tangential_disagreement,
+                              unfaithful_vertices)
+from ..database import FaceDatabase
+from .initial import EstimateSettings
+
+log = logging.getLogger(__name__)
+
+Slot = Tuple[int, int]
+
+
+@dataclass
+class CorrespondenceReport:
+    """What the registration to predictions did.
+
+    iterations: per outer iteration, ``estimator`` (the predicting estimator), ``prediction_error_mm``
+    (the prediction's estimated tangential error), ``threshold_mm``, ``moved`` (slots moved in it),
+    ``rejected`` (slots whose registration would have moved them farther from their input than
+    ``max_move`` x their first tangential disagreement, undone), ``seconds``. moved: per moved slot, the mean distance (mm) of its final vertices from its input.
+    disagreement: per registered slot, the tangential disagreement (mm) with its prediction when
+    the stage began. skipped: why nothing ran (empty when it ran).
+    """
+
+    iterations: List[dict] = field(default_factory=list)
+    moved: Dict[Slot, float] = field(default_factory=dict)
+    disagreement: Dict[Slot, float] = field(default_factory=dict)
+    skipped: str = ""
+
+    def as_dict(self, db: FaceDatabase) -> dict:
+        return {"criterion": "prediction", "skipped": self.skipped,
+                "iterations": [{**it, "moved": [db.slot_name(*s) for s in it["moved"]],
+                                "rejected": [db.slot_name(*s) for s in it["rejected"]]} for it in self.iterations],
+                "moved_mm": {db.slot_name(*s): m for s, m in self.moved.items()},
+                "tangential_disagreement_mm": {db.slot_name(*s): d for s, d in self.disagreement.items()}}
+
+
+def _prediction(validator: SelfValidator, estimator, slot: Slot) -> torch.Tensor:
+    hide = torch.zeros_like(validator.db.registered)
+    hide[slot] = True
+    return (validator.predict_hidden(estimator, hide)[0] + validator.mean).view(-1, 3)
+
+
+#: median / lower quartile of the undrifted shapes' tangential disagreements, measured 1.3-1.5
+#: (Surrey-model faces, plain and harder, 12 x 7 and 20 x 7; the built-in face 1.45)
+LOWER_QUARTILE_TO_MEDIAN = 1.5
+
+
+def prediction_error(values: List[float], threshold: float) -> float:
+    """The predictions' typical tangential error from the shapes' disagreements ``values``, robust to
+    drifted shapes (which only add to theirs): the median without those above ``threshold`` x it (to
+    a fixed point), and at most :data:`LOWER_QUARTILE_TO_MEDIAN` x the lower quartile, which still
+    holds when half the shapes drifted (a trimmed median does not: 12 x 7 with 50% drifted, 2.6 mm
+    against about 1.5 mm)."""
+    kept = sorted(values)
+    while True:
+        m = statistics.median(kept)
+        inside = [v for v in kept if v <= threshold * m]
+        if len(inside) == len(kept) or not inside:
+            break
+        kept = inside
+    quartile = statistics.quantiles(values, n=4, method="inclusive")[0] if len(values) > 1 else values[0]
+    return min(m, LOWER_QUARTILE_TO_MEDIAN * quartile)
+
+
+def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, estimate: EstimateSettings,
+                            seed: int = 0) -> Tuple[FaceDatabase, CorrespondenceReport]:
+    """The database with its drifted registered shapes re-parametrised (see the module docstring),
+    and the report. ``estimate``: the self-validation's folds and margin; ``seed``: folds and order."""
+    report = CorrespondenceReport()
+    if db.texcoords is None:
+        report.skipped = "the database has no texture coordinates"
+        return db, report
+    slots = [tuple(s) for s in db.registered.nonzero().tolist()]
+    validator = SelfValidator(db, estimate.validation_folds, estimate.validation_fraction, seed,
+                              estimate.validation_margin)
+    if not validator.folds or db.num_identities < 3 or db.num_expressions < 2:
+        report.skipped = (f"{db.num_identities} identities x {db.num_expressions} expressions are too few to "
+                          "predict one shape from the others (at least 3 x 2); correspondence left as it is")
+        log.warning("%s: vertex correspondence: %s", db.source, report.skipped)
+        return db, report
+    n = db.num_vertices
+    shapes = db.shapes.clone()
+    t_start = time.perf_counter()
+    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[slots[0]], db.outer_boundary,
+                                    db.inner_boundary, settings, what=f"{db.source}: texcoords")
+    fixed = torch.zeros(n, dtype=torch.bool)
+    fixed[problem.outer] = True
+    fixed[problem.inner] = True
+    basis = interior_basis(db.faces, n, settings.modes, fixed)
+    reference = db.shapes[db.registered].mean(0)
+    unfaithful = unfaithful_vertices(problem.basis, reference, db.faces, settings.spline_stretch_limit)
+    keep_on_the_surface(problem.param, problem.basis.control, fixed, settings.boundary_share, unfaithful)
+    log.info("vertex correspondence: spline basis of %d control points and %d smooth fields in %.1f s; %d vertices "
+             "where the spline is not a faithful surface model do not slide", n, basis.shape[1],
+             time.perf_counter() - t_start, int(unfaithful.sum()))
+    edges = torch.cat([db.faces[:, [0, 1]], db.faces[:, [1, 2]], db.faces[:, [2, 0]]]).long()
+    template = db.shapes[slots[0]]
+    floor = settings.min_gap_edges * float((template[edges[:, 0]] - template[edges[:, 1]]).norm(dim=1).median())
+    states: Dict[Slot, RegisteredShape] = {}
+    generator = torch.Generator().manual_seed(seed)
+    for iteration in range(settings.iterations):
+        t0 = time.perf_counter()
+        current = replace(db, shapes=shapes)
+        if iteration:
+            validator = SelfValidator(current, estimate.validation_folds, estimate.validation_fraction, seed,
+                                      estimate.validation_margin)
+        estimator = validator.choose().chosen
+        predictions = {s: _prediction(validator, estimator, s) for s in slots}
+        disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces)[0] for s in slots}
+        if iteration == 0:
+            report.disagreement = dict(disagreement)
+        unmoved = [d for s, d in disagreement.items() if s not in report.moved] or list(disagreement.values())
+        error = prediction_error(unmoved, settings.threshold)
+        limit = max(settings.threshold * error, floor)
+        moved: List[Slot] = []
+        rejected: List[Slot] = []
+        for k in torch.randperm(len(slots), generator=generator).tolist():
+            s = slots[k]
+            prediction = predictions[s] if not moved else _prediction(validator, estimator, s)
+            tangential = disagreement[s] if not moved else tangential_disagreement(shapes[s], prediction, db.faces)[0]
+            if tangential <= limit:
+                continue
+            if s not in states:
+                states[s] = RegisteredShape(problem.basis.fit(db.shapes[s]), problem.basis.tree, settings.neighbours)
+            state = states[s]
+            before_z, before_local = state.z, state.local.state_dict()
+            info = register_to_prediction(state, problem, prediction, basis)
+            vertices = state.vertices(problem.param).to(shapes.dtype)
+            movement = float((vertices - db.shapes[s]).norm(dim=1).mean())
+            # Sliding onto the prediction moves the vertices by about the tangential gap the stage
+            # began with; farther means it slides across features to meet a poor prediction, or
+            # follows siblings that slid (an identity's shapes sliding together barely change its
+            # predictions: nothing else anchors that common mode).
+            if info["accepted"] == 0 or movement > settings.max_move * report.disagreement[s]:
+                state.z = before_z
+                state.local.load_state_dict(before_local)
+                rejected.append(s)
+                continue
+            shapes[s] = vertices
+            validator.replace(*s, shapes[s])
+            moved.append(s)
+            report.moved[s] = float((shapes[s] - db.shapes[s]).norm(dim=1).mean())
+            log.debug("correspondence: %s tangential disagreement %.2f mm > %.2f: moved, distance to the "
+                      "prediction %.2f -> %.2f mm", db.slot_name(*s), tangential, limit, info["distance_before"],
+                      info["distance_after"])
+        seconds = time.perf_counter() - t0
+        report.iterations.append({"iteration": iteration + 1, "estimator": str(estimator),
+                                  "prediction_error_mm": error, "threshold_mm": limit, "moved": moved,
+                                  "rejected": rejected, "seconds": seconds})
+        log.info("vertex correspondence, iteration %d/%d: predictions by %s, their tangential error %.2f mm; %d of "
+                 "%d registered shapes disagreed by more than %.2f mm and slid over their surface (%.1f s)",
+                 iteration + 1, settings.iterations, estimator, error, len(moved), len(slots), limit, seconds)
+        if not moved:
+            break
+    if not report.moved:
+        log.info("vertex correspondence: no registered shape disagrees with its prediction by more than %.1f x "
+                 "the prediction's own error; correspondence left as it is", settings.threshold)
+    return replace(db, shapes=shapes), report
