@@ -352,7 +352,10 @@ class CorrespondenceSettings:
     correspondence error), boundary_share (a vertex slides at most this share of its texture-space
     distance to the nearest mesh-boundary vertex: beyond a boundary the spline only extrapolates),
     spline_stretch_limit (vertices where the spline's Jacobian exceeds this multiple of the mesh's
-    stretch do not slide, :func:`unfaithful_vertices`).
+    stretch do not slide, :func:`unfaithful_vertices`), suspect (a shape that moves slides towards
+    a prediction made without the shapes whose disagreement exceeds ``suspect`` x the predictions'
+    error and that have not moved yet: their drift would pull the prediction; 0 turns it off;
+    measured on Surrey 20 x 7, 30% drifted by 2 mm: -44% instead of -17%).
 
     Settings of ``paper`` (rmm-spec 6.2 / 6.3):
     w_reg: w_R of E_R^0 (original code 20, paper 0.5). sub_runs x sub_run_evals: L-BFGS sub-runs
@@ -390,12 +393,15 @@ class CorrespondenceSettings:
     min_gap_edges: float = 0.05
     boundary_share: float = 0.5
     spline_stretch_limit: float = 1.5
+    suspect: float = 1.5
 
     def validate(self) -> None:
         if self.criterion not in ("prediction", "paper"):
             raise ValueError(f"correspondence criterion must be 'prediction' or 'paper', got '{self.criterion}'")
         if self.iterations < 1 or self.modes < 1 or self.registration_runs < 1 or self.registration_evals < 1:
             raise ValueError("correspondence iterations, modes, registration_runs and registration_evals must be >= 1")
+        if self.suspect < 0.0:
+            raise ValueError(f"correspondence suspect must be >= 0, got {self.suspect}")
         if not self.spline_stretch_limit > 1.0:
             raise ValueError(f"correspondence spline_stretch_limit must be > 1, got {self.spline_stretch_limit}")
         if not 0.0 < self.boundary_share < 1.0:

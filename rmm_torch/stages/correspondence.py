@@ -11,9 +11,11 @@ the database agrees on. Each outer iteration:
 2. estimates the prediction's own tangential error from the shapes not moved yet (a moved shape's
    disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`);
 3. visits the registered shapes in a seeded order; a shape whose tangential disagreement with its
-   current prediction exceeds ``threshold`` times that error (and ``min_gap_edges`` of an edge) slides over its own surface towards
-   the prediction (:func:`rmm_torch.correspondence.register_to_prediction`, a thin-plate spline in
-   texture space, so the surface is kept) and is written back at once, so later predictions use it.
+   current prediction exceeds ``threshold`` times that error (and ``min_gap_edges`` of an edge)
+   slides over its own surface (:func:`rmm_torch.correspondence.register_to_prediction`, a
+   thin-plate spline in texture space, so the surface is kept) towards the prediction made without
+   the *suspects*, the unmoved shapes whose disagreement exceeds ``suspect`` times the error (their
+   drift would pull it), and is written back at once, so later predictions use it.
 
 Undrifted shapes disagree with their predictions only by the prediction's error, so they stay; when
 no shape disagrees clearly (a database too small to predict its shapes well, or no drift), nothing
@@ -71,10 +73,14 @@ class CorrespondenceReport:
                 "tangential_disagreement_mm": {db.slot_name(*s): d for s, d in self.disagreement.items()}}
 
 
-def _prediction(validator: SelfValidator, estimator, slot: Slot) -> torch.Tensor:
+def _prediction(validator: SelfValidator, estimator, slot: Slot, suspects: Tuple[Slot, ...] = ()) -> torch.Tensor:
+    """[n, 3] the slot predicted from the other registered shapes but the ``suspects``."""
     hide = torch.zeros_like(validator.db.registered)
+    for s in suspects:
+        hide[s] = True
     hide[slot] = True
-    return (validator.predict_hidden(estimator, hide)[0] + validator.mean).view(-1, 3)
+    row = int(hide[:slot[0]].sum() + hide[slot[0], :slot[1]].sum())  # the slot's row among the hidden
+    return (validator.predict_hidden(estimator, hide)[row] + validator.mean).view(-1, 3)
 
 
 #: median / lower quartile of the undrifted shapes' tangential disagreements, measured 1.3-1.5
@@ -151,12 +157,15 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
         limit = max(settings.threshold * error, floor)
         moved: List[Slot] = []
         rejected: List[Slot] = []
+        suspects = {s for s in slots if s not in report.moved and disagreement[s] > max(settings.suspect * error, floor)}
         for k in torch.randperm(len(slots), generator=generator).tolist():
             s = slots[k]
             prediction = predictions[s] if not moved else _prediction(validator, estimator, s)
             tangential = disagreement[s] if not moved else tangential_disagreement(shapes[s], prediction, db.faces)[0]
             if tangential <= limit:
                 continue
+            if settings.suspect > 0 and suspects - {s}:
+                prediction = _prediction(validator, estimator, s, tuple(sorted(suspects - {s})))
             if s not in states:
                 states[s] = RegisteredShape(problem.basis.fit(db.shapes[s]), problem.basis.tree, settings.neighbours)
             state = states[s]
@@ -175,6 +184,7 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
                 continue
             shapes[s] = vertices
             validator.replace(*s, shapes[s])
+            suspects.discard(s)
             moved.append(s)
             report.moved[s] = float((shapes[s] - db.shapes[s]).norm(dim=1).mean())
             log.debug("correspondence: %s tangential disagreement %.2f mm > %.2f: moved, distance to the "
