@@ -314,7 +314,7 @@ def test_predictions_without_the_suspects_are_not_pulled_by_their_drift():
     other drifted shape hidden, a drifted shape's prediction is the truth (the data are exactly
     low-rank), so both come back closer than when each is registered to a prediction the other pulls."""
     from rmm_torch.completion import Estimator, SelfValidator
-    from rmm_torch.stages.correspondence import _prediction
+    from rmm_torch.stages.correspondence import predict_slot
     from rmm_torch.synthetic import simulate_drift
 
     db, truth = _low_rank_drifted(4.0)
@@ -326,9 +326,9 @@ def test_predictions_without_the_suspects_are_not_pulled_by_their_drift():
     db = dataclasses.replace(db, shapes=shapes)
     validator = SelfValidator(db, seed=0)
     est = Estimator("interaction", (1, 1))
-    pulled = _prediction(validator, est, (1, 2))
-    clean = _prediction(validator, est, (1, 2), ((1, 0),))
+    pulled = predict_slot(validator, est, (1, 2))
+    clean = predict_slot(validator, est, (1, 2), ((1, 0),))
     err = lambda v: float((v - truth[1, 2]).norm(dim=1).mean())
     assert err(clean) < 1e-6 < 0.05 < err(pulled)
     # the row of the slot among several hidden ones
-    assert torch.allclose(_prediction(validator, est, (1, 0), ((1, 2), (0, 3))), truth[1, 0], atol=1e-6)
+    assert torch.allclose(predict_slot(validator, est, (1, 0), ((1, 2), (0, 3))), truth[1, 0], atol=1e-6)

@@ -23,8 +23,10 @@ moves and the report says why. Runs before the initial estimate: every later sta
 corrected shapes.
 
 Cost per visit at n = 3448 (Surrey model, 2 cores): one leave-one-out prediction (a Gram-space
-estimator solve, milliseconds) and, for a moved shape, its local spline (one O(n^2) far-field
-expansion) and ~75 evaluations of O(n K + n k).
+estimator solve, milliseconds; two for a shape that moves); for a moved shape also its spline
+(O(n^2)), three O(n^2) far-field expansions of its local evaluator and ~60 evaluations of
+O(n K + n k): measured 0.05-0.17 s per visit at 20 x 7 and 0.40 s at 40 x 10, about 1.5 s per
+moved shape (``scripts/bench_correspondence.py``).
 """
 from __future__ import annotations
 
@@ -73,7 +75,8 @@ class CorrespondenceReport:
                 "tangential_disagreement_mm": {db.slot_name(*s): d for s, d in self.disagreement.items()}}
 
 
-def _prediction(validator: SelfValidator, estimator, slot: Slot, suspects: Tuple[Slot, ...] = ()) -> torch.Tensor:
+def predict_slot(validator: SelfValidator, estimator, slot: Slot, suspects: Tuple[Slot, ...] = ()
+                 ) -> torch.Tensor:
     """[n, 3] the slot predicted from the other registered shapes but the ``suspects``."""
     hide = torch.zeros_like(validator.db.registered)
     for s in suspects:
@@ -148,7 +151,7 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
             validator = SelfValidator(current, estimate.validation_folds, estimate.validation_fraction, seed,
                                       estimate.validation_margin)
         estimator = validator.choose().chosen
-        predictions = {s: _prediction(validator, estimator, s) for s in slots}
+        predictions = {s: predict_slot(validator, estimator, s) for s in slots}
         disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces)[0] for s in slots}
         if iteration == 0:
             report.disagreement = dict(disagreement)
@@ -160,12 +163,12 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
         suspects = {s for s in slots if s not in report.moved and disagreement[s] > max(settings.suspect * error, floor)}
         for k in torch.randperm(len(slots), generator=generator).tolist():
             s = slots[k]
-            prediction = predictions[s] if not moved else _prediction(validator, estimator, s)
+            prediction = predictions[s] if not moved else predict_slot(validator, estimator, s)
             tangential = disagreement[s] if not moved else tangential_disagreement(shapes[s], prediction, db.faces)[0]
             if tangential <= limit:
                 continue
             if settings.suspect > 0 and suspects - {s}:
-                prediction = _prediction(validator, estimator, s, tuple(sorted(suspects - {s})))
+                prediction = predict_slot(validator, estimator, s, tuple(sorted(suspects - {s})))
             if s not in states:
                 states[s] = RegisteredShape(problem.basis.fit(db.shapes[s]), problem.basis.tree, settings.neighbours)
             state = states[s]
