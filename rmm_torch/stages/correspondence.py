@@ -86,8 +86,10 @@ def predict_slot(validator: SelfValidator, estimator, slot: Slot, suspects: Tupl
     return (validator.predict_hidden(estimator, hide)[row] + validator.mean).view(-1, 3)
 
 
-#: median / lower quartile of the undrifted shapes' tangential disagreements, measured 1.3-1.5
-#: (Surrey-model faces, plain and harder, 12 x 7 and 20 x 7; the built-in face 1.45)
+#: median / lower quartile of the undrifted shapes' tangential disagreements, measured (seed 1):
+#: 1.30 / 1.50 on the harder Surrey-model generator (20 x 7 / 12 x 7, no drift), 1.4 beside 30%
+#: drifted shapes (Surrey 20 x 7), 1.45 / 1.88 on the built-in face (10 x 5 / 20 x 7), 1.9-2.9 on
+#: exactly low-rank plain Surrey sets, whose disagreements are ~0.04 mm (below the edge floor)
 LOWER_QUARTILE_TO_MEDIAN = 1.5
 
 
