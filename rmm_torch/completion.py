@@ -36,9 +36,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
+from . import baselines
 from .baselines import additive_design, additive_weights, avs_weights, two_way_weights
 from .database import FaceDatabase
 from .model import sorted_eigh
+from .streaming import column_blocks
 
 log = logging.getLogger(__name__)
 
@@ -114,50 +116,83 @@ def _double_centre(M: torch.Tensor, d2: int, d3: int) -> torch.Tensor:
 
 
 def _interaction_weights_kron(registered, gram, W, r2: int, r3: int, max_outer: int, tol: float) -> torch.Tensor:
-    """The EM of :func:`interaction_weights` without N x N matrices: H and the projection are
-    Kronecker products (kron(C2, C3), kron(Q2, Q3)), so H W is a double centring, the mode
-    covariances of the fitted tensor come from (H W G) and H W directly, and only the unknown rows
-    of the fixed-point map L are formed. W's registered rows are unit rows, so W G needs only the
-    unknown rows: O(|u| N_obs^2 + N N_obs (d2 + d3)) per iteration instead of O(N^3)."""
+    """The EM of :func:`interaction_weights` without N x N matrices; [N, N_obs] (see
+    :func:`interaction_unknown_weights`, which does the work)."""
+    u, Wu = interaction_unknown_weights(registered, gram, r2, r3, max_outer, tol, W)
+    W = W.clone()
+    W[u] = Wu
+    return W
+
+
+def _additive_unknown_rows(registered: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Rows ``u`` [U] of :func:`additive_weights` (U x N_obs), without the N x N_obs matrix."""
+    design = additive_design(*registered.shape)
+    return design[u] @ torch.linalg.pinv(design[registered.reshape(-1)])
+
+
+def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2: int, r3: int,
+                                max_outer: int = 20, tol: float = 1e-7, start: Optional[torch.Tensor] = None
+                                ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(unknown slots u long [U], their completion weights [U, N_obs]) of the additive + rank-(r2, r3)
+    interaction model, by the EM of :func:`interaction_weights`.
+
+    H and the projection are Kronecker products (kron(C2, C3), kron(Q2, Q3)), so H W is a double
+    centring, the mode covariances of the fitted tensor come from (H W G) and H W, and only the
+    unknown rows of the fixed-point map L are formed. W's registered rows are unit rows and are
+    never stored: the mode covariances are summed over blocks of W's columns, so the memory is the
+    Gram matrix plus O(U N_obs), and each iteration costs O(U N_obs^2 + d2 d3 N_obs (d2 + d3)).
+    ``start``: full weights [N, N_obs] to start from (default: the additive fit's).
+    """
+    registered = registered.to(torch.bool)
     d2, d3 = registered.shape
     obs = registered.reshape(-1)
     u = (~obs).nonzero().squeeze(1)
+    obs_rows = obs.nonzero().squeeze(1)
+    n_obs = obs_rows.numel()
+    dtype = torch.float64
+    Wu = start[u].to(dtype) if start is not None else _additive_unknown_rows(registered, u)
     if u.numel() == 0:
-        return W
-    dtype = W.dtype
+        return u, Wu
     C2, C3 = _centring(d2, dtype), _centring(d3, dtype)
     a_u, e_u = u // d3, u % d3
     base = -(C2[a_u][:, :, None] * C3[e_u][:, None, :]).reshape(u.numel(), -1)  # rows u of -kron(C2, C3)
     base[torch.arange(u.numel()), u] += 1.0  # rows u of M_add = I - H
-    WG = torch.empty(d2 * d3, gram.shape[0], dtype=dtype)
-    WG[obs] = gram
-    WG[u] = W[u] @ gram
+    WGu = Wu @ gram
     scale = torch.diagonal(gram).mean().clamp_min(1e-300)
     prev_change = math.inf
     for it in range(max_outer):
-        R = _double_centre(W, d2, d3).view(d2, d3, -1)
-        RG = _double_centre(WG, d2, d3).view(d2, d3, -1)
-        _, P2 = sorted_eigh(torch.einsum("aek,bek->ab", RG, R))
-        _, P3 = sorted_eigh(torch.einsum("aek,afk->ef", RG, R))
+        D2 = torch.zeros(d2, d2, dtype=dtype)
+        D3 = torch.zeros(d3, d3, dtype=dtype)
+        for cols in column_blocks(2 * d2 * d3, n_obs):
+            width = cols.stop - cols.start
+            Wc = torch.zeros(d2 * d3, width, dtype=dtype)
+            Wc[obs_rows[cols], torch.arange(width)] = 1.0
+            Wc[u] = Wu[:, cols]
+            WGc = torch.zeros(d2 * d3, width, dtype=dtype)
+            WGc[obs_rows] = gram[:, cols]
+            WGc[u] = WGu[:, cols]
+            R = _double_centre(Wc, d2, d3).view(d2, d3, -1)
+            RG = _double_centre(WGc, d2, d3).view(d2, d3, -1)
+            D2 += torch.einsum("aek,bek->ab", RG, R)
+            D3 += torch.einsum("aek,afk->ef", RG, R)
+        _, P2 = sorted_eigh(D2)
+        _, P3 = sorted_eigh(D3)
         Q2 = P2[:, :r2] @ P2[:, :r2].T @ C2
         Q3 = P3[:, :r3] @ P3[:, :r3].T @ C3
         Lu = base + (Q2[a_u][:, :, None] * Q3[e_u][:, None, :]).reshape(u.numel(), -1)
         A = torch.eye(u.numel(), dtype=dtype) - Lu[:, u]
         rhs = Lu[:, obs]
         try:
-            Wu = torch.linalg.solve(A, rhs)
+            Wu_new = torch.linalg.solve(A, rhs)
         except RuntimeError:  # not identifiable at these ranks: minimum-norm solution
-            Wu = torch.linalg.lstsq(A, rhs, driver="gelsd").solution
-        WGu = Wu @ gram
-        delta = Wu - W[u]
-        change = float(torch.einsum("ua,ua->", delta, WGu - WG[u]) / (scale * u.numel()))
-        W = W.clone()
-        W[u] = Wu
-        WG[u] = WGu
+            Wu_new = torch.linalg.lstsq(A, rhs, driver="gelsd").solution
+        WGu_new = Wu_new @ gram
+        change = float(torch.einsum("ua,ua->", Wu_new - Wu, WGu_new - WGu) / (scale * u.numel()))
+        Wu, WGu = Wu_new, WGu_new
         if change < tol or (change >= prev_change and it > 10):
             break
         prev_change = change
-    return W
+    return u, Wu
 
 
 # ---------------------------------------------------------------------------------- estimators
@@ -179,31 +214,94 @@ class Estimator:
             return interaction_weights(registered, gram, self.ranks)
         raise ValueError(f"unknown estimator kind '{self.kind}'")
 
+    def unknown_weights(self, registered: torch.Tensor, gram: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(unknown slots u long [U] in slot order, their rows of :meth:`weights` [U, N_obs]); the
+        interaction model never forms the N x N_obs matrix."""
+        registered = registered.to(torch.bool)
+        if self.kind == "interaction" and min(self.ranks) > 0:
+            d2, d3 = registered.shape
+            r2, r3 = min(int(self.ranks[0]), d2 - 1), min(int(self.ranks[1]), d3 - 1)
+            if r2 > 0 and r3 > 0:
+                if len(self.ranks) > 2 and int(self.ranks[2]) > 0:
+                    W = interaction_weights(registered, gram, self.ranks)
+                    u = (~registered).reshape(-1).nonzero().squeeze(1)
+                    return u, W[u]
+                return interaction_unknown_weights(registered, gram, r2, r3)
+        u = (~registered).reshape(-1).nonzero().squeeze(1)
+        if self.kind in ("additive", "interaction"):
+            baselines._check_connected(registered)
+            return u, _additive_unknown_rows(registered, u)
+        return u, self.weights(registered, gram)[u]
+
     def __str__(self):
         return f"interaction{self.ranks}" if self.kind == "interaction" and min(self.ranks) > 0 else (
             "additive" if self.kind == "interaction" else self.kind)
 
 
-def registered_gram(db: FaceDatabase) -> Tuple[torch.Tensor, torch.Tensor]:
-    """(registered shapes [N_obs, d1] minus their mean, their Gram matrix [N_obs, N_obs])."""
+def centred_gram(flat: torch.Tensor, rows: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(mean [d1] float64 of ``flat[rows]``, Gram matrix [R, R] float64 of ``flat[rows]`` minus that mean).
+
+    Streams over blocks of coordinates, so its memory is the Gram matrix plus one block, whatever
+    the data size. Each block is centred in float64 before its product (float32 coordinates in mm
+    would lose the shapes' mm-sized differences to their 100 mm offsets otherwise); the product is
+    taken in the data's dtype and accumulated in float64.
+    """
+    d1 = flat.shape[1]
+    mean = torch.zeros(d1, dtype=torch.float64)
+    gram = torch.zeros(rows.numel(), rows.numel(), dtype=torch.float64)
+    for cols in column_blocks(rows.numel(), d1):
+        block = flat[rows, cols].to(torch.float64)
+        mean[cols] = block.mean(0)
+        block = (block - mean[cols]).to(flat.dtype)
+        if flat.dtype == torch.float64:
+            gram.addmm_(block, block.T)
+        else:
+            gram += (block @ block.T).to(torch.float64)
+    return mean, gram
+
+
+def registered_rows(db: FaceDatabase) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(the shapes as a view [N, d1] in slot order k = i * d3 + e, the registered rows long [N_obs])."""
     d2, d3 = db.registered.shape
-    flat = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)]
-    flat = flat - flat.mean(0)
-    return flat, flat @ flat.T
+    return db.shapes.reshape(d2 * d3, -1), db.registered.reshape(-1).nonzero().squeeze(1)
+
+
+def registered_gram(db: FaceDatabase) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(mean [d1] of the registered shapes, their centred Gram matrix [N_obs, N_obs]), both float64,
+    streamed over coordinates (:func:`centred_gram`)."""
+    return centred_gram(*registered_rows(db))
+
+
+def apply_weights(weights: torch.Tensor, flat: torch.Tensor, rows: torch.Tensor, out: torch.Tensor,
+                  offset: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``out`` [H, d1] = weights [H, R] @ (flat[rows] - offset), block by block over coordinates
+    (no copy of ``flat[rows]``); float64 arithmetic, written in ``out``'s dtype."""
+    weights = weights.to(torch.float64)
+    shift = None if offset is None else weights.sum(1, keepdim=True)
+    for cols in column_blocks(rows.numel(), flat.shape[1]):
+        block = weights @ flat[rows, cols].to(torch.float64)
+        if shift is not None:
+            block -= shift * offset[cols]
+        out[:, cols] = block
+    return out
 
 
 def complete(db: FaceDatabase, estimator: Estimator, gram: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Complete every unregistered slot with a linear estimator; [d2, d3, n, 3], registered slots unchanged.
+    """Complete every unregistered slot with a linear estimator; [d2, d3, n, 3] in the database's
+    dtype, registered slots unchanged (bit for bit).
 
     ``gram``: the registered shapes' Gram matrix from :func:`registered_gram`, if already computed.
+    Memory: the result plus the weights; the unknown rows are computed block by block.
     """
     d2, d3, n, _ = db.shapes.shape
-    obs_flat = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)]
+    flat, rows = registered_rows(db)
     if gram is None:
         _, gram = registered_gram(db)
-    W = estimator.weights(db.registered, gram)
-    out = (W @ obs_flat).reshape(d2, d3, n, 3)
-    out[db.registered] = db.shapes[db.registered]
+    unknown, Wu = estimator.unknown_weights(db.registered, gram)
+    out = db.shapes.clone(memory_format=torch.contiguous_format)
+    if unknown.numel():
+        values = torch.empty(unknown.numel(), flat.shape[1], dtype=db.shapes.dtype)
+        out.view(d2 * d3, -1)[unknown] = apply_weights(Wu, flat, rows, values)
     return out
 
 
@@ -225,18 +323,18 @@ def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1
     """
     d2, d3, n, _ = db.shapes.shape
     registered = db.registered.reshape(-1)
-    obs = db.shapes.reshape(d2 * d3, -1)[registered].to(torch.float64)
-    obs = obs - obs.mean(0)
+    flat, rows = registered_rows(db)
+    mean, gram = centred_gram(flat, rows)
     A = additive_design(d2, d3)[registered]
     hat = A @ torch.linalg.pinv(A)
     dof = max(int(registered.sum()) - int(torch.linalg.matrix_rank(A)), 1)
     residual_projector = torch.eye(hat.shape[0], dtype=torch.float64) - hat
-    gram = obs @ obs.T
     vals, vecs = sorted_eigh(residual_projector @ gram @ residual_projector)
     keep = vals > rel_tol * float(gram.trace())
     keep[components:] = False
     vals, vecs = vals[keep], vecs[:, keep]
-    basis = (residual_projector @ vecs).T @ obs / vals.sqrt()[:, None]
+    weights = (residual_projector @ vecs).T / vals.sqrt()[:, None]
+    basis = apply_weights(weights, flat, rows, torch.empty(weights.shape[0], flat.shape[1], dtype=torch.float64), mean)
     return basis.reshape(-1, n, 3), vals / dof
 
 
@@ -273,6 +371,32 @@ def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float 
     return out
 
 
+def validation_identities(registered: torch.Tensor, max_shapes: int, seed: int = 0) -> Optional[torch.Tensor]:
+    """The identities self-validation runs on: None (all) when the database has at most
+    ``max_shapes`` slots; otherwise a seeded random subset of max(3, max_shapes // d3) identities
+    (sorted), grown until every expression has a registered shape in it.
+
+    Why a subset: the validation's EM costs O(|hidden + missing| N_obs^2) per fold, rank and
+    iteration, cubic in N = d2 d3, while what it decides (two ranks) needs a few thousand shapes,
+    not all of them; the chosen ranks then apply to the whole database (README, Scale).
+    """
+    registered = registered.to(torch.bool)
+    d2, d3 = registered.shape
+    if d2 * d3 <= max_shapes or d2 <= 3:
+        return None
+    size = max(3, max_shapes // d3)
+    order = torch.randperm(d2, generator=torch.Generator().manual_seed(seed + 65537)).tolist()
+    chosen = order[:size]
+    covered = registered[chosen].any(0)
+    for i in order[size:]:
+        if covered.all():
+            break
+        if (registered[i] & ~covered).any():
+            chosen.append(i)
+            covered |= registered[i]
+    return torch.tensor(sorted(chosen), dtype=torch.long)
+
+
 def rank_grid(d2: int, d3: int, max_rank: int = 24) -> Tuple[List[int], List[int]]:
     """The interaction ranks self-validation searches: r2 on a doubling grid up to ``max_rank``
     (and d2 - 1), r3 = 1 .. d3 - 1."""
@@ -290,34 +414,47 @@ class ValidationReport:
     scores: Dict[str, float] = field(default_factory=dict)  # RMS per-vertex error (mm) per candidate
     folds: int = 0
     hidden_per_fold: float = 0.0
+    identities: int = 0  # identities it ran on (0: all of them)
 
     def as_dict(self) -> dict:
         return {"chosen": str(self.chosen), "estimated_median_error_mm": self.estimated_median_error,
                 "estimated_mean_error_mm": self.estimated_mean_error, "candidate_rms_error_mm": self.scores,
-                "folds": self.folds, "hidden_per_fold": self.hidden_per_fold}
+                "folds": self.folds, "hidden_per_fold": self.hidden_per_fold,
+                "identities_validated": self.identities or "all"}
 
 
 class SelfValidator:
     """k-fold hide-and-complete validation of linear estimators on one database."""
 
-    def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0, margin: float = 0.05):
+    def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0, margin: float = 0.05,
+                 identities: Optional[torch.Tensor] = None):
+        """``identities``: long [S] the identities to validate on (all their expressions), e.g. a
+        subset of a large database (:func:`validation_identities`); default all. Slots (i, e)
+        in ``hide`` masks, ``registered`` and ``obs_index`` are then positions in that subset."""
         self.db = db
         self.margin = margin
         d2, d3, n, _ = db.shapes.shape
         self.n = n
-        self.obs_flat, self.gram = registered_gram(db)
-        self.mean = db.shapes.reshape(d2 * d3, -1)[db.registered.reshape(-1)].mean(0)  # obs_flat's offset
-        self.obs_index = torch.full((d2, d3), -1, dtype=torch.long)
-        self.obs_index[db.registered] = torch.arange(int(db.registered.sum()))
-        self.folds = validation_folds(db.registered, folds, fraction, seed)
+        self.identities = (torch.arange(d2) if identities is None
+                           else torch.as_tensor(identities, dtype=torch.long).reshape(-1))
+        self.registered = db.registered[self.identities]
+        slots = self.registered.nonzero()
+        # no copy of the data: the shapes stay in db (replace writes there), the Gram matrix is streamed
+        self.flat = db.shapes.reshape(d2 * d3, -1)
+        self.rows = self.identities[slots[:, 0]] * d3 + slots[:, 1]
+        self.mean, self.gram = centred_gram(self.flat, self.rows)  # mean: the offset of every prediction
+        self.obs_index = torch.full(tuple(self.registered.shape), -1, dtype=torch.long)
+        self.obs_index[self.registered] = torch.arange(slots.shape[0])
+        self.folds = validation_folds(self.registered, folds, fraction, seed)
         self._cache: Dict[Estimator, float] = {}
 
     def _fold_weights(self, est: Estimator, hide: torch.Tensor):
-        keep = self.db.registered & ~hide
+        keep = self.registered & ~hide
         kept_idx = self.obs_index[keep]
-        W = est.weights(keep, self.gram[kept_idx][:, kept_idx])
-        hidden_slots = hide.reshape(-1).nonzero().squeeze(1)
-        return W[hidden_slots], kept_idx, self.obs_index[hide]
+        u, Wu = est.unknown_weights(keep, self.gram[kept_idx][:, kept_idx])
+        position = torch.full((keep.numel(),), -1, dtype=torch.long)
+        position[u] = torch.arange(u.numel())
+        return Wu[position[hide.reshape(-1).nonzero().squeeze(1)]], kept_idx, self.obs_index[hide]
 
     def rms_error(self, est: Estimator) -> float:
         """Root-mean-square per-vertex error (mm) over all hidden shapes, from the Gram matrix."""
@@ -337,32 +474,42 @@ class SelfValidator:
         self._cache[est] = err
         return err
 
+    def centred(self, positions: torch.Tensor) -> torch.Tensor:
+        """[R, d1] float64 registered shapes number ``positions`` (long [R], registered order) minus ``mean``."""
+        return self.flat[self.rows[positions]].to(torch.float64) - self.mean
+
     def replace(self, i: int, e: int, shape: torch.Tensor) -> None:
-        """Put ``shape`` [n, 3] into registered slot (i, e): its row of the centred shapes and its row
-        and column of the Gram matrix, O(N d1) instead of a new O(N^2 d1) Gram matrix. The offset
-        ``mean`` is kept; the estimators are shift-equivariant (their weights sum to one per slot),
-        so the predictions equal those of a validator built afresh (tested)."""
-        r = int(self.obs_index[i, e])
+        """Put ``shape`` [n, 3] into registered slot (i, e) of the validator's database (in place)
+        and its row and column of the Gram matrix, O(N d1) instead of a new O(N^2 d1) Gram matrix.
+        The offset ``mean`` is kept; the estimators are shift-equivariant (their weights sum to one
+        per slot), so the predictions equal those of a validator built afresh (tested)."""
+        position = (self.identities == i).nonzero()
+        r = int(self.obs_index[int(position[0, 0]), e]) if position.numel() else -1
         if r < 0:
-            raise ValueError(f"slot ({i}, {e}) is not registered")
-        self.obs_flat[r] = shape.reshape(-1).to(self.obs_flat.dtype) - self.mean
-        row = self.obs_flat @ self.obs_flat[r]
+            raise ValueError(f"slot ({i}, {e}) is not a registered slot of this validator")
+        row_index = int(self.rows[r])
+        self.flat[row_index] = shape.reshape(-1).to(self.flat.dtype)
+        x = self.flat[row_index].to(torch.float64) - self.mean
+        row = torch.zeros(self.rows.numel(), dtype=torch.float64)
+        for cols in column_blocks(self.rows.numel(), self.flat.shape[1]):
+            row += (self.flat[self.rows, cols].to(torch.float64) - self.mean[cols]) @ x[cols]
         self.gram[r, :] = row
         self.gram[:, r] = row
         self._cache.clear()
 
     def predict_hidden(self, est: Estimator, hide: torch.Tensor) -> torch.Tensor:
-        """[H, d1] the registered shapes in ``hide`` (bool [d2, d3], slot order) completed by ``est``
-        from the other registered shapes, centred like ``obs_flat`` (add ``mean`` for coordinates)."""
+        """[H, d1] float64 the registered shapes in ``hide`` (bool [d2, d3], slot order) completed by
+        ``est`` from the other registered shapes, centred by ``mean`` (add it for coordinates)."""
         Wh, kept_idx, _ = self._fold_weights(est, hide)
-        return Wh @ self.obs_flat[kept_idx]
+        return apply_weights(Wh, self.flat, self.rows[kept_idx],
+                             torch.empty(Wh.shape[0], self.flat.shape[1], dtype=torch.float64), self.mean)
 
     def vertex_errors(self, est: Estimator) -> torch.Tensor:
         """Per-vertex distances (mm) of all hidden shapes completed by ``est`` [H, n]."""
         out = []
         for hide in self.folds:
             pred = self.predict_hidden(est, hide)
-            out.append((pred - self.obs_flat[self.obs_index[hide]]).view(pred.shape[0], -1, 3).norm(dim=-1))
+            out.append((pred - self.centred(self.obs_index[hide])).view(pred.shape[0], -1, 3).norm(dim=-1))
         return torch.cat(out) if out else torch.zeros(0, self.n)
 
     def choose(self, candidates: Optional[Sequence[Estimator]] = None, max_rank: int = 24) -> ValidationReport:
@@ -381,14 +528,18 @@ class SelfValidator:
             best = min(candidates, key=self.rms_error)
         dist = self.vertex_errors(best)
         scores = {str(k): v for k, v in sorted(self._cache.items(), key=lambda kv: kv[1])}
+        subset = self.identities.numel() < self.db.num_identities
+        if subset and best.kind == "interaction" and best.ranks[0] >= self.identities.numel() - 1:
+            best = Estimator("interaction", (self.db.num_identities - 1,) + tuple(best.ranks[1:]))  # full mode
         return ValidationReport(best, float(dist.median()), float(dist.mean()), scores, len(self.folds),
-                                sum(int(f.sum()) for f in self.folds) / len(self.folds))
+                                sum(int(f.sum()) for f in self.folds) / len(self.folds),
+                                self.identities.numel() if subset else 0)
 
     def _search(self, max_rank: int) -> Estimator:
         """Additive fit, then the two edges of the rank grid (full identity mode with r3 = 1..d3-1,
         full expression mode with r2 on a doubling grid), then a local coordinate search around
         the best of those."""
-        d2, d3 = self.db.registered.shape
+        d2, d3 = self.registered.shape
         grid2, grid3 = rank_grid(d2, d3, max_rank)
         best = Estimator("interaction", (0, 0))
         best_err = self.rms_error(best)

@@ -112,8 +112,11 @@ class RMMConfig:
             inside the shape-wise pass.
         outer_iterations: M of Algorithm 1 (original 10, paper 15).
         seed: seeds the shape order, the validation folds and the relabelling draws.
-        device, dtype: torch device and dtype of the shape-wise pass (``float64`` recommended;
-            results are float64 either way).
+        device: torch device of the shape-wise pass.
+        dtype: ``float64`` (default) or ``float32`` end to end: the database is held, completed,
+            refined and returned in it (float32 halves the memory of a large database); Gram
+            matrices, log-determinants and per-shape fits accumulate in float64 where rounding
+            matters (README, Scale).
 
     Settings of the stages: ``estimate`` (:class:`~rmm_torch.stages.initial.EstimateSettings`),
     ``relabelling`` (:class:`~rmm_torch.relabel.RelabelSettings`), ``scans``

@@ -43,9 +43,17 @@ LANDMARK_NAMES: Tuple[str, ...] = (
 
 def _as_tensor(value, dtype, what: str) -> torch.Tensor:
     try:
+        if isinstance(value, torch.Tensor):  # no copy through numpy (and none at all if dtype matches)
+            return value.to(dtype)
         return torch.as_tensor(np.asarray(value), dtype=dtype)
     except Exception as exc:  # numpy/torch conversion errors are opaque
         raise DataError(f"{what}: cannot be read as a {dtype} array ({exc})") from None
+
+
+def _shape_dtype(value) -> torch.dtype:
+    """float32 shapes stay float32 (half the memory of a large database); everything else is float64."""
+    dtype = getattr(value, "dtype", None)
+    return torch.float32 if dtype in (torch.float32, np.float32) else torch.float64
 
 
 @dataclass
@@ -97,7 +105,8 @@ class FaceDatabase:
     """Shapes of d2 identities in d3 expressions, n vertices each (mm).
 
     Args:
-        shapes: [d2, d3, n, 3] float64; only registered slots are meaningful.
+        shapes: [d2, d3, n, 3] float64 or float32 (kept as given, so a large database is not
+            copied to double; any other dtype becomes float64); only registered slots are meaningful.
         registered: bool [d2, d3].
         faces: long [F, 3] template triangles.
         scans: {(i, e): Scan} for corrupt slots.
@@ -123,7 +132,8 @@ class FaceDatabase:
 
     def __post_init__(self):
         src = self.source
-        self.shapes = _as_tensor(self.shapes, torch.float64, f"{src}: shapes")
+        # contiguous, so that every stage reads slot rows as views [d2 * d3, 3n] without a copy
+        self.shapes = _as_tensor(self.shapes, _shape_dtype(self.shapes), f"{src}: shapes").contiguous()
         if self.shapes.ndim != 4 or self.shapes.shape[3] != 3:
             raise DataError(f"{src}: shapes must be [identities, expressions, vertices, 3], got {tuple(self.shapes.shape)}")
         d2, d3, n, _ = self.shapes.shape
@@ -248,7 +258,9 @@ class FaceDatabase:
                                 "or corrupt shape")
 
     def _check_units(self):
-        reg = self.shapes[self.registered]
+        slots = self.registered.nonzero()
+        slots = slots[torch.linspace(0, slots.shape[0] - 1, min(slots.shape[0], 100)).long()]  # a sample, not a copy
+        reg = self.shapes[slots[:, 0], slots[:, 1]].to(torch.float64)
         extent = (reg.amax(dim=1) - reg.amin(dim=1)).norm(dim=-1).median().item()
         if not (20.0 <= extent <= 2000.0):
             log.warning("%s: faces are %.3g units across; rmm_torch expects millimetres (a face is about "
@@ -285,6 +297,11 @@ class FaceDatabase:
 
     # ------------------------------------------------------------------ conversions
     def to(self, dtype=torch.float64) -> "FaceDatabase":
+        """The database with its shapes in ``dtype`` (float64 or float32; itself when it already is)."""
+        if dtype not in (torch.float64, torch.float32):
+            raise ValueError(f"a database holds float64 or float32 shapes, not {dtype}")
+        if self.shapes.dtype == dtype:
+            return self
         return replace(self, shapes=self.shapes.to(dtype), scans=dict(self.scans))
 
     def with_registered(self, registered: torch.Tensor, source: Optional[str] = None) -> "FaceDatabase":

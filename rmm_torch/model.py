@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from .errors import DataError
+from .streaming import column_blocks
 
 FORMAT_VERSION = 1
 
@@ -122,15 +123,29 @@ class MultilinearModel(nn.Module):
         if not torch.isfinite(shapes).all():
             raise DataError("model: the data tensor has NaN/inf entries (complete it first)")
         d2, d3, n, _ = shapes.shape
+        dtype = shapes.dtype if shapes.dtype in (torch.float32, torch.float64) else torch.float64
         flat = shapes.reshape(d2, d3, 3 * n)
-        mean = flat.mean(dim=(0, 1))
-        centred = flat - mean
-        D2, D3 = mode_covariances(centred)
-        var_id, U2 = sorted_eigh(D2)
-        var_exp, U3 = sorted_eigh(D3)
+        # streamed over coordinates in float64: no centred copy of the data tensor
+        mean = torch.zeros(3 * n, dtype=torch.float64)
+        D2 = torch.zeros(d2, d2, dtype=torch.float64)
+        D3 = torch.zeros(d3, d3, dtype=torch.float64)
+        blocks = list(column_blocks(d2 * d3, 3 * n))
+        for cols in blocks:
+            block = flat[:, :, cols].to(torch.float64)  # a view of the input when it is float64
+            mean[cols] = block.mean(dim=(0, 1))
+            block = block - mean[cols]
+            D2 += torch.einsum("ied,jed->ij", block, block)
+            D3 += torch.einsum("ied,ifd->ef", block, block)
+        var_id, U2 = sorted_eigh(D2 / d3)
+        var_exp, U3 = sorted_eigh(D3 / d2)
         m2, m3 = _ranks(var_id, var_exp, d2, d3, ranks, variance)
         U2, U3 = U2[:, :m2], U3[:, :m3]
-        core = torch.einsum("ied,ip,eq->pqd", centred, U2, U3).reshape(m2, m3, n, 3)
+        core = torch.empty(m2, m3, 3 * n, dtype=dtype)
+        for cols in blocks:
+            block = flat[:, :, cols].to(torch.float64) - mean[cols]
+            core[:, :, cols] = torch.einsum("ied,ip,eq->pqd", block, U2, U3)
+        core = core.reshape(m2, m3, n, 3)
+        mean, U2, U3, var_id, var_exp = (t.to(dtype) for t in (mean, U2, U3, var_id, var_exp))
         return cls(mean.reshape(n, 3), core, U2, U3, var_id, var_exp, faces, landmark_indices)
 
     def truncated(self, ranks: Optional[Tuple[int, int]] = None, variance: Optional[float] = None) -> "MultilinearModel":

@@ -39,12 +39,12 @@ class Similarity:
         return cls(1.0, torch.eye(3, dtype=dtype), torch.zeros(3, dtype=dtype))
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
-        """[..., 3] model -> scan coordinates."""
-        return self.s * x @ self.R.T + self.t
+        """[..., 3] model -> scan coordinates, in ``x``'s dtype."""
+        return self.s * x @ self.R.T.to(x.dtype) + self.t.to(x.dtype)
 
     def inverse_apply(self, y: torch.Tensor) -> torch.Tensor:
-        """[..., 3] scan -> model coordinates."""
-        return (y - self.t) @ self.R / self.s
+        """[..., 3] scan -> model coordinates, in ``y``'s dtype."""
+        return (y - self.t.to(y.dtype)) @ self.R.to(y.dtype) / self.s
 
     def then(self, other: "Similarity") -> "Similarity":
         """The transform x -> other(self(x))."""

@@ -125,7 +125,7 @@ class RMMTrainer:
         """
         cfg, t0 = self.config, time.perf_counter()
         with _Threads(cfg.runtime):
-            db = db.to(torch.float64)
+            db = db.to(cfg.torch_dtype)
             # hashing reads every registered shape: once, for writing and for checking alike
             fingerprint = (checkpoint.database_fingerprint(db)
                            if cfg.runtime.checkpoint or resume_from is not None else None)
@@ -216,11 +216,11 @@ class RMMTrainer:
     def _shape_wise(self, db: FaceDatabase, initial: torch.Tensor, scans: ScanState, resume: Optional[dict],
                     fingerprint: Optional[str]) -> Tuple[torch.Tensor, List[dict]]:
         """Run the shape-wise pass (checkpointed after every outer iteration); returns the
-        completed shapes [d2, d3, n, 3] (float64, CPU) and the history."""
+        completed shapes [d2, d3, n, 3] (the run's dtype, CPU) and the history."""
         cfg = self.config
         slots, correspondence = self._slots(db, scans)
         if cfg.outer_iterations == 0 or not slots:
-            return initial.to(torch.float64).cpu(), []
+            return initial.to(cfg.torch_dtype).cpu(), []
         dev = torch.device(cfg.device)
         data = DataTensor(initial.to(dev, cfg.torch_dtype), db.registered.to(dev), db.corrupt.to(dev))
         shape_wise = ShapeWisePass(db, data, slots, cfg.shape_wise, scans, cfg.scans, cfg.seed,
@@ -233,7 +233,7 @@ class RMMTrainer:
             if cfg.runtime.checkpoint:
                 checkpoint.save(cfg.runtime.checkpoint, {"pass": shape_wise.state_dict(), "fingerprint": fingerprint,
                                                          "settings": checkpoint.settings_of(cfg)})
-        shapes = data.shapes().to("cpu", torch.float64)  # results in float64 whatever the pass's dtype
+        shapes = data.shapes().to("cpu", cfg.torch_dtype)
         if not correspondence:  # registered slots bit for bit, whatever the dtype
             shapes[db.registered] = db.shapes[db.registered]
         return shapes, shape_wise.history

@@ -86,14 +86,29 @@ def test_config_rejects_unavailable_features():
         RMMTrainer(RMMConfig(scans={"fit_components": 0}))
 
 
-def test_float32_optimisation_runs_and_returns_float64():
-    """dtype is honoured end to end (missing and corrupt slots); results always come back float64."""
-    syn = make_database(None, 8, 4, missing_rate=0.1, corrupt_rate=0.1, seed=6)
-    cfg = RMMConfig(dtype="float32", outer_iterations=1, shape_wise={"refine_missing": True, "lbfgs": {"max_eval": 5}})
+def test_float32_runs_end_to_end():
+    """dtype=float32 is honoured end to end (missing and corrupt slots, relabelling, the shape-wise
+    pass): shapes and model come back float32, registered slots are the input's values."""
+    syn = make_database(None, 8, 4, missing_rate=0.1, corrupt_rate=0.1, permuted_rate=0.25, seed=6)
+    cfg = RMMConfig(dtype="float32", relabel=True, outer_iterations=1,
+                    shape_wise={"refine_missing": True, "lbfgs": {"max_eval": 5}})
     res = RMMTrainer(cfg).fit(syn.database)
-    assert res.shapes.dtype == torch.float64 and torch.isfinite(res.shapes).all()
+    assert res.shapes.dtype == torch.float32 and torch.isfinite(res.shapes).all()
+    assert res.model.core.dtype == torch.float32 and res.model.mean.dtype == torch.float32
     reg = syn.database.registered
-    assert torch.equal(res.shapes[reg], syn.database.shapes[reg])
+    assert torch.equal(res.in_input_order()[reg], syn.database.shapes[reg].float())
+
+
+def test_float32_completion_matches_float64():
+    """The default completion in float32 (a float32 database, not copied to double) chooses the
+    same estimator as in float64 and agrees with it to rounding (1e-3 mm on 100 mm coordinates)."""
+    syn = make_database(None, 10, 5, missing_rate=0.15, seed=3, performance_noise=0.25)
+    db32 = syn.database.to(torch.float32)
+    assert db32.shapes.dtype == torch.float32 and db32.to(torch.float32) is db32
+    res64 = RMMTrainer(RMMConfig()).fit(syn.database)
+    res32 = RMMTrainer(RMMConfig(dtype="float32")).fit(db32)
+    assert res32.estimator == res64.estimator and res32.shapes.dtype == torch.float32
+    assert (res32.shapes.double() - res64.shapes).norm(dim=-1).max() < 1e-3
 
 
 def test_threads_follow_the_machines_load(monkeypatch, tmp_path):

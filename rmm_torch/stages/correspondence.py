@@ -78,7 +78,7 @@ class CorrespondenceReport:
 def predict_slot(validator: SelfValidator, estimator, slot: Slot, suspects: Tuple[Slot, ...] = ()
                  ) -> torch.Tensor:
     """[n, 3] the slot predicted from the other registered shapes but the ``suspects``."""
-    hide = torch.zeros_like(validator.db.registered)
+    hide = torch.zeros_like(validator.registered)
     for s in suspects:
         hide[s] = True
     hide[slot] = True
@@ -119,15 +119,15 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
         report.skipped = "the database has no texture coordinates"
         return db, report
     slots = [tuple(s) for s in db.registered.nonzero().tolist()]
-    validator = SelfValidator(db, estimate.validation_folds, estimate.validation_fraction, seed,
-                              estimate.validation_margin)
+    shapes = db.shapes.clone()  # the validator writes moved shapes here, never into the caller's database
+    validator = SelfValidator(replace(db, shapes=shapes), estimate.validation_folds, estimate.validation_fraction,
+                              seed, estimate.validation_margin)
     if not validator.folds or db.num_identities < 3 or db.num_expressions < 2:
         report.skipped = (f"{db.num_identities} identities x {db.num_expressions} expressions are too few to "
                           "predict one shape from the others (at least 3 x 2); correspondence left as it is")
         log.warning("%s: vertex correspondence: %s", db.source, report.skipped)
         return db, report
     n = db.num_vertices
-    shapes = db.shapes.clone()
     t_start = time.perf_counter()
     problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[slots[0]], db.outer_boundary,
                                     db.inner_boundary, settings, what=f"{db.source}: texcoords")

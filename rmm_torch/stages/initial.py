@@ -15,7 +15,7 @@ from typing import Callable, Dict, List, Optional
 import torch
 
 from .. import baselines
-from ..completion import Estimator, SelfValidator, ValidationReport, complete
+from ..completion import Estimator, SelfValidator, ValidationReport, complete, validation_identities
 from ..database import FaceDatabase
 
 log = logging.getLogger(__name__)
@@ -30,12 +30,16 @@ class EstimateSettings:
         validation_folds, validation_fraction: self-validation folds and the share of slots each hides.
         validation_margin: the interaction must beat the additive fit by this share of its
             validated error to be chosen (the simpler model wins near ties).
+        validation_max_shapes: above this many slots, self-validation runs on a seeded subset of
+            about this many shapes (whole identities), and the ranks it chooses complete the whole
+            database (:func:`rmm_torch.completion.validation_identities`; README, Scale).
     """
 
     ranks: Optional[List[int]] = None
     validation_folds: int = 5
     validation_fraction: float = 0.05
     validation_margin: float = 0.05
+    validation_max_shapes: int = 2500
 
     def validate(self, completion: str) -> None:
         if completion not in ESTIMATORS:
@@ -48,6 +52,8 @@ class EstimateSettings:
             raise ValueError(f"estimate.validation_fraction must lie in (0, 1), got {self.validation_fraction}")
         if not 0.0 <= self.validation_margin < 1.0:
             raise ValueError(f"estimate.validation_margin must lie in [0, 1), got {self.validation_margin}")
+        if self.validation_max_shapes < 6:
+            raise ValueError(f"estimate.validation_max_shapes must be >= 6, got {self.validation_max_shapes}")
 
 
 @dataclass
@@ -93,13 +99,17 @@ def _interaction(db: FaceDatabase, settings: EstimateSettings, seed: int) -> Ini
 
 
 def _auto(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
+    identities = validation_identities(db.registered, settings.validation_max_shapes, seed)
     validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, seed,
-                              settings.validation_margin)
+                              settings.validation_margin, identities)
     report = validator.choose()
     est = report.chosen
-    log.info("self-validation: chose %s, estimated median completion error %.2f mm (%d folds)",
-             est, report.estimated_median_error, report.folds)
-    return InitialEstimate(complete(db, est, validator.gram), str(est), report, est, "auto")
+    log.info("self-validation: chose %s, estimated median completion error %.2f mm (%d folds%s)",
+             est, report.estimated_median_error, report.folds,
+             "" if identities is None else f", on {identities.numel()} of {db.num_identities} identities")
+    gram = validator.gram if identities is None else None
+    del validator
+    return InitialEstimate(complete(db, est, gram), str(est), report, est, "auto")
 
 
 def _paper(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
