@@ -8,6 +8,9 @@ defaults:
 # run outputs go to Hydra's run dir (outputs/<date>/<time>, or multirun/... for -m sweeps)
 # continue a killed run from checkpoint.pt in its run dir (set hydra.run.dir to that dir)
 resume: false
+# progress bars on stderr for the long steps (reading, Gram matrix, self-validation, shape-wise
+# pass, writing): auto = when stderr is a terminal, or true / false
+progress: auto
 metrics:
   specificity_samples: 2000
   seed: 0

@@ -40,6 +40,7 @@ from . import baselines
 from .baselines import additive_design, additive_weights, avs_weights, two_way_weights
 from .database import FaceDatabase
 from .model import sorted_eigh
+from . import progress
 from .streaming import column_blocks
 
 log = logging.getLogger(__name__)
@@ -160,7 +161,8 @@ def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2
     WGu = Wu @ gram
     scale = torch.diagonal(gram).mean().clamp_min(1e-300)
     prev_change = math.inf
-    for it in range(max_outer):
+    flops = float(u.numel()) * n_obs ** 2 + float(d2 * d3) * n_obs * (d2 + d3)
+    for it in progress.bar(range(max_outer), desc=f"interaction EM ({r2}, {r3})", unit="iteration", flops=flops):
         D2 = torch.zeros(d2, d2, dtype=dtype)
         D3 = torch.zeros(d3, d3, dtype=dtype)
         for cols in column_blocks(2 * d2 * d3, n_obs):
@@ -249,7 +251,8 @@ def centred_gram(flat: torch.Tensor, rows: torch.Tensor) -> Tuple[torch.Tensor, 
     d1 = flat.shape[1]
     mean = torch.zeros(d1, dtype=torch.float64)
     gram = torch.zeros(rows.numel(), rows.numel(), dtype=torch.float64)
-    for cols in column_blocks(rows.numel(), d1):
+    blocks = list(column_blocks(rows.numel(), d1))
+    for cols in progress.bar(blocks, desc="Gram matrix", unit="block", flops=float(rows.numel()) ** 2 * d1):
         block = flat[rows, cols].to(torch.float64)
         mean[cols] = block.mean(0)
         block = (block - mean[cols]).to(flat.dtype)
@@ -278,7 +281,9 @@ def apply_weights(weights: torch.Tensor, flat: torch.Tensor, rows: torch.Tensor,
     (no copy of ``flat[rows]``); float64 arithmetic, written in ``out``'s dtype."""
     weights = weights.to(torch.float64)
     shift = None if offset is None else weights.sum(1, keepdim=True)
-    for cols in column_blocks(rows.numel(), flat.shape[1]):
+    blocks = list(column_blocks(rows.numel(), flat.shape[1]))
+    flops = float(weights.shape[0]) * rows.numel() * flat.shape[1]
+    for cols in progress.bar(blocks, desc="completing", unit="block", flops=flops):
         block = weights @ flat[rows, cols].to(torch.float64)
         if shift is not None:
             block -= shift * offset[cols]
@@ -546,7 +551,10 @@ class SelfValidator:
         if d2 < 2 or d3 < 2:
             return best
         edge = [(len(grid2) - 1, b) for b in range(len(grid3))] + [(a, len(grid3) - 1) for a in range(len(grid2))]
-        scored = {(a, b): self.rms_error(Estimator("interaction", (grid2[a], grid3[b]))) for a, b in edge}
+        n_obs = self.rows.numel()
+        flops = 10.0 * len(self.folds) * len(edge) * (0.1 * n_obs) * n_obs ** 2
+        scored = {(a, b): self.rms_error(Estimator("interaction", (grid2[a], grid3[b])))
+                  for a, b in progress.bar(edge, desc="self-validation", unit="ranks", flops=flops)}
         (a, b), err = min(scored.items(), key=lambda kv: kv[1])
         improved = True
         while improved:

@@ -38,10 +38,13 @@ class RuntimeSettings:
             with 2 threads and 2.0x with 1 (README, ``scripts/bench_threads.py``).
         checkpoint: file written atomically after every outer iteration of the shape-wise pass
             (:mod:`rmm_torch.checkpoint`); ``fit(db, resume_from=...)`` continues from it.
+        progress: progress bars (tqdm, stderr) on the long steps of the fit (:mod:`rmm_torch.progress`);
+            ``rmm-train`` switches them on when stderr is a terminal.
     """
 
     threads: Optional[int] = None
     checkpoint: Optional[str] = None
+    progress: bool = False
 
     def validate(self) -> None:
         if self.threads is not None and self.threads < 1:

@@ -91,12 +91,12 @@ class LoadedData:
     true_permutation: Optional[torch.Tensor] = None
 
 
-def load_data(settings: DataSettings) -> LoadedData:
-    """Read or draw the database ``settings`` describe (validated first)."""
+def load_data(settings: DataSettings, dtype: str = "float64") -> LoadedData:
+    """Read or draw the database ``settings`` describe (validated first), shapes in ``dtype``."""
     settings.validate()
     if settings.kind == "reference_layout":
         db = FaceDatabase.from_reference_layout(settings.root, settings.collection, settings.corrupt_collection or None,
-                                                settings.landmarks or None, settings.texcoords or None)
+                                                settings.landmarks or None, settings.texcoords or None, dtype=dtype)
         return LoadedData(db)
     from .synthetic import builtin_face_model, load_sfm, make_database
 
@@ -106,5 +106,6 @@ def load_data(settings: DataSettings) -> LoadedData:
                         performance_noise=settings.performance_noise, permuted_rate=settings.permuted_rate,
                         corrupt_rate=settings.corrupt_rate, drifted_rate=settings.drifted_rate,
                         drift_mm=settings.drift_mm, spatial_variation=settings.spatial_variation)
-    return LoadedData(syn.database, syn.truth, syn.true_permutation)
+    db = syn.database.to(torch.float32 if dtype == "float32" else torch.float64)
+    return LoadedData(db, syn.truth, syn.true_permutation)
 

@@ -269,11 +269,14 @@ class FaceDatabase:
     # ------------------------------------------------------------------ readers / writers (rmm_torch.io)
     @classmethod
     def from_reference_layout(cls, folder, collection="FileCollection.txt", corrupt_collection="CorrFileCollection.txt",
-                              landmarks="LmksAll_Indices.txt", texcoords="TextureCoordinates.txt") -> "FaceDatabase":
-        """Read the original tool's folder layout (see :mod:`rmm_torch.io.reference_layout`)."""
+                              landmarks="LmksAll_Indices.txt", texcoords="TextureCoordinates.txt",
+                              dtype: str = "float64", threads: Optional[int] = None) -> "FaceDatabase":
+        """Read the original tool's folder layout (see :mod:`rmm_torch.io.reference_layout`);
+        shapes in ``dtype``, meshes read by ``threads`` parallel threads."""
         from .io.reference_layout import load_reference_layout
 
-        return load_reference_layout(folder, collection, corrupt_collection, landmarks, texcoords)
+        return load_reference_layout(folder, collection, corrupt_collection, landmarks, texcoords,
+                                     dtype=dtype, threads=threads)
 
     @classmethod
     def from_manifest(cls, path, landmark_indices=None, texcoords=None) -> "FaceDatabase":

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from .errors import DataError
+from . import progress
 from .streaming import column_blocks
 
 FORMAT_VERSION = 1
@@ -130,7 +131,8 @@ class MultilinearModel(nn.Module):
         D2 = torch.zeros(d2, d2, dtype=torch.float64)
         D3 = torch.zeros(d3, d3, dtype=torch.float64)
         blocks = list(column_blocks(d2 * d3, 3 * n))
-        for cols in blocks:
+        flops = float(d2 * d3) * 3 * n * (d2 + d3)
+        for cols in progress.bar(blocks, desc="model: mode covariances", unit="block", flops=flops):
             block = flat[:, :, cols].to(torch.float64)  # a view of the input when it is float64
             mean[cols] = block.mean(dim=(0, 1))
             block = block - mean[cols]
@@ -141,7 +143,7 @@ class MultilinearModel(nn.Module):
         m2, m3 = _ranks(var_id, var_exp, d2, d3, ranks, variance)
         U2, U3 = U2[:, :m2], U3[:, :m3]
         core = torch.empty(m2, m3, 3 * n, dtype=dtype)
-        for cols in blocks:
+        for cols in progress.bar(blocks, desc="model: core", unit="block", flops=flops):
             block = flat[:, :, cols].to(torch.float64) - mean[cols]
             core[:, :, cols] = torch.einsum("ied,ip,eq->pqd", block, U2, U3)
         core = core.reshape(m2, m3, n, 3)

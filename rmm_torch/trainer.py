@@ -26,7 +26,7 @@ from typing import Dict, List, Optional, Tuple
 
 import torch
 
-from . import checkpoint
+from . import checkpoint, progress
 from .completion import ValidationReport
 from .config import RMMConfig, RuntimeSettings, auto_threads
 from .database import FaceDatabase, to_input_order
@@ -85,13 +85,16 @@ class RMMResult:
 
 
 class _Threads:
-    """torch's intra-op thread count set for a block (``runtime.threads``, or chosen by the load)
-    and restored after it."""
+    """torch's intra-op thread count (``runtime.threads``, or chosen by the load) and the progress
+    bars (``runtime.progress``) set for a block and restored after it."""
 
     def __init__(self, runtime: RuntimeSettings):
-        self.threads, self.before = runtime.threads, None
+        self.threads, self.before, self.progress = runtime.threads, None, runtime.progress
 
     def __enter__(self):
+        self.progress_before = progress.enabled()
+        if self.progress:
+            progress.enable(True)
         self.before = torch.get_num_threads()
         threads = self.threads if self.threads is not None else auto_threads(self.before)
         if threads != self.before:
@@ -99,6 +102,7 @@ class _Threads:
             log.info("torch threads: %d (of %d) for this fit", threads, self.before)
 
     def __exit__(self, *exc):
+        progress.enable(self.progress_before)
         if torch.get_num_threads() != self.before:
             torch.set_num_threads(self.before)
 

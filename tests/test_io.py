@@ -42,6 +42,24 @@ def test_layout_round_trip_with_crlf_and_missing(tmp_path, small_db):
     assert torch.allclose(db.shapes[db.registered], small_db.truth[db.registered], atol=1e-6)
 
 
+def test_layout_reads_in_parallel_into_float32_and_names_the_first_bad_file(tmp_path, small_db):
+    from rmm_torch.errors import DataError
+
+    root = _layout(tmp_path, small_db)
+    serial = FaceDatabase.from_reference_layout(root, threads=1)
+    parallel = FaceDatabase.from_reference_layout(root, threads=4, dtype="float32")
+    assert parallel.shapes.dtype == torch.float32 and torch.equal(parallel.registered, serial.registered)
+    assert torch.equal(parallel.shapes, serial.shapes.float())
+    names = small_db.database.names
+    for i, e in [(3, 1), (1, 2)]:  # two bad files: the error names the first in file (expression-major) order
+        text = (root / names[i][e]).read_text().splitlines()
+        (root / names[i][e]).write_text("\n".join(text[:-3]) + "\n")
+    with pytest.raises(DataError, match=names[3][1]):
+        FaceDatabase.from_reference_layout(root, threads=4)
+    with pytest.raises(ValueError, match="float32"):
+        FaceDatabase.from_reference_layout(root, dtype="float16")
+
+
 def test_atomic_directory_leaves_nothing_on_error(tmp_path):
     target = tmp_path / "out"
     with pytest.raises(RuntimeError):

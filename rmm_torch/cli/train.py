@@ -1,7 +1,7 @@
 """``rmm-train``: Hydra app that completes a database, learns the model and writes a run folder.
 
 Outputs in the Hydra run dir: ``model.npz``, ``shapes/`` (every slot under its input name),
-``shapes.npz`` (float64 ``shapes`` [d2, d3, n, 3] in the result's labelling and ``permutation``),
+``shapes.npz`` (``shapes`` [d2, d3, n, 3] in the run's dtype in the result's labelling and ``permutation``),
 ``FileCollection.txt``, ``metrics.json`` and TensorBoard events under ``tb/``. While the shape-wise
 pass runs, ``checkpoint.pt`` is updated after every outer iteration; ``resume=true`` (with
 ``hydra.run.dir`` set to the killed run's dir) continues from it. They are staged in
@@ -24,6 +24,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from .. import progress
 from ..config import RMMConfig
 from ..data import DataSettings, load_data
 from ..errors import DataError
@@ -158,7 +159,10 @@ def log_figures(logger, paths) -> None:
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     data_settings, trainer_cfg = settings_of(cfg)
-    loaded = load_data(data_settings)
+    wanted = cfg.get("progress", "auto")
+    trainer_cfg.runtime.progress = sys.stderr.isatty() if wanted == "auto" else bool(wanted)
+    progress.enable(trainer_cfg.runtime.progress)  # reading and writing too, not only the fit
+    loaded = load_data(data_settings, trainer_cfg.dtype)
     db, truth = loaded.database, loaded.truth
     log.info("database: %s", db.describe())
     staging = run_dir / ".staging"

@@ -14,12 +14,15 @@
 from __future__ import annotations
 
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
+from .. import progress
 from ..database import LANDMARK_NAMES, FaceDatabase, Scan
 from ..errors import DataError
 from .atomic import atomic_directory
@@ -135,12 +138,17 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
                           landmarks: Optional[str] = "LmksAll_Indices.txt",
                           texcoords: Optional[str] = "TextureCoordinates.txt",
                           outer_boundary: Optional[str] = "OuterBoundaryIndices.txt",
-                          inner_boundary: Optional[str] = "InnerBoundaryIndices.txt") -> FaceDatabase:
+                          inner_boundary: Optional[str] = "InnerBoundaryIndices.txt",
+                          dtype: str = "float64", threads: Optional[int] = None) -> FaceDatabase:
     """Read a database in the original tool's folder layout (see module docstring).
 
     Optional files (corrupt collection, landmarks, texture coordinates) may be absent; the
-    landmark file is required when corrupt scans exist.
+    landmark file is required when corrupt scans exist. ``dtype`` (``float64`` or ``float32``)
+    is the shapes' dtype; meshes are read by ``threads`` threads (default min(8, cores)) straight
+    into the preallocated shape tensor.
     """
+    if dtype not in ("float64", "float32"):
+        raise ValueError(f"dtype must be 'float64' or 'float32', got '{dtype}'")
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError(f"{folder}: database folder does not exist")
@@ -158,8 +166,7 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
                 raise DataError(f"{corr_path}: '{geom}' is listed twice")
             corrupt_slots[(s % d2, s // d2)] = (scan_file, lmk_file)
 
-    vertices = [[None] * d3 for _ in range(d2)]
-    faces = template_from = None
+    files = []  # (slot, path) of every registered file on disk, in file order
     for s, name in enumerate(flat):
         i, e = s % d2, s // d2
         path = folder / name
@@ -170,26 +177,33 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
         if not path.exists():
             log.info("%s: not on disk, treated as a missing shape", path)
             continue
-        v, f = read_mesh(path)
-        if faces is None:
-            faces, template_from = f, path
-            n = v.shape[0]
-        elif v.shape[0] != n:
-            raise DataError(f"{path}: {v.shape[0]} vertices but the template ({template_from.name}) has {n}")
-        elif f.shape != faces.shape or not np.array_equal(f, faces):
-            raise DataError(f"{path}: face list differs from the template ({template_from.name}); "
-                            "all registered shapes must share one triangulation")
-        vertices[i][e] = v
-    if faces is None:
+        files.append(((i, e), path))
+    if not files:
         raise DataError(f"{folder / collection}: none of the listed shape files exists")
 
-    shapes = np.full((d2, d3, n, 3), np.nan)
+    template, faces = files[0][1], None
+    first, faces = read_mesh(template)
+    n = first.shape[0]
+    np_dtype = np.float32 if dtype == "float32" else np.float64
+    shapes = np.full((d2, d3, n, 3), np.nan, dtype=np_dtype)  # read straight into the database tensor
     registered = np.zeros((d2, d3), dtype=bool)
-    for i in range(d2):
-        for e in range(d3):
-            if vertices[i][e] is not None:
-                shapes[i, e] = vertices[i][e]
-                registered[i, e] = True
+
+    def read_into(item) -> None:
+        (i, e), path = item
+        v, f = (first, faces) if path == template else read_mesh(path)
+        if v.shape[0] != n:
+            raise DataError(f"{path}: {v.shape[0]} vertices but the template ({template.name}) has {n}")
+        if f.shape != faces.shape or not np.array_equal(f, faces):
+            raise DataError(f"{path}: face list differs from the template ({template.name}); "
+                            "all registered shapes must share one triangulation")
+        shapes[i, e] = v
+        registered[i, e] = True
+
+    workers = threads or min(8, os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        # results in file order, so the first bad file in the collection is the one reported
+        for _ in progress.bar(pool.map(read_into, files), total=len(files), desc="reading shapes", unit="file"):
+            pass
 
     lmk_idx = None
     if landmarks and (folder / landmarks).is_file():
@@ -248,9 +262,9 @@ def write_shapes(folder, shapes, faces, names, permutation=None) -> None:
     faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
     d2, d3 = shapes.shape[:2]
     perm = np.tile(np.arange(d3), (d2, 1)) if permutation is None else np.asarray(permutation)
-    for i in range(d2):
-        for e in range(d3):
-            write_mesh(folder / names[i][int(perm[i, e])], shapes[i, e], faces)
+    slots = [(i, e) for i in range(d2) for e in range(d3)]
+    for i, e in progress.bar(slots, desc="writing shapes", unit="file"):
+        write_mesh(folder / names[i][int(perm[i, e])], shapes[i, e], faces)
 
 
 def write_reference_layout(folder, shapes, faces, names, permutation=None) -> None:

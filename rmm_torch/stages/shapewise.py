@@ -24,6 +24,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
+from .. import progress
 from ..correspondence import CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, optimise_correspondence
 from ..database import FaceDatabase
 from ..energies import GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator, compactness
@@ -167,7 +168,7 @@ class ShapeWisePass:
         t0 = time.perf_counter()
         order = torch.randperm(len(self.slots), generator=self.generator).tolist()
         e_r_total, e_d, corr_gain, corr_visits = 0.0, {}, 0.0, 0
-        for k in order:
+        for k in progress.bar(order, desc=f"shape-wise pass {self.iteration + 1}", unit="shape"):
             i, e = self.slots[k]
             if self.db.registered[i, e]:
                 corr_gain += self._visit_registered(i, e)
