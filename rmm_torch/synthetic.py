@@ -173,23 +173,34 @@ def spatial_expression_variation(source: FaceModelSource, displacement: np.ndarr
     """
     if amount <= 0:
         return displacement
+    params = _spatial_parameters(source, displacement.shape[0], W, seed, bumps)
+    return _apply_spatial(displacement, W, params, amount, slice(None))
+
+
+def _spatial_parameters(source: FaceModelSource, identities: int, W: np.ndarray, seed: int, bumps: int = 10):
+    """(phi [K, n], c [d2, K], Q [d2, K, B], u [d2, K, 3]) of :func:`spatial_expression_variation`."""
     rng = np.random.default_rng(seed + 104729)
-    d2, d3 = displacement.shape[:2]
     phi = _bumps(source.mean, rng, bumps)  # [K, n]
-    c = rng.normal(size=(d2, bumps))
-    scale = 1 + 0.5 * amount * np.tanh(np.einsum("ik,kv->iv", c, phi))
-    Q = rng.normal(size=(d2, bumps, W.shape[1]))
-    u = rng.normal(size=(d2, bumps, 3))
+    c = rng.normal(size=(identities, bumps))
+    Q = rng.normal(size=(identities, bumps, W.shape[1]))
+    u = rng.normal(size=(identities, bumps, 3))
     u /= np.linalg.norm(u, axis=-1, keepdims=True)
-    coef = np.einsum("ikb,eb->iek", Q, W)  # [d2, d3, K]
-    extra = 2.0 * amount * np.einsum("iek,kv,ikc->ievc", coef, phi, u)
+    return phi, c, Q, u
+
+
+def _apply_spatial(displacement: np.ndarray, W: np.ndarray, params, amount: float, ids: slice) -> np.ndarray:
+    """The harder variant on the identities ``ids`` (``displacement`` holds just those)."""
+    phi, c, Q, u = params
+    scale = 1 + 0.5 * amount * np.tanh(np.einsum("ik,kv->iv", c[ids], phi))
+    coef = np.einsum("ikb,eb->iek", Q[ids], W)  # [d2, d3, K]
+    extra = 2.0 * amount * np.einsum("iek,kv,ikc->ievc", coef, phi, u[ids])
     return scale[:, None, :, None] * displacement + extra
 
 
 def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed: int = 0,
                 identity_dependence: float = 1.0, performance_noise: float = 0.0,
-                modulating_modes: int = 4, spatial_variation: float = 0.0) -> np.ndarray:
-    """[d2, d3, n, 3] faces with identity-dependent expressions.
+                modulating_modes: int = 4, spatial_variation: float = 0.0, dtype=np.float64) -> np.ndarray:
+    """[d2, d3, n, 3] faces with identity-dependent expressions, in ``dtype``.
 
     Identity i = mean + basis . z_i (z_i ~ N(0, I)). Expression 0 is neutral; expression e > 0 adds
     sum_b (M_i w_e)_b blendshape_b, where w_e [B] is the expression's blendshape mix and M_i [B, B]
@@ -210,12 +221,14 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
     ``spatial_variation`` > 0 is the **harder variant** (:func:`spatial_expression_variation`):
     expressions that also differ per identity in space, outside the span of the B blendshapes, so
     a method cannot rely on every shape's unpredictable part lying in a small fixed subspace.
+
+    The faces are evaluated a block of identities at a time (about 128 MB of float64), straight
+    into the result, so a FaceScape-sized float32 tensor needs little more than itself.
     """
     rng = np.random.default_rng(seed)
     K, n, _ = source.identity_basis.shape
     B = source.blendshapes.shape[0]
     z = rng.normal(size=(identities, K))
-    ids = source.mean + np.einsum("ik,kvc->ivc", z, source.identity_basis)
     W = np.zeros((expressions, B))
     for e in range(1, expressions):
         if expressions - 1 <= B:
@@ -231,8 +244,17 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
     M = scale[:, None, None, None] * np.broadcast_to(mix[:, None], (identities, expressions, B, B))
     M = M + performance_noise * 0.15 * rng.normal(size=(identities, expressions, B, B))
     weights = np.einsum("iebc,ec->ieb", M, W)
-    displacement = np.einsum("ieb,bvc->ievc", weights, source.blendshapes)
-    return ids[:, None] + spatial_expression_variation(source, displacement, W, seed, spatial_variation)
+    spatial = _spatial_parameters(source, identities, W, seed) if spatial_variation > 0 else None
+    out = np.empty((identities, expressions, n, 3), dtype=dtype)
+    step = max(1, 2 ** 27 // (expressions * n * 3 * 8))
+    for start in range(0, identities, step):
+        block = slice(start, start + step)
+        ids = source.mean + np.einsum("ik,kvc->ivc", z[block], source.identity_basis)
+        displacement = np.einsum("ieb,bvc->ievc", weights[block], source.blendshapes)
+        if spatial is not None:
+            displacement = _apply_spatial(displacement, W, spatial, spatial_variation, block)
+        out[block] = ids[:, None] + displacement
+    return out
 
 
 def make_database(source: Optional[FaceModelSource] = None, identities: int = 10, expressions: int = 5,
