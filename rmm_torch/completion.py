@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -251,15 +252,22 @@ def centred_gram(flat: torch.Tensor, rows: torch.Tensor) -> Tuple[torch.Tensor, 
     d1 = flat.shape[1]
     mean = torch.zeros(d1, dtype=torch.float64)
     gram = torch.zeros(rows.numel(), rows.numel(), dtype=torch.float64)
+    # float32 data: products summed in a float32 accumulator, flushed into the float64 Gram matrix
+    # every few blocks (a per-block float64 copy of the product would double the Gram's memory)
+    partial = None if flat.dtype == torch.float64 else torch.zeros(rows.numel(), rows.numel(), dtype=flat.dtype)
     blocks = list(column_blocks(rows.numel(), d1))
-    for cols in progress.bar(blocks, desc="Gram matrix", unit="block", flops=float(rows.numel()) ** 2 * d1):
+    for k, cols in enumerate(progress.bar(blocks, desc="Gram matrix", unit="block",
+                                          flops=float(rows.numel()) ** 2 * d1)):
         block = flat[rows, cols].to(torch.float64)
         mean[cols] = block.mean(0)
         block = (block - mean[cols]).to(flat.dtype)
-        if flat.dtype == torch.float64:
+        if partial is None:
             gram.addmm_(block, block.T)
-        else:
-            gram += (block @ block.T).to(torch.float64)
+            continue
+        partial.addmm_(block, block.T)
+        if k % 8 == 7 or k == len(blocks) - 1:
+            gram += partial  # cast element by element, no float64 temporary
+            partial.zero_()
     return mean, gram
 
 
@@ -291,6 +299,11 @@ def apply_weights(weights: torch.Tensor, flat: torch.Tensor, rows: torch.Tensor,
     return out
 
 
+def _log_long(message: str, *args) -> None:
+    """Log a step's time (its last argument) at INFO when it took more than 5 s, else at DEBUG."""
+    log.log(logging.INFO if args[-1] > 5 else logging.DEBUG, message, *args)
+
+
 def complete(db: FaceDatabase, estimator: Estimator, gram: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Complete every unregistered slot with a linear estimator; [d2, d3, n, 3] in the database's
     dtype, registered slots unchanged (bit for bit).
@@ -300,13 +313,20 @@ def complete(db: FaceDatabase, estimator: Estimator, gram: Optional[torch.Tensor
     """
     d2, d3, n, _ = db.shapes.shape
     flat, rows = registered_rows(db)
+    t0 = time.perf_counter()
     if gram is None:
         _, gram = registered_gram(db)
+        _log_long("completion: Gram matrix of %d registered shapes in %.1f s", rows.numel(), time.perf_counter() - t0)
+    t1 = time.perf_counter()
     unknown, Wu = estimator.unknown_weights(db.registered, gram)
+    _log_long("completion: %s weights of %d unknown slots in %.1f s", estimator, unknown.numel(),
+              time.perf_counter() - t1)
+    t1 = time.perf_counter()
     out = db.shapes.clone(memory_format=torch.contiguous_format)
     if unknown.numel():
         values = torch.empty(unknown.numel(), flat.shape[1], dtype=db.shapes.dtype)
         out.view(d2 * d3, -1)[unknown] = apply_weights(Wu, flat, rows, values)
+    _log_long("completion: %d shapes of %d vertices in %.1f s", unknown.numel(), n, time.perf_counter() - t1)
     return out
 
 

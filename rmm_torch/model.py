@@ -10,7 +10,7 @@ from torch import nn
 
 from .errors import DataError
 from . import progress
-from .streaming import column_blocks
+from .streaming import all_finite, column_blocks
 
 FORMAT_VERSION = 1
 
@@ -121,7 +121,7 @@ class MultilinearModel(nn.Module):
         shapes = torch.as_tensor(shapes)
         if shapes.ndim != 4 or shapes.shape[-1] != 3:
             raise DataError(f"model: shapes must be [d2, d3, n, 3], got {tuple(shapes.shape)}")
-        if not torch.isfinite(shapes).all():
+        if not all_finite(shapes):
             raise DataError("model: the data tensor has NaN/inf entries (complete it first)")
         d2, d3, n, _ = shapes.shape
         dtype = shapes.dtype if shapes.dtype in (torch.float32, torch.float64) else torch.float64

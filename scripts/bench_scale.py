@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import subprocess
@@ -131,6 +132,7 @@ def print_table(result: dict) -> None:
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="    %(name)s: %(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--identities", type=int, default=200)
     ap.add_argument("--expressions", type=int, default=20)

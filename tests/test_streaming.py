@@ -123,3 +123,26 @@ def test_large_database_validates_on_a_subset():
     assert torch.isfinite(res.shapes).all()
     with pytest.raises(ValueError, match="validation_max_shapes"):
         RMMConfig(estimate={"validation_max_shapes": 2}).validate()
+
+
+def test_progress_bars_pass_items_through_and_stay_off_for_short_loops(capsys):
+    from rmm_torch import progress
+
+    assert progress.bar(range(3), desc="x") == range(3)  # off: the iterable itself
+    progress.enable(True)
+    try:
+        assert list(progress.bar(range(5), desc="long")) == list(range(5))
+        assert progress.bar(range(3), desc="short", flops=1.0) == range(3)
+    finally:
+        progress.enable(False)
+    assert "long" in capsys.readouterr().err
+
+
+def test_all_finite_in_blocks(small_blocks):
+    from rmm_torch.streaming import all_finite
+
+    x = torch.zeros(50, 4, 3)
+    assert all_finite(x)
+    x[37, 2, 1] = float("inf")
+    assert not all_finite(x)
+    assert not all_finite(torch.tensor([0.0, float("nan")]))
