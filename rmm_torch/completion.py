@@ -42,7 +42,7 @@ from .baselines import additive_design, additive_weights, avs_weights, two_way_w
 from .database import FaceDatabase
 from .model import sorted_eigh
 from . import progress
-from .streaming import column_blocks
+from .streaming import centred_gram, column_blocks
 
 log = logging.getLogger(__name__)
 
@@ -239,36 +239,6 @@ class Estimator:
     def __str__(self):
         return f"interaction{self.ranks}" if self.kind == "interaction" and min(self.ranks) > 0 else (
             "additive" if self.kind == "interaction" else self.kind)
-
-
-def centred_gram(flat: torch.Tensor, rows: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """(mean [d1] float64 of ``flat[rows]``, Gram matrix [R, R] float64 of ``flat[rows]`` minus that mean).
-
-    Streams over blocks of coordinates, so its memory is the Gram matrix plus one block, whatever
-    the data size. Each block is centred in float64 before its product (float32 coordinates in mm
-    would lose the shapes' mm-sized differences to their 100 mm offsets otherwise); the product is
-    taken in the data's dtype and accumulated in float64.
-    """
-    d1 = flat.shape[1]
-    mean = torch.zeros(d1, dtype=torch.float64)
-    gram = torch.zeros(rows.numel(), rows.numel(), dtype=torch.float64)
-    # float32 data: products summed in a float32 accumulator, flushed into the float64 Gram matrix
-    # every few blocks (a per-block float64 copy of the product would double the Gram's memory)
-    partial = None if flat.dtype == torch.float64 else torch.zeros(rows.numel(), rows.numel(), dtype=flat.dtype)
-    blocks = list(column_blocks(rows.numel(), d1))
-    for k, cols in enumerate(progress.bar(blocks, desc="Gram matrix", unit="block",
-                                          flops=float(rows.numel()) ** 2 * d1)):
-        block = flat[rows, cols].to(torch.float64)
-        mean[cols] = block.mean(0)
-        block = (block - mean[cols]).to(flat.dtype)
-        if partial is None:
-            gram.addmm_(block, block.T)
-            continue
-        partial.addmm_(block, block.T)
-        if k % 8 == 7 or k == len(blocks) - 1:
-            gram += partial  # cast element by element, no float64 temporary
-            partial.zero_()
-    return mean, gram
 
 
 def registered_rows(db: FaceDatabase) -> Tuple[torch.Tensor, torch.Tensor]:

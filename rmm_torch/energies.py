@@ -12,6 +12,7 @@ import scipy.sparse as sp
 import torch
 
 from .model import mode_covariances
+from .streaming import centred_gram, column_blocks
 
 DELTA = 0.01  #: delta_2 = delta_3 of paper eq. 4
 
@@ -65,14 +66,22 @@ class GramCache:
         data = data.detach()
         self.d2, self.d3, self.d1 = data.shape
         self.values = data.reshape(self.d2 * self.d3, self.d1)
-        self.reference = self.values.mean(0)
-        X = self.values - self.reference  # a temporary: the cache keeps no centred copy
-        self.G = X @ X.T
-        grid = X.view(self.d2, self.d3, self.d1)
-        self.A = grid.sum(1)
-        self.B = grid.sum(0)
+        # streamed over coordinates (float64 sums): no centred copy of the data, ever
+        rows = torch.arange(self.values.shape[0], device=self.values.device)
+        self.reference = torch.zeros(self.d1, dtype=self.values.dtype, device=self.values.device)
+        self.A = torch.zeros(self.d2, self.d1, dtype=self.values.dtype, device=self.values.device)
+        self.B = torch.zeros(self.d3, self.d1, dtype=self.values.dtype, device=self.values.device)
+        grid = self.values.view(self.d2, self.d3, self.d1)
+        for cols in column_blocks(self.values.shape[0], self.d1):
+            block = grid[:, :, cols].to(torch.float64)
+            reference = block.mean(dim=(0, 1)).to(self.values.dtype)
+            block = block - reference.to(torch.float64)
+            self.reference[cols] = reference
+            self.A[:, cols] = block.sum(1).to(self.values.dtype)
+            self.B[:, cols] = block.sum(0).to(self.values.dtype)
+        self.G = centred_gram(self.values, rows, self.reference)[1].to(self.values.dtype)
         self.S = self.A.sum(0)
-        self.R = X @ self.S
+        self.R = self.G.sum(1)
 
     def slot(self, i: int, e: int) -> int:
         return i * self.d3 + e

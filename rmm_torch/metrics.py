@@ -16,7 +16,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .model import mode_covariances, sorted_eigh
+from .model import sorted_eigh, streamed_mode_covariances
 
 
 def vertex_distances(estimate: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -105,8 +105,7 @@ def correspondence_errors(estimate: torch.Tensor, inputs: torch.Tensor, truth: t
 def compactness_curve(shapes: torch.Tensor) -> Dict[str, list]:
     """Cumulative explained variance C(k) per mode of a complete tensor [d2, d3, n, 3]."""
     d2, d3 = shapes.shape[:2]
-    flat = shapes.reshape(d2, d3, -1)
-    D2, D3 = mode_covariances(flat - flat.mean((0, 1)))
+    _, D2, D3 = streamed_mode_covariances(shapes.reshape(d2, d3, -1))
     out = {}
     for name, D in (("identity", D2), ("expression", D3)):
         ev = torch.linalg.eigvalsh(D).flip(0).clamp_min(0)
@@ -122,11 +121,12 @@ def components_for(curve: Sequence[float], share: float = 0.9) -> int:
     return len(curve)
 
 
-def _centred_gram(shapes: torch.Tensor):
+def _centred_gram(shapes: torch.Tensor) -> torch.Tensor:
+    """Centred Gram matrix [N, N] float64 of a complete tensor [d2, d3, n, 3], streamed."""
+    from .completion import centred_gram
+
     d2, d3 = shapes.shape[:2]
-    flat = shapes.reshape(d2 * d3, -1)
-    centred = flat - flat.mean(0)
-    return centred @ centred.T, centred
+    return centred_gram(shapes.reshape(d2 * d3, -1), torch.arange(d2 * d3))[1]
 
 
 def _mode_basis(K4: torch.Tensor, mode: int, keep_i: torch.Tensor, keep_e: torch.Tensor):
@@ -151,7 +151,7 @@ def generalization_curve(shapes: torch.Tensor, mode: str = "identity", component
     the centred Gram matrix, so no geometry per fold is built.
     """
     d2, d3, n, _ = shapes.shape
-    G, _ = _centred_gram(shapes)
+    G = _centred_gram(shapes)
     d_mode, d_other = (d2, d3) if mode == "identity" else (d3, d2)
     ks = list(components) if components is not None else list(range(1, d_mode))
     kmax = max(ks)
@@ -202,7 +202,7 @@ def specificity_curve(shapes: torch.Tensor, mode: str = "identity", components: 
     averaged over samples. Distances are exact and computed in coefficient space.
     """
     d2, d3, n, _ = shapes.shape
-    G, centred = _centred_gram(shapes)
+    G = _centred_gram(shapes)
     K4 = G.view(d2, d3, d2, d3)
     full2, full3 = torch.ones(d2, dtype=torch.bool), torch.ones(d3, dtype=torch.bool)
     _, U2 = _mode_basis(K4, 2, full2, full3)

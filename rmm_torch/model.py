@@ -29,6 +29,24 @@ def mode_covariances(centred: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]
     return D2, D3
 
 
+def streamed_mode_covariances(flat: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(mean [d1], D2 [d2, d2], D3 [d3, d3]) of a complete tensor [d2, d3, d1], all float64, as
+    :func:`mode_covariances` of the centred tensor, streamed over blocks of coordinates (no
+    centred copy of the data)."""
+    d2, d3, d1 = flat.shape
+    mean = torch.zeros(d1, dtype=torch.float64)
+    D2 = torch.zeros(d2, d2, dtype=torch.float64)
+    D3 = torch.zeros(d3, d3, dtype=torch.float64)
+    flops = float(d2 * d3) * d1 * (d2 + d3)
+    for cols in progress.bar(list(column_blocks(d2 * d3, d1)), desc="mode covariances", unit="block", flops=flops):
+        block = flat[:, :, cols].to(torch.float64)  # a view of the input when it is float64
+        mean[cols] = block.mean(dim=(0, 1))
+        block = block - mean[cols]
+        D2 += torch.einsum("ied,jed->ij", block, block)
+        D3 += torch.einsum("ied,ifd->ef", block, block)
+    return mean, D2 / d3, D3 / d2
+
+
 def sorted_eigh(sym: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Eigen-decomposition with eigenvalues descending and a deterministic sign per eigenvector
     (largest-magnitude entry positive), so that models are reproducible."""
@@ -126,20 +144,11 @@ class MultilinearModel(nn.Module):
         d2, d3, n, _ = shapes.shape
         dtype = shapes.dtype if shapes.dtype in (torch.float32, torch.float64) else torch.float64
         flat = shapes.reshape(d2, d3, 3 * n)
-        # streamed over coordinates in float64: no centred copy of the data tensor
-        mean = torch.zeros(3 * n, dtype=torch.float64)
-        D2 = torch.zeros(d2, d2, dtype=torch.float64)
-        D3 = torch.zeros(d3, d3, dtype=torch.float64)
+        mean, D2, D3 = streamed_mode_covariances(flat)
+        var_id, U2 = sorted_eigh(D2)
+        var_exp, U3 = sorted_eigh(D3)
         blocks = list(column_blocks(d2 * d3, 3 * n))
         flops = float(d2 * d3) * 3 * n * (d2 + d3)
-        for cols in progress.bar(blocks, desc="model: mode covariances", unit="block", flops=flops):
-            block = flat[:, :, cols].to(torch.float64)  # a view of the input when it is float64
-            mean[cols] = block.mean(dim=(0, 1))
-            block = block - mean[cols]
-            D2 += torch.einsum("ied,jed->ij", block, block)
-            D3 += torch.einsum("ied,ifd->ef", block, block)
-        var_id, U2 = sorted_eigh(D2 / d3)
-        var_exp, U3 = sorted_eigh(D3 / d2)
         m2, m3 = _ranks(var_id, var_exp, d2, d3, ranks, variance)
         U2, U3 = U2[:, :m2], U3[:, :m3]
         core = torch.empty(m2, m3, 3 * n, dtype=dtype)

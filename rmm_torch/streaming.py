@@ -6,9 +6,11 @@ time and never a copy of the whole data tensor (README, Scale).
 """
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Iterator, Optional, Tuple
 
 import torch
+
+from . import progress
 
 #: bytes of one gathered block (rows x coordinates), in float64
 BLOCK_BYTES = 64 * 2 ** 20
@@ -19,6 +21,39 @@ def column_blocks(rows: int, columns: int, itemsize: int = 8) -> Iterator[slice]
     width = max(1, BLOCK_BYTES // max(1, rows * itemsize))
     for start in range(0, columns, width):
         yield slice(start, min(columns, start + width))
+
+
+def centred_gram(flat: torch.Tensor, rows: torch.Tensor, offset: Optional[torch.Tensor] = None
+                 ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(mean [d1] float64 of ``flat[rows]``, Gram matrix [R, R] float64 of ``flat[rows]`` minus
+    that mean, or minus ``offset`` [d1] when given).
+
+    Streams over blocks of coordinates, so its memory is the Gram matrix plus one block, whatever
+    the data size. Each block is centred in float64 before its product (float32 coordinates in mm
+    would lose the shapes' mm-sized differences to their 100 mm offsets otherwise); the product is
+    taken in the data's dtype and accumulated in float64.
+    """
+    d1 = flat.shape[1]
+    mean = torch.zeros(d1, dtype=torch.float64, device=flat.device)
+    gram = torch.zeros(rows.numel(), rows.numel(), dtype=torch.float64, device=flat.device)
+    # float32 data: products summed in a float32 accumulator, flushed into the float64 Gram matrix
+    # every few blocks (a per-block float64 copy of the product would double the Gram's memory)
+    partial = (None if flat.dtype == torch.float64 else
+               torch.zeros(rows.numel(), rows.numel(), dtype=flat.dtype, device=flat.device))
+    blocks = list(column_blocks(rows.numel(), d1))
+    for k, cols in enumerate(progress.bar(blocks, desc="Gram matrix", unit="block",
+                                          flops=float(rows.numel()) ** 2 * d1)):
+        block = flat[rows, cols].to(torch.float64)
+        mean[cols] = block.mean(0)
+        block = (block - (mean[cols] if offset is None else offset[cols].to(torch.float64))).to(flat.dtype)
+        if partial is None:
+            gram.addmm_(block, block.T)
+            continue
+        partial.addmm_(block, block.T)
+        if k % 8 == 7 or k == len(blocks) - 1:
+            gram += partial  # cast element by element, no float64 temporary
+            partial.zero_()
+    return mean, gram
 
 
 def all_finite(tensor: torch.Tensor) -> bool:
