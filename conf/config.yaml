@@ -51,6 +51,8 @@ hydra:
         trainer.outer_iterations=N         shape-wise passes (default 10)
         trainer.shape_wise.refine_missing=true   run the shape-wise pass after any completion
         trainer.seed=N, trainer.runtime.threads=N
+        trainer.dtype=float32              float32 end to end (half the memory; large databases)
+        progress=true|false                progress bars (default auto: when stderr is a terminal)
         resume=true hydra.run.dir=DIR      continue a killed run from DIR/checkpoint.pt
         --cfg job                          print every setting (trainer.*, data.*) with its value
 

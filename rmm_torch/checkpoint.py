@@ -31,7 +31,8 @@ def database_fingerprint(db) -> str:
     h = hashlib.sha256()
     h.update(repr(tuple(db.shapes.shape)).encode())
     h.update(db.registered.numpy().tobytes())
-    h.update(db.shapes[db.registered].double().contiguous().numpy().tobytes())
+    for i, e in db.registered.nonzero().tolist():  # slot by slot (the same digest as all at once): no copy of the data
+        h.update(db.shapes[i, e].double().contiguous().numpy().tobytes())
     h.update(db.faces.numpy().tobytes())
     for (i, e), scan in sorted(db.scans.items()):
         h.update(f"{i},{e},{scan.name}".encode())

@@ -15,7 +15,9 @@ scans, no relabelling, no shape-wise pass) one by one:
   matrix and the rank search;
 * completion: the whole database's Gram matrix (streamed), the interaction EM at the chosen
   ranks, the unknown shapes;
-* model: HOSVD of the completed tensor (streamed mode covariances and core).
+* model: HOSVD of the completed tensor (streamed mode covariances and core);
+* with ``--shape-wise K``: a whole ``RMMTrainer.fit`` with the additive start and one iteration
+  of the shape-wise E_C + w_R E_R pass over the missing shapes (K evaluations each).
 
 For each stage: seconds and peak resident memory (sampled every 20 ms from /proc/self/statm),
 also as a multiple of the data tensor's size; and the median error of the completed shapes
@@ -110,6 +112,15 @@ def run_one(args) -> dict:
     del model
     stage("model")
     errors = (completed[torch.from_numpy(unknown)].double() - truth.double()).norm(dim=-1)
+    del completed
+    if args.shape_wise:
+        from rmm_torch import RMMConfig, RMMTrainer
+
+        memory.reset()
+        t = time.perf_counter()
+        RMMTrainer(RMMConfig(completion="additive", dtype=args.dtype, outer_iterations=1,
+                             shape_wise={"refine_missing": True, "lbfgs": {"max_eval": args.shape_wise}})).fit(db)
+        stage("fit with one shape-wise iteration (additive start)")
     return {"identities": d2, "expressions": d3, "vertices": n, "dtype": args.dtype, "tensor_gb": tensor_gb,
             "missing": int(unknown.sum()), "chosen": str(report.chosen),
             "validated_identities": report.identities or d2, "median_error_mm": float(errors.median()),
@@ -127,7 +138,7 @@ def print_table(result: dict) -> None:
     print("| stage | seconds | peak resident (GB) | (peak - before data) / tensor |\n|---|---|---|---|")
     for name, s in result["stages"].items():
         print(f"| {name} | {s['seconds']:.1f} | {s['peak_gb']:.2f} | {(s['peak_gb'] - base) / gb:.2f} |")
-    fit = sum(s["seconds"] for k, s in result["stages"].items() if k not in ("draw", "database"))
+    fit = sum(s["seconds"] for k, s in result["stages"].items() if k in ("self-validation", "completion", "model"))
     print(f"default completion (self-validation + completion + model): {fit:.1f} s", flush=True)
 
 
@@ -142,6 +153,8 @@ def main(argv=None):
     ap.add_argument("--spatial", type=float, default=0.0, help="harder variant's spatial variation (e.g. 1.0)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--sweep", default="", help="sizes d2xd3,... each run in a fresh process")
+    ap.add_argument("--shape-wise", type=int, default=0,
+                    help="then also a whole fit with one shape-wise iteration of this many evaluations per shape")
     ap.add_argument("--json", default="", help="write the result(s) here")
     args = ap.parse_args(argv)
     if not args.sweep:

@@ -146,3 +146,23 @@ def test_all_finite_in_blocks(small_blocks):
     x[37, 2, 1] = float("inf")
     assert not all_finite(x)
     assert not all_finite(torch.tensor([0.0, float("nan")]))
+
+
+def test_fingerprint_hashes_slot_by_slot_like_all_at_once():
+    """The checkpoint fingerprint reads registered shapes one slot at a time (no copy of the data);
+    its digest is that of all of them at once, so checkpoints written before still resume."""
+    import hashlib
+
+    from rmm_torch.checkpoint import database_fingerprint
+
+    db = _db(seed=9).database
+    h = hashlib.sha256()
+    h.update(repr(tuple(db.shapes.shape)).encode())
+    h.update(db.registered.numpy().tobytes())
+    h.update(db.shapes[db.registered].double().contiguous().numpy().tobytes())
+    h.update(db.faces.numpy().tobytes())
+    for extra in (db.landmark_indices, db.texcoords, db.outer_boundary, db.inner_boundary):
+        if extra is not None:
+            h.update(extra.contiguous().numpy().tobytes())
+    assert database_fingerprint(db) == h.hexdigest()
+    assert database_fingerprint(db.to(torch.float32)) != database_fingerprint(db)  # float32 rounding shows

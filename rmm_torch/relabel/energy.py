@@ -19,12 +19,13 @@ from ..baselines import additive_design
 
 
 def centred_gram(data: torch.Tensor) -> torch.Tensor:
-    """G [N, N] of the shapes [d2, d3, d1] centred by the mean over all N = d2 d3 (slot i*d3 + e),
-    in ``data``'s dtype (float64 accumulation, streamed over coordinates: no centred copy)."""
+    """G [N, N] float64 of the shapes [d2, d3, d1] centred by the mean over all N = d2 d3 (slot
+    i*d3 + e), streamed over coordinates (no centred copy of the data; float32 data too: the
+    log-determinants that relabelling compares need the float64 Gram matrix)."""
     from ..completion import centred_gram as streamed
 
     d2, d3, d1 = data.shape
-    return streamed(data.reshape(d2 * d3, d1), torch.arange(d2 * d3, device=data.device))[1].to(data.dtype)
+    return streamed(data.reshape(d2 * d3, d1), torch.arange(d2 * d3, device=data.device))[1]
 
 
 def labelled_covariances(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int):

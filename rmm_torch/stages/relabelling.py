@@ -52,9 +52,9 @@ def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettin
     out = Relabelled(db, estimate.shapes, torch.arange(d3).repeat(d2, 1))
     for it in range(max(max_passes, 1)):
         # relabelling re-indexes input slots: the current estimate in the input labelling
-        inputs = to_input_order(out.shapes, out.permutation).to(torch.float64)
+        inputs = to_input_order(out.shapes, out.permutation)  # a copy, in the run's dtype
         if judged.any():
-            inputs[judged] = scanned[judged].to(torch.float64)
+            inputs[judged] = scanned[judged].to(inputs.dtype)
         gram = centred_gram(inputs.reshape(d2, d3, -1))
         rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
                            registered=db.registered | judged, interaction_rank=estimate.interaction_rank,
