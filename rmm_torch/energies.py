@@ -12,7 +12,7 @@ import scipy.sparse as sp
 import torch
 
 from .model import mode_covariances
-from .streaming import centred_gram, column_blocks
+from .streaming import BLOCK_BYTES, centred_gram, column_blocks
 
 DELTA = 0.01  #: delta_2 = delta_3 of paper eq. 4
 
@@ -69,17 +69,20 @@ class GramCache:
         # streamed over coordinates (float64 sums): no centred copy of the data, ever
         rows = torch.arange(self.values.shape[0], device=self.values.device)
         self.reference = torch.zeros(self.d1, dtype=self.values.dtype, device=self.values.device)
-        self.A = torch.zeros(self.d2, self.d1, dtype=self.values.dtype, device=self.values.device)
-        self.B = torch.zeros(self.d3, self.d1, dtype=self.values.dtype, device=self.values.device)
+        self.A = torch.zeros(self.d2, self.d1, dtype=torch.float64, device=self.values.device)
+        self.B = torch.zeros(self.d3, self.d1, dtype=torch.float64, device=self.values.device)
         grid = self.values.view(self.d2, self.d3, self.d1)
         for cols in column_blocks(self.values.shape[0], self.d1):
             block = grid[:, :, cols].to(torch.float64)
             reference = block.mean(dim=(0, 1)).to(self.values.dtype)
             block = block - reference.to(torch.float64)
             self.reference[cols] = reference
-            self.A[:, cols] = block.sum(1).to(self.values.dtype)
-            self.B[:, cols] = block.sum(0).to(self.values.dtype)
-        self.G = centred_gram(self.values, rows, self.reference)[1].to(self.values.dtype)
+            self.A[:, cols] = block.sum(1)
+            self.B[:, cols] = block.sum(0)
+        # the Gram matrix, its row sums and the identity / expression sums stay float64 whatever the
+        # data's dtype: E_C's small covariances are differences of them (float32 ones made the
+        # Cholesky factorisation fail at 60 x 10 and 200 x 20)
+        self.G = centred_gram(self.values, rows, self.reference)[1]
         self.S = self.A.sum(0)
         self.R = self.G.sum(1)
 
@@ -98,7 +101,8 @@ class GramCache:
     def excluded_mean(self, i: int, e: int) -> torch.Tensor:
         """[d1] mean of all shapes but (i, e) (original coordinates), O(d1)."""
         k = self.slot(i, e)
-        return (self.S - (self.values[k] - self.reference)) / (self.values.shape[0] - 1) + self.reference
+        return ((self.S - (self.values[k] - self.reference)) / (self.values.shape[0] - 1)
+                + self.reference).to(self.values.dtype)
 
     def update(self, i: int, e: int, y: torch.Tensor) -> None:
         """Write shape (i, e) = y [d1] (original coordinates) and update the inner products."""
@@ -117,12 +121,19 @@ class GramCache:
         self.B[e] += diff
         self.S += diff
         # the only pass over the data: <x_l - r, new> = <x_l, new> - <r, new>
-        row = torch.mv(self.values, new).sub_(torch.dot(self.reference, new))
+        if self.values.dtype == torch.float64:
+            row = torch.mv(self.values, new).sub_(torch.dot(self.reference, new))
+        else:  # float32: centre block by block in float64 (raw inner products would cancel)
+            row = torch.empty(self.values.shape[0], dtype=torch.float64, device=self.values.device)
+            new64, reference64 = new.to(torch.float64), self.reference.to(torch.float64)
+            step = max(1, BLOCK_BYTES // (8 * self.d1))
+            for start in range(0, self.values.shape[0], step):
+                row[start:start + step] = (self.values[start:start + step].to(torch.float64) - reference64) @ new64
         # R_l = <x_l, S>: S moved by diff, and <x_l, diff> = new Gram row - old one (l != k)
         self.R += row - self.G[k]
         self.G[k, :] = row
         self.G[:, k] = row
-        self.R[k] = torch.dot(new, self.S)
+        self.R[k] = torch.dot(new.to(torch.float64), self.S)
 
     def data(self) -> torch.Tensor:
         """[d2, d3, d1] current tensor (original coordinates; a view of the storage)."""
@@ -134,7 +145,8 @@ class GramCache:
 
     def load_state_dict(self, state: dict) -> None:
         for key in ("reference", "G", "A", "B", "S", "R"):
-            setattr(self, key, state[key].to(self.values.device, self.values.dtype).clone())
+            dtype = self.values.dtype if key == "reference" else torch.float64
+            setattr(self, key, state[key].to(self.values.device, dtype).clone())
 
 
 class ShapeCompactness:
@@ -162,7 +174,9 @@ class ShapeCompactness:
         self.i, self.j, self.d2, self.d3, self.N = i, j, d2, d3, N
         self.delta2, self.delta3 = delta2, delta3
         self.reference = cache.reference
-        opts = dict(dtype=cache.values.dtype, device=cache.values.device)
+        # float64 whatever the data's dtype (V is O(d1 m), one shape's worth of work): p = V yc feeds
+        # covariances regularised by delta = 0.01, below float32's rounding of mm^2 inner products
+        opts = dict(dtype=torch.float64, device=cache.values.device)
         k = cache.slot(i, j)
         others_i = torch.tensor([a for a in range(d2) if a != i], dtype=torch.long, device=cache.values.device)
         others_j = torch.tensor([b for b in range(d3) if b != j], dtype=torch.long, device=cache.values.device)
@@ -172,8 +186,12 @@ class ShapeCompactness:
         self.V = V = self._V_ext[:-1]
         # gathered in place (one copy, not two): the other identities' shapes of expression j, then
         # identity i's other expressions
-        cache.centred(others_i * d3 + j, out=V[:d2 - 1])
-        cache.centred(i * d3 + others_j, out=V[d2 - 1:d2 + d3 - 2])
+        if cache.values.dtype == torch.float64:
+            cache.centred(others_i * d3 + j, out=V[:d2 - 1])
+            cache.centred(i * d3 + others_j, out=V[d2 - 1:d2 + d3 - 2])
+        else:
+            V[:d2 - 1] = cache.centred(others_i * d3 + j)
+            V[d2 - 1:d2 + d3 - 2] = cache.centred(i * d3 + others_j)
         torch.index_select(cache.A, 0, others_i, out=V[d2 + d3 - 2:2 * d2 + d3 - 3])
         torch.index_select(cache.B, 0, others_j, out=V[2 * d2 + d3 - 3:])
         # constant part: the covariances without the slot (its Gram row and column zeroed)
@@ -257,7 +275,7 @@ class ShapeCompactness:
 
     def _inner(self, y: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """(p [m + 1] = (V yc, |yc|^2), yc [d1]) with yc = y - reference."""
-        yc = y.reshape(-1) - self.reference
+        yc = (y.reshape(-1) - self.reference).to(torch.float64)
         return torch.cat([self.V @ yc, (yc @ yc).reshape(1)]), yc
 
     def _regularised(self, p: torch.Tensor) -> torch.Tensor:
@@ -297,7 +315,7 @@ class ShapeCompactness:
         value = float(torch.dot(L.diagonal().log_(), self.diag_weights))  # L is not needed after this
         # a fresh tensor: the buffers are reused by the next evaluation
         grad = torch.mv(self._V_extT, g_p.mul_(self._grad_scale))
-        return value, grad.view(y.shape)
+        return value, grad.view(y.shape).to(y.dtype)
 
 
 # ---------------------------------------------------------------------------------- smoothness
