@@ -112,11 +112,11 @@ def additive_weights(registered: torch.Tensor, names=None) -> torch.Tensor:
     obs = registered.reshape(-1)
     W = design @ torch.linalg.pinv(design[obs])
     W[obs] = _unit_rows(registered)[obs]
-    _check_connected(registered, names)
+    check_connected(registered, names)
     return W
 
 
-def _check_connected(registered: torch.Tensor, names=None) -> None:
+def check_connected(registered: torch.Tensor, names=None) -> None:
     """Warn if the bipartite identity-expression graph of registered slots falls apart: the additive
     offsets of disconnected groups are then not comparable."""
     d2, d3 = registered.shape

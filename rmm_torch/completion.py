@@ -232,7 +232,7 @@ class Estimator:
                 return interaction_unknown_weights(registered, gram, r2, r3)
         u = (~registered).reshape(-1).nonzero().squeeze(1)
         if self.kind in ("additive", "interaction"):
-            baselines._check_connected(registered)
+            baselines.check_connected(registered)
             return u, _additive_unknown_rows(registered, u)
         return u, self.weights(registered, gram)[u]
 
@@ -380,6 +380,7 @@ def validation_identities(registered: torch.Tensor, max_shapes: int, seed: int =
     if d2 * d3 <= max_shapes or d2 <= 3:
         return None
     size = max(3, max_shapes // d3)
+    # its own stream (offset from the folds' seed), so the subset does not follow the fold draws
     order = torch.randperm(d2, generator=torch.Generator().manual_seed(seed + 65537)).tolist()
     chosen = order[:size]
     covered = registered[chosen].any(0)
