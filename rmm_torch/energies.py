@@ -82,7 +82,7 @@ class GramCache:
         # the Gram matrix, its row sums and the identity / expression sums stay float64 whatever the
         # data's dtype: E_C's small covariances are differences of them (float32 ones made the
         # Cholesky factorisation fail at 60 x 10 and 200 x 20)
-        self.G = centred_gram(self.values, rows, self.reference)[1]
+        self.G = centred_gram(self.values, rows, self.reference, float64_products=True)[1]
         self.S = self.A.sum(0)
         self.R = self.G.sum(1)
 
@@ -115,8 +115,13 @@ class GramCache:
         """Shape (i, e) was written in place in ``values`` (e.g. by L-BFGS through its parameter);
         ``previous`` [d1] is what it held before. Updates the inner products."""
         k = self.slot(i, e)
-        new = self.values[k] - self.reference
-        diff = new - (previous.reshape(-1) - self.reference)
+        if self.values.dtype == torch.float64:
+            new = self.values[k] - self.reference
+            diff = new - (previous.reshape(-1) - self.reference)
+        else:  # exact differences in float64 (float32 ones round at 1e-7 of 100 mm)
+            reference64 = self.reference.to(torch.float64)
+            new = self.values[k].to(torch.float64) - reference64
+            diff = new - (previous.reshape(-1).to(torch.float64) - reference64)
         self.A[i] += diff
         self.B[e] += diff
         self.S += diff
@@ -125,10 +130,9 @@ class GramCache:
             row = torch.mv(self.values, new).sub_(torch.dot(self.reference, new))
         else:  # float32: centre block by block in float64 (raw inner products would cancel)
             row = torch.empty(self.values.shape[0], dtype=torch.float64, device=self.values.device)
-            new64, reference64 = new.to(torch.float64), self.reference.to(torch.float64)
             step = max(1, BLOCK_BYTES // (8 * self.d1))
             for start in range(0, self.values.shape[0], step):
-                row[start:start + step] = (self.values[start:start + step].to(torch.float64) - reference64) @ new64
+                row[start:start + step] = (self.values[start:start + step].to(torch.float64) - reference64) @ new
         # R_l = <x_l, S>: S moved by diff, and <x_l, diff> = new Gram row - old one (l != k)
         self.R += row - self.G[k]
         self.G[k, :] = row
@@ -174,6 +178,7 @@ class ShapeCompactness:
         self.i, self.j, self.d2, self.d3, self.N = i, j, d2, d3, N
         self.delta2, self.delta3 = delta2, delta3
         self.reference = cache.reference
+        self._reference64 = cache.reference.to(torch.float64)
         # float64 whatever the data's dtype (V is O(d1 m), one shape's worth of work): p = V yc feeds
         # covariances regularised by delta = 0.01, below float32's rounding of mm^2 inner products
         opts = dict(dtype=torch.float64, device=cache.values.device)
@@ -189,9 +194,10 @@ class ShapeCompactness:
         if cache.values.dtype == torch.float64:
             cache.centred(others_i * d3 + j, out=V[:d2 - 1])
             cache.centred(i * d3 + others_j, out=V[d2 - 1:d2 + d3 - 2])
-        else:
-            V[:d2 - 1] = cache.centred(others_i * d3 + j)
-            V[d2 - 1:d2 + d3 - 2] = cache.centred(i * d3 + others_j)
+        else:  # centred in float64: float32 differences round at 1e-7 of 100 mm, far above delta
+            reference64 = cache.reference.to(torch.float64)
+            torch.sub(cache.values[others_i * d3 + j].to(torch.float64), reference64, out=V[:d2 - 1])
+            torch.sub(cache.values[i * d3 + others_j].to(torch.float64), reference64, out=V[d2 - 1:d2 + d3 - 2])
         torch.index_select(cache.A, 0, others_i, out=V[d2 + d3 - 2:2 * d2 + d3 - 3])
         torch.index_select(cache.B, 0, others_j, out=V[2 * d2 + d3 - 3:])
         # constant part: the covariances without the slot (its Gram row and column zeroed)
@@ -275,7 +281,7 @@ class ShapeCompactness:
 
     def _inner(self, y: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """(p [m + 1] = (V yc, |yc|^2), yc [d1]) with yc = y - reference."""
-        yc = (y.reshape(-1) - self.reference).to(torch.float64)
+        yc = y.reshape(-1).to(torch.float64) - self._reference64
         return torch.cat([self.V @ yc, (yc @ yc).reshape(1)]), yc
 
     def _regularised(self, p: torch.Tensor) -> torch.Tensor:
@@ -306,7 +312,7 @@ class ShapeCompactness:
         """
         if y.requires_grad:  # no graph: the gradient is closed-form
             y = y.detach()
-        yc = torch.sub(y.reshape(-1), self.reference, out=self._yc)  # the last row of [V; yc]
+        yc = torch.sub(y.reshape(-1).to(torch.float64), self._reference64, out=self._yc)  # the last row of [V; yc]
         p = torch.mv(self._V_ext, yc, out=self._p)
         torch.mv(self._MT, p, out=self._W_out)
         L = torch.linalg.cholesky(torch.addmm(self.C, self._UW_left, self._UW_right))

@@ -23,10 +23,14 @@ def column_blocks(rows: int, columns: int, itemsize: int = 8) -> Iterator[slice]
         yield slice(start, min(columns, start + width))
 
 
-def centred_gram(flat: torch.Tensor, rows: torch.Tensor, offset: Optional[torch.Tensor] = None
-                 ) -> Tuple[torch.Tensor, torch.Tensor]:
+def centred_gram(flat: torch.Tensor, rows: torch.Tensor, offset: Optional[torch.Tensor] = None,
+                 float64_products: bool = False) -> Tuple[torch.Tensor, torch.Tensor]:
     """(mean [d1] float64 of ``flat[rows]``, Gram matrix [R, R] float64 of ``flat[rows]`` minus
     that mean, or minus ``offset`` [d1] when given).
+
+    ``float64_products``: float32 data multiplied in float64 too (twice the time): for E_C's
+    covariances, whose delta = 0.01 regularisation lies below float32's 1e-7 relative rounding
+    of mm^2 inner products (the shape-wise pass's Cholesky factorisations failed with it).
 
     Streams over blocks of coordinates, so its memory is the Gram matrix plus one block, whatever
     the data size. Each block is centred in float64 before its product (float32 coordinates in mm
@@ -38,14 +42,17 @@ def centred_gram(flat: torch.Tensor, rows: torch.Tensor, offset: Optional[torch.
     gram = torch.zeros(rows.numel(), rows.numel(), dtype=torch.float64, device=flat.device)
     # float32 data: products summed in a float32 accumulator, flushed into the float64 Gram matrix
     # every few blocks (a per-block float64 copy of the product would double the Gram's memory)
-    partial = (None if flat.dtype == torch.float64 else
+    exact = flat.dtype == torch.float64 or float64_products
+    partial = (None if exact else
                torch.zeros(rows.numel(), rows.numel(), dtype=flat.dtype, device=flat.device))
     blocks = list(column_blocks(rows.numel(), d1))
     for k, cols in enumerate(progress.bar(blocks, desc="Gram matrix", unit="block",
                                           flops=float(rows.numel()) ** 2 * d1)):
         block = flat[rows, cols].to(torch.float64)
         mean[cols] = block.mean(0)
-        block = (block - (mean[cols] if offset is None else offset[cols].to(torch.float64))).to(flat.dtype)
+        block = block - (mean[cols] if offset is None else offset[cols].to(torch.float64))
+        if not exact:
+            block = block.to(flat.dtype)
         if partial is None:
             gram.addmm_(block, block.T)
             continue

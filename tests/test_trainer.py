@@ -142,3 +142,17 @@ def test_threads_follow_the_machines_load(monkeypatch, tmp_path):
     syn = make_database(None, 5, 3, missing_rate=0.2, seed=1)
     RMMTrainer(RMMConfig(runtime={"threads": 1})).fit(syn.database)
     assert torch.get_num_threads() == before
+
+
+def test_float32_shape_wise_pass_matches_float64():
+    """The float32 shape-wise pass on 60 x 10 stopped with a non-positive-definite Cholesky
+    factorisation: its Gram cache had float32 products, whose 1e-7 relative rounding of mm^2 inner
+    products lies above E_C's delta = 0.01. With float64 Gram-space sums it runs and agrees."""
+    syn = make_database(None, 60, 10, missing_rate=0.1, seed=2, performance_noise=0.25)
+    cfg = dict(completion="additive", outer_iterations=1, shape_wise={"refine_missing": True, "lbfgs": {"max_eval": 20}})
+    res64 = RMMTrainer(RMMConfig(**cfg)).fit(syn.database)
+    res32 = RMMTrainer(RMMConfig(dtype="float32", **cfg)).fit(syn.database.to(torch.float32))
+    missing = syn.database.missing
+    err64 = completion_errors(res64.shapes, syn.truth, missing)["median"]
+    err32 = completion_errors(res32.shapes.double(), syn.truth, missing)["median"]
+    assert res32.shapes.dtype == torch.float32 and abs(err32 - err64) < 0.05 * err64
