@@ -12,7 +12,7 @@ import scipy.sparse as sp
 import torch
 
 from .model import mode_covariances
-from .streaming import BLOCK_BYTES, centred_gram, column_blocks
+from .streaming import centred_gram, centred_matvec, column_blocks
 
 DELTA = 0.01  #: delta_2 = delta_3 of paper eq. 4
 
@@ -83,6 +83,7 @@ class GramCache:
         # data's dtype: E_C's small covariances are differences of them (float32 ones made the
         # Cholesky factorisation fail at 60 x 10 and 200 x 20)
         self.G = centred_gram(self.values, rows, self.reference, float64_products=True)[1]
+        self._reference64 = self.reference.to(torch.float64)
         self.S = self.A.sum(0)
         self.R = self.G.sum(1)
 
@@ -115,24 +116,13 @@ class GramCache:
         """Shape (i, e) was written in place in ``values`` (e.g. by L-BFGS through its parameter);
         ``previous`` [d1] is what it held before. Updates the inner products."""
         k = self.slot(i, e)
-        if self.values.dtype == torch.float64:
-            new = self.values[k] - self.reference
-            diff = new - (previous.reshape(-1) - self.reference)
-        else:  # exact differences in float64 (float32 ones round at 1e-7 of 100 mm)
-            reference64 = self.reference.to(torch.float64)
-            new = self.values[k].to(torch.float64) - reference64
-            diff = new - (previous.reshape(-1).to(torch.float64) - reference64)
+        # float32: exact differences in float64 (float32 ones round at 1e-7 of 100 mm)
+        new = self.values[k].to(torch.float64) - self._reference64
+        diff = new - (previous.reshape(-1).to(torch.float64) - self._reference64)
         self.A[i] += diff
         self.B[e] += diff
         self.S += diff
-        # the only pass over the data: <x_l - r, new> = <x_l, new> - <r, new>
-        if self.values.dtype == torch.float64:
-            row = torch.mv(self.values, new).sub_(torch.dot(self.reference, new))
-        else:  # float32: centre block by block in float64 (raw inner products would cancel)
-            row = torch.empty(self.values.shape[0], dtype=torch.float64, device=self.values.device)
-            step = max(1, BLOCK_BYTES // (8 * self.d1))
-            for start in range(0, self.values.shape[0], step):
-                row[start:start + step] = (self.values[start:start + step].to(torch.float64) - reference64) @ new
+        row = centred_matvec(self.values, self.reference, new)  # the only pass over the data
         # R_l = <x_l, S>: S moved by diff, and <x_l, diff> = new Gram row - old one (l != k)
         self.R += row - self.G[k]
         self.G[k, :] = row
@@ -151,6 +141,7 @@ class GramCache:
         for key in ("reference", "G", "A", "B", "S", "R"):
             dtype = self.values.dtype if key == "reference" else torch.float64
             setattr(self, key, state[key].to(self.values.device, dtype).clone())
+        self._reference64 = self.reference.to(torch.float64)
 
 
 class ShapeCompactness:
@@ -195,9 +186,8 @@ class ShapeCompactness:
             cache.centred(others_i * d3 + j, out=V[:d2 - 1])
             cache.centred(i * d3 + others_j, out=V[d2 - 1:d2 + d3 - 2])
         else:  # centred in float64: float32 differences round at 1e-7 of 100 mm, far above delta
-            reference64 = cache.reference.to(torch.float64)
-            torch.sub(cache.values[others_i * d3 + j].to(torch.float64), reference64, out=V[:d2 - 1])
-            torch.sub(cache.values[i * d3 + others_j].to(torch.float64), reference64, out=V[d2 - 1:d2 + d3 - 2])
+            torch.sub(cache.values[others_i * d3 + j].to(torch.float64), self._reference64, out=V[:d2 - 1])
+            torch.sub(cache.values[i * d3 + others_j].to(torch.float64), self._reference64, out=V[d2 - 1:d2 + d3 - 2])
         torch.index_select(cache.A, 0, others_i, out=V[d2 + d3 - 2:2 * d2 + d3 - 3])
         torch.index_select(cache.B, 0, others_j, out=V[2 * d2 + d3 - 3:])
         # constant part: the covariances without the slot (its Gram row and column zeroed)

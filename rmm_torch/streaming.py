@@ -63,6 +63,22 @@ def centred_gram(flat: torch.Tensor, rows: torch.Tensor, offset: Optional[torch.
     return mean, gram
 
 
+def centred_matvec(flat: torch.Tensor, offset: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
+    """[R] float64: (``flat`` [R, d1] - ``offset`` [d1]) @ ``vector`` [d1] (float64), no centred
+    copy of ``flat``. float64 data: one mat-vec and <offset, vector> taken off; float32 data:
+    centred block of rows by block in float64 (float32 mm coordinates would cancel in the raw
+    inner products)."""
+    vector = vector.to(torch.float64)
+    if flat.dtype == torch.float64:
+        return torch.mv(flat, vector).sub_(torch.dot(offset.to(torch.float64), vector))
+    offset = offset.to(torch.float64)
+    out = torch.empty(flat.shape[0], dtype=torch.float64, device=flat.device)
+    step = max(1, BLOCK_BYTES // (8 * flat.shape[1]))
+    for start in range(0, flat.shape[0], step):
+        out[start:start + step] = (flat[start:start + step].to(torch.float64) - offset) @ vector
+    return out
+
+
 def all_finite(tensor: torch.Tensor) -> bool:
     """Whether every entry is finite, checked a block of rows at a time: ``torch.isfinite`` on a
     whole tensor takes temporaries of its size (an ``abs`` copy as well as the masks)."""

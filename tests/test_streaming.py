@@ -40,6 +40,22 @@ def test_float32_gram_keeps_mm_differences():
     assert (gram32 - gram64).abs().max() < 1e-5 * gram64.abs().max()
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_centred_matvec_equals_direct(small_blocks, dtype):
+    """(flat - offset) @ v in float64, a block of rows at a time for float32 data: the mm-sized
+    differences survive a 500 mm offset (raw float32 inner products less the offset's lose them:
+    5e-6 relative error here, against 1.2e-7)."""
+    db = _db().database
+    flat64 = db.shapes[db.registered].reshape(-1, db.shapes.shape[2] * 3) + 500.0  # missing slots hold NaN
+    offset = flat64.mean(0)
+    vector = flat64[3] - offset
+    direct = (flat64 - offset) @ vector
+    got = streaming.centred_matvec(flat64.to(dtype), offset.to(dtype), vector)
+    assert got.dtype == torch.float64
+    tol = 1e-10 if dtype == torch.float64 else 1e-6
+    assert (got - direct).abs().max() < tol * direct.abs().max()
+
+
 def test_unknown_weights_are_rows_of_weights():
     syn = _db(seed=4, missing=0.25)
     _, gram = registered_gram(syn.database)
