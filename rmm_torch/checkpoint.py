@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 from pathlib import Path
 
 import torch
 
 from .errors import DataError
-from .io.atomic import atomic_write_bytes
+from .io.atomic import atomic_write
 
 FORMAT_VERSION = 2
 #: settings (dotted paths of RMMConfig) that may differ between the killed run and its resumption
@@ -60,9 +59,8 @@ def settings_of(config) -> dict:
 
 def save(path, state: dict) -> None:
     """Write ``state`` atomically (a killed write leaves the previous checkpoint intact)."""
-    buf = io.BytesIO()
-    torch.save({"format_version": FORMAT_VERSION, **state}, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    with atomic_write(path) as fh:
+        torch.save({"format_version": FORMAT_VERSION, **state}, fh)
 
 
 def load(path, config, fingerprint: str, source: str) -> dict:

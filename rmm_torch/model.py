@@ -209,16 +209,13 @@ class MultilinearModel(nn.Module):
     def save(self, path) -> None:
         """Save as ``.npz`` with keys mean, core, U_id, U_exp, var_id, var_exp, faces, format_version
         and, when known, landmark_indices."""
-        import io
+        from .io.atomic import atomic_write
 
-        from .io.atomic import atomic_write_bytes
-
-        buf = io.BytesIO()
-        np.savez(buf, format_version=FORMAT_VERSION,
-                 **{k: getattr(self, k).detach().cpu().numpy()
-                    for k in ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces", "landmark_indices")
-                    if getattr(self, k) is not None})
-        atomic_write_bytes(path, buf.getvalue())
+        with atomic_write(path) as fh:  # streamed: the core is as large as the data tensor
+            np.savez(fh, format_version=FORMAT_VERSION,
+                     **{k: getattr(self, k).detach().cpu().numpy()
+                        for k in ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces", "landmark_indices")
+                        if getattr(self, k) is not None})
 
     @classmethod
     def load(cls, path) -> "MultilinearModel":

@@ -69,6 +69,26 @@ def test_atomic_directory_leaves_nothing_on_error(tmp_path):
     assert not target.exists() and list(tmp_path.iterdir()) == []
 
 
+def test_atomic_write_streams_and_keeps_the_old_file_on_error(tmp_path):
+    import os
+
+    from rmm_torch.io import atomic_write
+
+    path = tmp_path / "model.npz"
+    path.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_write(path) as fh:
+            fh.write(b"half a new file")
+            raise RuntimeError("boom")
+    assert path.read_bytes() == b"old" and list(tmp_path.iterdir()) == [path]
+    with atomic_write(path) as fh:
+        np.save(fh, np.arange(3))
+    assert np.load(path).tolist() == [0, 1, 2]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
 def test_manifest_and_npz_round_trip(tmp_path, small_db):
     from rmm_torch.io import write_mesh
 

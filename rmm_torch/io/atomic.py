@@ -31,14 +31,17 @@ def atomic_directory(target):
         shutil.rmtree(old, ignore_errors=True)
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write a file via a temporary file and rename."""
+@contextlib.contextmanager
+def atomic_write(path):
+    """Yield a binary file open on a temporary file beside ``path``; on success it replaces ``path``
+    (a killed or failed write leaves the previous file intact). Writers stream into it, so a large
+    array is never held twice in memory as it would be in an in-memory buffer and its bytes."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            yield fh
         # mkstemp makes the file 0600: give it the mode any other new file gets (0666 less the umask)
         umask = os.umask(0)
         os.umask(umask)
@@ -48,3 +51,9 @@ def atomic_write_bytes(path, data: bytes) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write a file via a temporary file and rename."""
+    with atomic_write(path) as fh:
+        fh.write(data)

@@ -25,7 +25,7 @@ import torch
 
 from ..database import FaceDatabase, Scan
 from ..errors import DataError
-from .atomic import atomic_write_bytes
+from .atomic import atomic_write
 from .mesh import read_mesh
 from .reference_layout import read_index_file, read_texcoords, read_tlmk
 
@@ -123,11 +123,8 @@ def save_npz(db: FaceDatabase, path) -> None:
             arrays[f"scan_{i}_{e}_faces"] = s.faces.numpy()
         if s.landmarks is not None:
             arrays[f"scan_{i}_{e}_landmarks"] = s.landmarks.numpy()
-    import io
-
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    with atomic_write(path) as fh:
+        np.savez_compressed(fh, **arrays)
 
 
 def load_npz(path) -> FaceDatabase:
