@@ -80,7 +80,10 @@ class RMMResult:
     correspondence: Optional[CorrespondenceReport] = None
 
     def in_input_order(self) -> torch.Tensor:
-        """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e]."""
+        """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e].
+        ``shapes`` itself (no copy: it is as large as the data) when no label changed."""
+        if torch.equal(self.permutation, torch.arange(self.permutation.shape[1]).expand_as(self.permutation)):
+            return self.shapes
         return to_input_order(self.shapes, self.permutation)
 
 

@@ -99,6 +99,21 @@ def test_float32_runs_end_to_end():
     assert torch.equal(res.in_input_order()[reg], syn.database.shapes[reg].float())
 
 
+def test_input_order_without_relabelling_is_the_result_itself():
+    """No label changed: the shapes in the input labelling are the result's tensor, not a copy of
+    the data's size; with a change, a new tensor with the moved slots back in place."""
+    from rmm_torch.trainer import RMMResult
+
+    res = RMMTrainer(RMMConfig()).fit(make_database(None, 6, 3, missing_rate=0.1, seed=2).database)
+    assert res.in_input_order() is res.shapes
+    swapped = res.permutation.clone()
+    swapped[0] = torch.tensor([1, 0, 2])
+    moved = RMMResult(**{**res.__dict__, "permutation": swapped}).in_input_order()
+    assert moved is not res.shapes
+    assert torch.equal(moved[0, 1], res.shapes[0, 0]) and torch.equal(moved[0, 0], res.shapes[0, 1])
+    assert torch.equal(moved[1:], res.shapes[1:])
+
+
 def test_float32_completion_matches_float64():
     """The default completion in float32 (a float32 database, not copied to double) chooses the
     same estimator as in float64 and agrees with it to rounding (1e-3 mm on 100 mm coordinates)."""

@@ -112,7 +112,9 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
             # a corrupt input's scan is evidence of its label: judged like a registered one
             metrics["relabelling_outcome"] = relabelling_outcome(perm, true_permutation, ~db.missing)
     estimate = result.in_input_order()  # the truth is in the input labelling
-    if truth is not None and not torch.equal(estimate[db.registered], db.shapes[db.registered]):
+    # identity by identity: boolean indexing of the whole tensor would copy the data twice
+    if truth is not None and not all(torch.equal(estimate[i][db.registered[i]], db.shapes[i][db.registered[i]])
+                                     for i in range(d2)):
         # vertex correspondence moved registered shapes
         corr = correspondence_errors(estimate, db.shapes, truth, db.registered, db.faces)
         metrics["correspondence_error_mm"] = {"before": corr["before"], "after": corr["after"],
