@@ -142,19 +142,25 @@ class RMMTrainer:
             perm, passes = torch.arange(db.num_expressions).repeat(db.num_identities, 1), []
             # with relabelling, the scan stage runs first in the input labelling (the corrupt slots'
             # evidence); it is redone below only if the labels changed
-            scanned = self._scans(db, estimate.shapes) if cfg.relabel else None
+            scanned = evidence = None
             if cfg.relabel:
+                scanned, evidence = self._scans_for_relabelling(db, estimate.shapes)
                 relabelled = relabel(db, estimate, cfg.relabelling, cfg.outer_iterations, cfg.seed, self.logger,
-                                     self._evidence(*scanned))
+                                     evidence)
                 db, perm, passes = relabelled.database, relabelled.permutation, relabelled.passes
-                estimate.shapes = relabelled.shapes
-                if relabelled.changed and (~db.registered).any():
-                    estimate = self._estimate(db)  # chosen under the old labels: choose again
+                if relabelled.changed:
+                    estimate.shapes = relabelled.shapes
+                    if (~db.registered).any():
+                        estimate = self._estimate(db)  # chosen under the old labels: choose again
+                    scanned = None
+                else:  # the fits back in place (the estimate's stand-ins were only for relabelling)
+                    for slot, fitted in evidence.items():
+                        scanned[1][slot] = fitted
             if db.corrupt.any() and not cfg.use_scans:
                 log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
                          int(db.corrupt.sum()))
-            if scanned is None or relabelled.changed:
-                scanned = self._scans(db, estimate.shapes)
+            if scanned is None:
+                scanned = self._scans(db, estimate.shapes, inplace=True)  # the estimate is not used after this
             scans, initial = scanned
             shapes, history = self._shape_wise(db, initial, scans, resume, fingerprint)
             model = MultilinearModel.from_tensor(shapes, db.faces, landmark_indices=db.landmark_indices)
@@ -182,27 +188,31 @@ class RMMTrainer:
             self.logger.validation(estimate.report)
         return estimate
 
-    def _scans(self, db: FaceDatabase, initial: torch.Tensor) -> Tuple[ScanState, torch.Tensor]:
+    def _scans(self, db: FaceDatabase, initial: torch.Tensor, inplace: bool) -> Tuple[ScanState, torch.Tensor]:
         """Stage 3 on the estimate ``initial`` [d2, d3, n, 3]: the used scans' state, and the
-        estimate with the fitted corrupt slots replaced by their fits."""
+        estimate with the fitted corrupt slots replaced by their fits (written into ``initial``
+        with ``inplace``)."""
         cfg = self.config
         if not (cfg.use_scans and db.corrupt.any()):
             return ScanState(), initial
         scans = prepare_scans(db, initial, cfg.scans)
         if (cfg.scans.fit or cfg.scans.surface) and scans.scans:
-            initial = fit_scans(db, initial, scans, cfg.scans)
+            initial = fit_scans(db, initial, scans, cfg.scans, inplace)
         return scans, initial
 
-    @staticmethod
-    def _evidence(scans: ScanState, fitted: torch.Tensor) -> Optional[torch.Tensor]:
-        """[d2, d3, n, 3] the corrupt slots fitted to their scans (NaN elsewhere), the evidence
-        relabelling judges them by; None without fits."""
-        if not scans.fits:
-            return None
-        out = torch.full_like(fitted, float("nan"))
-        for slot in scans.fits:
-            out[slot] = fitted[slot]
-        return out
+    def _scans_for_relabelling(self, db: FaceDatabase, shapes: torch.Tensor
+                               ) -> Tuple[Tuple[ScanState, torch.Tensor], Dict[Slot, torch.Tensor]]:
+        """The scan stage in the input labelling, written into ``shapes`` (no copy of the data's
+        size), and the evidence relabelling judges corrupt slots by: {slot: [n, 3] fitted to its
+        scan}. ``shapes`` gets its stand-ins back at the fitted slots (relabelling compares
+        labellings with them), so the fits are put back only if the labels stay."""
+        fitted = [s for s in map(tuple, db.corrupt.nonzero().tolist())]
+        stand_ins = {s: shapes[s].clone() for s in fitted}
+        state, shapes = self._scans(db, shapes, inplace=True)
+        evidence = {s: shapes[s].clone() for s in state.fits}
+        for s, before in stand_ins.items():
+            shapes[s] = before
+        return (state, shapes), evidence
 
     def _slots(self, db: FaceDatabase, scans: ScanState) -> Tuple[List[Slot], bool]:
         """The slots the shape-wise pass visits, and whether vertex correspondence runs."""
@@ -229,7 +239,8 @@ class RMMTrainer:
         if cfg.outer_iterations == 0 or not slots:
             return initial.to(cfg.torch_dtype).cpu(), []
         dev = torch.device(cfg.device)
-        data = DataTensor(initial.to(dev, cfg.torch_dtype), db.registered.to(dev), db.corrupt.to(dev))
+        # the estimate is the trainer's own and not used after this: the pass writes into it
+        data = DataTensor(initial.to(dev, cfg.torch_dtype), db.registered.to(dev), db.corrupt.to(dev), copy=False)
         shape_wise = ShapeWisePass(db, data, slots, cfg.shape_wise, scans, cfg.scans, cfg.seed,
                                    cfg.correspondence if correspondence else None)
         if resume is not None:
@@ -240,7 +251,9 @@ class RMMTrainer:
             if cfg.runtime.checkpoint:
                 checkpoint.save(cfg.runtime.checkpoint, {"pass": shape_wise.state_dict(), "fingerprint": fingerprint,
                                                          "settings": checkpoint.settings_of(cfg)})
-        shapes = data.shapes().to("cpu", cfg.torch_dtype)
-        if not correspondence:  # registered slots bit for bit, whatever the dtype
-            shapes[db.registered] = db.shapes[db.registered]
+        d2, d3, d1 = data.values.shape
+        shapes = data.values.detach().view(d2, d3, d1 // 3, 3).to("cpu", cfg.torch_dtype)  # no copy on the CPU
+        if not correspondence:  # registered slots bit for bit, whatever the dtype (identity by identity:
+            for i in range(d2):  # boolean indexing of the whole tensor would copy the data twice)
+                shapes[i][db.registered[i]] = db.shapes[i][db.registered[i]]
         return shapes, shape_wise.history

@@ -139,8 +139,10 @@ def misfit_offsets(shapes: torch.Tensor, coordinates: int, seed: int) -> np.ndar
     """[d2, d3, k] expression offsets (each shape minus its identity's mean over all expressions,
     a labelling-invariant reference) on a fixed random subset of k <= ``coordinates`` coordinates
     of ``shapes`` [d2, d3, d1] (complete: estimates in the unknown slots)."""
-    X = shapes.detach().cpu().double().numpy()
-    d1 = X.shape[2]
-    if d1 > coordinates:
-        X = X[:, :, np.sort(np.random.default_rng(seed).choice(d1, coordinates, replace=False))]
+    shapes = shapes.detach()
+    d1 = shapes.shape[2]
+    if d1 > coordinates:  # the subset first: a float64 copy of the whole tensor would be 2-4 copies of the data
+        cols = np.sort(np.random.default_rng(seed).choice(d1, coordinates, replace=False))
+        shapes = shapes[:, :, torch.from_numpy(cols).to(shapes.device)]
+    X = shapes.cpu().double().numpy()
     return X - X.mean(1, keepdims=True)

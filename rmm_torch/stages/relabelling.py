@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import torch
 
@@ -37,24 +37,27 @@ class Relabelled:
 
 
 def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettings, max_passes: int, seed: int,
-            logger: RunLogger, scanned: Optional[torch.Tensor] = None) -> Relabelled:
+            logger: RunLogger, scanned: Optional[Dict[Tuple[int, int], torch.Tensor]] = None) -> Relabelled:
     """At most ``max_passes`` passes (at least one) on the complete current tensor; after a pass
     that changed labels the unknown slots are estimated again in the new labelling with the same
     estimator. A pass whose labelling would leave the database unusable is not taken.
 
-    A corrupt slot's scan is evidence of its label. ``scanned`` [d2, d3, n, 3] (input order, NaN
-    where there is none): the corrupt slots' shapes fitted to their scans, which relabelling judges
-    like registered shapes; corrupt inputs without such a shape keep their positions (pinned), since
-    E_C would see only a stand-in there.
+    A corrupt slot's scan is evidence of its label. ``scanned``: {input slot (i, e): [n, 3]} the
+    corrupt slots' shapes fitted to their scans, which relabelling judges like registered shapes;
+    corrupt inputs without such a shape keep their positions (pinned), since E_C would see only a
+    stand-in there.
     """
     d2, d3 = db.num_identities, db.num_expressions
-    judged = torch.zeros_like(db.registered) if scanned is None else torch.isfinite(scanned).all(-1).all(-1)
+    scanned = scanned or {}
+    judged = torch.zeros_like(db.registered)
+    for slot in scanned:
+        judged[slot] = True
     out = Relabelled(db, estimate.shapes, torch.arange(d3).repeat(d2, 1))
     for it in range(max(max_passes, 1)):
         # relabelling re-indexes input slots: the current estimate in the input labelling
         inputs = to_input_order(out.shapes, out.permutation)  # a copy, in the run's dtype
-        if judged.any():
-            inputs[judged] = scanned[judged].to(inputs.dtype)
+        for slot, fitted in scanned.items():
+            inputs[slot] = fitted.to(inputs.dtype)
         gram = centred_gram(inputs.reshape(d2, d3, -1))
         rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
                            registered=db.registered | judged, interaction_rank=estimate.interaction_rank,
@@ -73,5 +76,6 @@ def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettin
                         "labelling", it + 1, exc)
             break
         out.database, out.permutation = candidate, rep.permutation
+        del inputs, gram  # before the new estimate: at most three tensors of the data's size at a time
         out.shapes = estimate.again(candidate)
     return out

@@ -169,11 +169,13 @@ def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSetting
     return state
 
 
-def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, settings: ScanSettings) -> torch.Tensor:
+def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, settings: ScanSettings,
+              inplace: bool = False) -> torch.Tensor:
     """Fit every used corrupt slot to its scan: the subspace fit (``settings.fit``), then the
     surface fit (``settings.surface``). Returns ``initial`` [d2, d3, n, 3] with those slots
-    replaced by their fits (a new tensor); transforms, E_D and reports go into ``state``. A slot
-    kept in the scan's frame (``settings.frame``) gets the identity transform from then on."""
+    replaced by their fits (a new tensor, or ``initial`` itself with ``inplace``: no copy of the
+    data's size); transforms, E_D and reports go into ``state``. A slot kept in the scan's frame
+    (``settings.frame``) gets the identity transform from then on."""
     basis = variances = None
     if settings.fit:
         basis, variances = residual_subspace(db, settings.fit_components)
@@ -185,7 +187,8 @@ def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, setting
     if basis is None and not settings.surface:
         return initial
     smooth = smooth_basis(db.faces, db.num_vertices, settings.surface_components) if settings.surface else None
-    initial = initial.clone()
+    if not inplace:
+        initial = initial.clone()
     for (i, e), scan in sorted(state.scans.items()):
         slot = db.slot_name(i, e)
         shape, transform, report = initial[i, e].to(torch.float64), state.transforms[(i, e)], {}

@@ -83,10 +83,13 @@ class DataTensor(nn.Module):
     there is no second copy. :meth:`forward` gives the tensor differentiably in the parameters.
     """
 
-    def __init__(self, initial: torch.Tensor, registered: torch.Tensor, corrupt: torch.Tensor):
+    def __init__(self, initial: torch.Tensor, registered: torch.Tensor, corrupt: torch.Tensor, copy: bool = True):
+        """``copy=False``: ``values`` is ``initial`` itself (a contiguous tensor the caller gives
+        up: the pass then writes into it), not a copy of the data's size."""
         super().__init__()
         d2, d3 = registered.shape
-        self.register_buffer("values", initial.detach().reshape(d2, d3, -1).clone())
+        values = initial.detach().reshape(d2, d3, -1)
+        self.register_buffer("values", values.clone() if copy or not initial.is_contiguous() else values)
         self.register_buffer("registered", registered.clone().bool())
         self.register_buffer("corrupt", corrupt.clone().bool())
         self.register_buffer("missing", ~self.registered & ~self.corrupt)
