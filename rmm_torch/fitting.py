@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -551,7 +551,8 @@ def fit_scan(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Seq
              prior_weight: float = 10.0, noise: Optional[float] = None, iterations: int = 15, rho: float = RHO,
              landmark_sigma: float = 2.0, scale: bool = False, transform: Optional[Similarity] = None,
              normal_agreement: float = 0.5, outlier_sigmas: float = 3.0, tangential_weight: float = 0.0,
-             start: Optional[Fit] = None, refine_pose: bool = True, tolerance_mm: float = 0.01) -> Fit:
+             start: Optional[Fit] = None, refine_pose: bool = True, tolerance_mm: float = 0.01,
+             prior_mean: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Fit:
     """Fit the model to a raw, partial scan in its own frame and sampling.
 
     1. **Alignment**: a rigid (``scale``: similarity) transform from the mean face's landmarks to
@@ -583,6 +584,9 @@ def fit_scan(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Seq
             frame's when tracking; no landmark-only start then.
         refine_pose: False keeps the pose (``transform`` or the landmarks') fixed: a scan already
             in the model's frame.
+        prior_mean: (w_id [m2], w_exp [m3]) the prior's centre instead of the training
+            coefficients' mean, e.g. a known identity's coefficients and an estimated expression's
+            (the prior then keeps that estimate where the scan says nothing).
         tangential_weight: w > 0 adds w times the tangential part of each pair's offset (w = 1:
             point-to-point). Off by default: measured worse on held-out Surrey-model scans (README,
             "Using a learned model").
@@ -611,6 +615,12 @@ def fit_scan(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Seq
         if bool(present.any()):
             landmarks = (ids[present].to(device), prepared.landmarks[present].to(device, dtype))
     prior = _prior(model, dtype, device)
+    if prior_mean is not None:
+        prior = (prior_mean[0].reshape(-1).to(device, dtype), prior[1], prior_mean[1].reshape(-1).to(device, dtype),
+                 prior[3])
+        if prior[0].numel() != prior[1].numel() or prior[2].numel() != prior[3].numel():
+            raise ValueError(f"prior_mean must have {prior[1].numel()} identity and {prior[3].numel()} expression "
+                             f"coefficients, got {prior[0].numel()} and {prior[2].numel()}")
     mu_id, _, mu_exp, _ = prior
     w_id, w_exp = mu_id[None].clone(), mu_exp[None].clone()
     faces = model.faces.cpu().numpy()

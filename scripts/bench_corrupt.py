@@ -14,6 +14,9 @@ per-vertex error in the scans' valid regions (mm):
                the best completion of the same slots as if they were missing
     default    rmm_torch's default: that completion, rigid landmark alignment + ICP, and the
                subspace fit of each corrupt slot to its scan (RMMConfig())
+    model_fit  the default with the model of the estimate fitted to each scan instead of the subspace
+               fit (RMMConfig(scans={"fit_method": "model"}))
+    both       the model fit, then the subspace fit from it (scans={"fit_method": "both"})
     refined    the default followed by the shape-wise corrupt pass (ICP + E_C + w_D E_D + w_R E_R
                per corrupt slot; RMMConfig(scans={"refine": True}))
     rmm        the paper: AVS, similarity alignment, then the shape-wise pass (RMMConfig.paper())
@@ -36,7 +39,7 @@ from rmm_torch import RMMConfig, RMMTrainer, baselines
 from rmm_torch.metrics import valid_region_mask, vertex_distances
 from rmm_torch.synthetic import load_sfm, make_database
 
-METHODS = ("avs", "halrtc_mm", "ignored", "default", "refined", "rmm")
+METHODS = ("avs", "halrtc_mm", "ignored", "default", "model_fit", "both", "refined", "rmm")
 
 
 def run(name, db, seed, iterations):
@@ -49,6 +52,9 @@ def run(name, db, seed, iterations):
         shapes = baselines.halrtc_mm(db)
     elif name == "default":
         shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations)).fit(db).shapes
+    elif name in ("model_fit", "both"):
+        method = "model" if name == "model_fit" else "both"
+        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations, scans={"fit_method": method})).fit(db).shapes
     elif name == "refined":
         shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations, scans={"refine": True})).fit(db).shapes
     elif name == "rmm":

@@ -15,6 +15,8 @@ database's frame (no motion), as the example's real scan is. Methods:
     scan_frame RMMConfig(scans={"frame": "scan"}): the same, always mapped back by the transform
     surface    RMMConfig(scans={"surface": True}): the default plus the surface fit
     halrtc_mm  rmm_torch.baselines.halrtc_mm (paper section 5.2)
+    model_fit  RMMConfig(scans={"fit_method": "model"}): the trainer's scan stage fitting the model of
+               the estimate (from the slot's own coefficients)
     fit_scan   rmm_torch.fitting.fit_scan of the model learned from the completion with the scan
                ignored (the slot held out), its shape in the model's frame
     rmm        RMMConfig.paper(outer_iterations=--iterations)
@@ -31,7 +33,7 @@ from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer, baselines
 from rmm_torch.scans import vertex_normals
 from rmm_torch.synthetic import with_simulated_scan
 
-METHODS = ("ignored", "default", "scan_frame", "surface", "halrtc_mm", "rmm", "fit_scan")
+METHODS = ("ignored", "default", "scan_frame", "surface", "halrtc_mm", "rmm", "fit_scan", "model_fit", "both")
 
 
 def reconstruct(name, db, i, e, iterations):
@@ -49,6 +51,10 @@ def reconstruct(name, db, i, e, iterations):
         cfg = RMMConfig(scans={"surface": True})
     elif name == "default":
         cfg = RMMConfig()
+    elif name == "both":
+        cfg = RMMConfig(scans={"fit_method": "both"})
+    elif name == "model_fit":
+        cfg = RMMConfig(scans={"fit_method": "model"})
     elif name == "rmm":
         cfg = RMMConfig.paper(outer_iterations=iterations)
     else:

@@ -30,6 +30,8 @@ CONFIGS = {
     "surface_only": dict(scans={"fit": False, "surface": True}),
     "surface_no_noise_rule": dict(scans={"surface": True, "surface_noise": 0.0}),
     "rmm": dict(completion="rmm"),
+    "model_fit": dict(scans={"fit_method": "model"}),
+    "both": dict(scans={"fit_method": "both"}),
 }
 
 

@@ -127,6 +127,21 @@ def test_scan_fit_with_an_initial_transform_needs_no_landmarks(faces_and_model):
     assert fit.report[0]["landmark_residuals_mm"] == {}
 
 
+def test_scan_fit_prior_mean_holds_a_known_face_where_the_prior_dominates(faces_and_model):
+    """prior_mean centres the prior: with a dominant prior weight at a training face's own
+    coefficients the fit stays that face, with the default (the training mean) it does not."""
+    src, X, model = faces_and_model
+    scan, _ = simulate_scan(X[3, 2].numpy(), src.faces, src.landmark_indices, np.random.default_rng(0),
+                            occluder="none")
+    own = (model.U_id[3], model.U_exp[2])
+    held = fit_scan(model, scan, prior_weight=1e8, prior_mean=own, refine_pose=False, transform=Similarity.identity())
+    assert torch.allclose(held.w_id[0], own[0], atol=1e-4) and torch.allclose(held.w_exp[0], own[1], atol=1e-4)
+    mean = fit_scan(model, scan, prior_weight=1e8, refine_pose=False, transform=Similarity.identity())
+    assert not torch.allclose(mean.w_id[0], own[0], atol=1e-2)
+    with pytest.raises(ValueError, match="prior_mean must have 9 identity and 5 expression"):
+        fit_scan(model, scan, prior_mean=(own[0][:4], own[1]))
+
+
 def test_scan_fit_bad_input_is_named(faces_and_model):
     src, X, model = faces_and_model
     scan, _ = simulate_scan(X[0, 0].numpy(), src.faces, src.landmark_indices, np.random.default_rng(0),

@@ -118,6 +118,30 @@ def test_corrupt_slot_reconstructed_much_better_than_avs_and_than_ignoring_the_s
     assert not torch.equal(refined.shapes[db.corrupt], result.shapes[db.corrupt])
 
 
+@pytest.mark.parametrize("method", ["model", "both"])
+def test_model_fit_of_the_estimate_reaches_the_scan(method):
+    """``scans.fit_method`` "model" fits the multilinear model of the estimate to each scan (from
+    the slot's own coefficients, the prior centred there), "both" follows it with the subspace
+    fit: the fit lies on the scan (median point-to-plane distance at the scan's 0.3 mm noise),
+    beats AVS, and reports what it did. (On these built-in faces it does not beat ignoring the
+    scan, which the default subspace fit does: README, "Corrupt scans".)"""
+    syn = make_database(None, 10, 5, corrupt_rate=0.1, seed=2, performance_noise=0.25)
+    db = syn.database
+    avs = valid_region_errors(baselines.avs(db).reshape(syn.truth.shape), syn.truth, syn.valid)["median"]
+    result = RMMTrainer(RMMConfig(scans={"fit_method": method}, outer_iterations=3,
+                                  estimate={"validation_folds": 3})).fit(db)
+    used = valid_region_errors(result.shapes, syn.truth, syn.valid)["median"]
+    assert used < 0.5 * avs
+    assert set(result.scan_fits) == set(db.scans)
+    for report in result.scan_fits.values():
+        assert report["model"]["ranks"] == [10, 5] and report["model"]["coverage"] > 0.5
+        assert report["model"]["scan_distance_mm"] < 0.4
+        assert ("subspace" in report) == (method == "both")
+    assert torch.equal(result.shapes[db.registered], db.shapes[db.registered])
+    with pytest.raises(ValueError, match="fit_method"):
+        RMMTrainer(RMMConfig(scans={"fit_method": "nearest"}))
+
+
 def test_halrtc_mm_fits_the_scans_surface_and_keeps_the_rest():
     from scipy.spatial import cKDTree
 

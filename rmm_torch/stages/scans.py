@@ -14,6 +14,8 @@ import torch
 from ..completion import residual_subspace
 from ..database import FaceDatabase
 from ..errors import DataError
+from ..fitting import Fit, fit_scan
+from ..model import MultilinearModel
 from ..scans import (DataTerm, PreparedScan, Similarity, fit_subspace, fit_surface, icp, landmark_alignment,
                      landmark_residuals, mean_motion, overlap, scan_noise, smooth_basis)
 
@@ -43,6 +45,16 @@ class ScanSettings:
             it off): point-to-plane E_D only informs the surface-normal part of a vertex's error,
             a third of it on Surrey-model data (README), and the prior recovers the rest.
         fit_components, fit_iterations: the subspace's size and the fit's rounds (ICP + solve).
+        fit_method: ``"subspace"`` (default) the fit above; ``"model"``: the multilinear model learned
+            from the estimate (corrupt slots completed as missing; one more tensor of the data's
+            size) is fitted to the scan (:func:`rmm_torch.fitting.fit_scan`: landmarks, truncated
+            point-to-plane pairs, pose and coefficients jointly), starting at the slot's own
+            coefficients and pose, its prior centred there; ``"both"``: the model fit, then the
+            subspace fit from it. Not the default: better on the real example (its corrupt slot's
+            covered region 0.985 / 0.907 mm against 1.165; real-face self-validation 0.874 / 0.852
+            against 0.914) but worse on synthetic faces (Surrey 30 x 7, 10% corrupt: 0.202 / 0.211
+            against 0.139; the built-in faces of the tests: 0.34 against 0.015, worse than ignoring
+            the scan, 0.046): its many coefficients follow the scan's noise and occluder edges (README).
         surface: after the subspace fit (or from the completion where there is none), fit the
             slot's surface to the scan by a smooth displacement field that keeps the estimate's
             correspondence (:func:`rmm_torch.scans.fit_surface`: truncated point-to-plane, robust
@@ -87,6 +99,7 @@ class ScanSettings:
     fit: bool = True
     fit_components: int = 50
     fit_iterations: int = 10
+    fit_method: str = "subspace"
     surface: bool = False
     surface_components: int = 200
     surface_stiffness: List[float] = field(default_factory=lambda: [100.0, 30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01])
@@ -117,6 +130,8 @@ class ScanSettings:
             raise ValueError(f"scans.surface_noise must be >= 0 (mm) or null, got {self.surface_noise}")
         if self.landmark_sigma <= 0:
             raise ValueError(f"scans.landmark_sigma must be > 0 (mm), got {self.landmark_sigma}")
+        if self.fit_method not in ("subspace", "model", "both"):
+            raise ValueError(f"scans.fit_method must be 'subspace' or 'model', got '{self.fit_method}'")
         if self.frame not in ("auto", "model", "scan"):
             raise ValueError(f"scans.frame must be 'auto', 'model' or 'scan', got '{self.frame}'")
         if self.same_frame_mm < 0:
@@ -176,15 +191,17 @@ def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, setting
     replaced by their fits (a new tensor, or ``initial`` itself with ``inplace``: no copy of the
     data's size); transforms, E_D and reports go into ``state``. A slot kept in the scan's frame
     (``settings.frame``) gets the identity transform from then on."""
-    basis = variances = None
-    if settings.fit:
+    basis = variances = model = None
+    if settings.fit and settings.fit_method in ("model", "both"):
+        model = MultilinearModel.from_tensor(initial, db.faces, landmark_indices=db.landmark_indices)
+    if settings.fit and settings.fit_method != "model":
         basis, variances = residual_subspace(db, settings.fit_components)
         if basis.shape[0] == 0:
             log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
                         "additive); %s", db.source, "the subspace fit is skipped" if settings.surface else
                         "the corrupt slots go through the shape-wise E_C + E_D + E_R pass instead")
             basis = None
-    if basis is None and not settings.surface:
+    if basis is None and model is None and not settings.surface:
         return initial
     smooth = smooth_basis(db.faces, db.num_vertices, settings.surface_components) if settings.surface else None
     if not inplace:
@@ -192,6 +209,19 @@ def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, setting
     for (i, e), scan in sorted(state.scans.items()):
         slot = db.slot_name(i, e)
         shape, transform, report = initial[i, e].to(torch.float64), state.transforms[(i, e)], {}
+        if model is not None:
+            start = Fit(model.U_id[i:i + 1], model.U_exp[e:e + 1], None,
+                        torch.tensor([float(transform.s)], dtype=model.core.dtype), transform.R[None].to(model.core.dtype),
+                        transform.t[None].to(model.core.dtype), None, None, 0)
+            fit = fit_scan(model, db.scans[(i, e)], db.landmark_indices, start=start, rho=settings.rho,
+                           scale=settings.scale, prior_mean=(model.U_id[i], model.U_exp[e]))
+            movement = float((fit.shapes[0].to(torch.float64) - shape).norm(dim=1).mean())
+            shape, transform = fit.shapes[0].to(torch.float64), fit.transform(0)
+            report["model"] = {"movement_mm": movement, "ranks": list(model.ranks),
+                               **{k: fit.report[0][k] for k in ("scan_distance_mm", "coverage", "noise_mm", "rounds")
+                                  if k in fit.report[0]}}
+            log.info("%s: model fit to %s (ranks %s): moved %.2f mm on average, median distance to the scan %.2f mm",
+                     slot, scan.name, tuple(model.ranks), movement, fit.report[0].get("scan_distance_mm", float("nan")))
         if basis is not None:
             fit = fit_subspace(scan, shape, basis, variances, transform, settings.fit_iterations, settings.rho)
             shape, transform = fit.shape, fit.transform
