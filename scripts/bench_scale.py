@@ -17,9 +17,19 @@ scans, no relabelling, no shape-wise pass) one by one:
   ranks, the unknown shapes;
 * model: HOSVD of the completed tensor (streamed mode covariances and core);
 * with ``--shape-wise K``: a whole ``RMMTrainer.fit`` with the additive start and one iteration
-  of the shape-wise E_C + w_R E_R pass over the missing shapes (K evaluations each).
+  of the shape-wise E_C + w_R E_R pass over the missing shapes (K evaluations each), each of its
+  stages measured on its own: with ``--corrupt C`` also C registered slots turned into corrupt
+  ones with simulated scans (:func:`rmm_torch.synthetic.with_simulated_scan`: resampled,
+  occluded, noisy, misaligned) for the scan stage, with ``--relabel`` the relabelling stage; then
+  writing the outputs the CLI writes (``model.npz``, ``shapes.npz`` and, with ``--write-meshes``,
+  one OFF mesh per slot) into a temporary folder. ``--fit-only`` skips the default completion's
+  stages and measures this fit alone:
 
-For each stage: seconds and peak resident memory (sampled every 20 ms from /proc/self/statm),
+    python scripts/bench_scale.py --identities 200 --expressions 20 --grid 117 --dtype float32 \
+        --shape-wise 10 --corrupt 20 --relabel --write-meshes --fit-only
+
+For each stage: seconds and peak resident memory (sampled every 20 ms from /proc/self/statm; freed
+memory is returned to the system between stages, ``malloc_trim``, so a peak is the stage's own),
 also as a multiple of the data tensor's size; and the median error of the completed shapes
 against the truth. ``--sweep`` runs each size in a fresh process and reports the default
 completion's total seconds and the growth exponent between sizes.
@@ -27,6 +37,7 @@ completion's total seconds and the growth exponent between sizes.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import logging
 import math
@@ -46,6 +57,7 @@ from rmm_torch.stages.initial import EstimateSettings
 from rmm_torch.synthetic import _removable_mask, builtin_face_model, draw_tensor
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
+_LIBC = ctypes.CDLL("libc.so.6")
 
 
 class PeakMemory:
@@ -66,7 +78,11 @@ class PeakMemory:
             time.sleep(self.interval)
 
     def reset(self) -> float:
-        peak, self.peak = max(self.peak, self.now()), self.now()
+        """The peak since the last reset; then the allocator returns freed memory to the system
+        (``malloc_trim``), so the next stage's peak is its own and not what an earlier one left."""
+        peak = max(self.peak, self.now())
+        _LIBC.malloc_trim(0)
+        self.peak = self.now()
         return peak
 
 
@@ -99,47 +115,111 @@ def run_one(args) -> dict:
     db = FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(~unknown), torch.from_numpy(source.faces),
                       source=f"scale[{d2}x{d3}x{n}]")
     stage("database")
-    settings = EstimateSettings()
-    identities = validation_identities(db.registered, settings.validation_max_shapes, 0)
-    validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, 0,
-                              settings.validation_margin, identities)
-    report = validator.choose()
-    del validator
-    stage("self-validation")
-    completed = complete(db, report.chosen)
-    stage("completion")
-    model = MultilinearModel.from_tensor(completed, db.faces)
-    del model
-    stage("model")
-    errors = (completed[torch.from_numpy(unknown)].double() - truth.double()).norm(dim=-1)
-    del completed
+    report, errors = None, None
+    if not args.fit_only:
+        settings = EstimateSettings()
+        identities = validation_identities(db.registered, settings.validation_max_shapes, 0)
+        validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, 0,
+                                  settings.validation_margin, identities)
+        report = validator.choose()
+        del validator
+        stage("self-validation")
+        completed = complete(db, report.chosen)
+        stage("completion")
+        model = MultilinearModel.from_tensor(completed, db.faces)
+        del model
+        stage("model")
+        errors = (completed[torch.from_numpy(unknown)].double() - truth.double()).norm(dim=-1)
+        del completed
     if args.shape_wise:
-        from rmm_torch import RMMConfig, RMMTrainer
-
-        memory.reset()
-        t = time.perf_counter()
-        RMMTrainer(RMMConfig(completion="additive", dtype=args.dtype, outer_iterations=1,
-                             shape_wise={"refine_missing": True, "lbfgs": {"max_eval": args.shape_wise}})).fit(db)
-        stage("fit with one shape-wise iteration (additive start)")
+        fit_stages(args, db, source, memory, stages)
     return {"identities": d2, "expressions": d3, "vertices": n, "dtype": args.dtype, "tensor_gb": tensor_gb,
-            "missing": int(unknown.sum()), "chosen": str(report.chosen),
-            "validated_identities": report.identities or d2, "median_error_mm": float(errors.median()),
-            "validated_median_error_mm": report.estimated_median_error, "stages": stages,
+            "missing": int(unknown.sum()), "chosen": str(report.chosen) if report else None,
+            "validated_identities": (report.identities or d2) if report else None,
+            "median_error_mm": float(errors.median()) if report else None,
+            "validated_median_error_mm": report.estimated_median_error if report else None, "stages": stages,
             "threads": torch.get_num_threads(), "baseline_gb": baseline}
+
+
+def fit_stages(args, db: FaceDatabase, source, memory: PeakMemory, stages: dict) -> None:
+    """A whole ``RMMTrainer.fit`` (additive start, one shape-wise iteration, optional scans and
+    relabelling) and the CLI's outputs, each stage's seconds and peak recorded into ``stages``."""
+    import dataclasses
+    import tempfile
+    from pathlib import Path
+
+    from rmm_torch import RMMConfig, RMMTrainer
+    from rmm_torch import trainer as trainer_module
+    from rmm_torch.io.reference_layout import write_shapes
+    from rmm_torch.synthetic import simulate_scan
+
+    def timed(name, fn):
+        def run(*a, **k):
+            memory.reset()
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            seconds, peak = time.perf_counter() - t0, memory.reset()
+            previous = stages.get(name, {"seconds": 0.0, "peak_gb": 0.0})
+            stages[name] = {"seconds": previous["seconds"] + seconds, "peak_gb": max(previous["peak_gb"], peak)}
+            print(f"  {name}: {seconds:.1f} s, peak {peak:.2f} GB", flush=True)
+            return out
+        return run
+
+    # corrupt slots made in place (with_simulated_scan copies the database for each)
+    rng = np.random.default_rng(11)
+    registered, scans = db.registered.clone(), {}
+    slots = db.registered.nonzero().tolist()
+    for k in rng.choice(len(slots), size=args.corrupt, replace=False):
+        i, e = slots[k]
+        scans[(i, e)] = simulate_scan(db.shapes[i, e].numpy(), source.faces, source.landmark_indices, rng,
+                                      name=f"{db.slot_name(i, e)} (simulated scan)")[0]
+        registered[i, e] = False
+        db.shapes[i, e] = float("nan")
+    db = dataclasses.replace(db, registered=registered, scans=scans,
+                             landmark_indices=torch.from_numpy(source.landmark_indices))
+    patches = [(RMMTrainer, "_estimate", "fit: initial estimate (additive)"),
+               (RMMTrainer, "_scans", f"fit: scans ({args.corrupt} corrupt)"),
+               (RMMTrainer, "_shape_wise", f"fit: shape-wise pass (1 iteration, {args.shape_wise} evaluations)"),
+               (trainer_module, "relabel", "fit: relabelling")]
+    saved = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in patches]
+    for owner, attr, name in patches:
+        setattr(owner, attr, timed(name, getattr(owner, attr)))
+    from_tensor = MultilinearModel.from_tensor
+    MultilinearModel.from_tensor = staticmethod(timed("fit: model", from_tensor))
+    try:
+        memory.reset()
+        result = RMMTrainer(RMMConfig(completion="additive", dtype=args.dtype, outer_iterations=1, relabel=args.relabel,
+                                      shape_wise={"refine_missing": True,
+                                                  "lbfgs": {"max_eval": args.shape_wise}})).fit(db)
+    finally:
+        for owner, attr, fn in saved:
+            setattr(owner, attr, fn)
+        MultilinearModel.from_tensor = from_tensor
+    with tempfile.TemporaryDirectory(dir=args.write_dir or None) as tmp:
+        timed("outputs: model.npz", result.model.save)(Path(tmp) / "model.npz")
+        timed("outputs: shapes.npz", np.savez)(Path(tmp) / "shapes.npz", shapes=result.shapes.numpy(),
+                                              permutation=result.permutation.numpy())
+        if args.write_meshes:
+            (Path(tmp) / "shapes").mkdir()
+            timed("outputs: meshes", write_shapes)(Path(tmp) / "shapes", result.shapes, db.faces, db.names,
+                                                  result.permutation)
 
 
 def print_table(result: dict) -> None:
     gb = result["tensor_gb"]
     print(f"\n{result['identities']} x {result['expressions']} x {result['vertices']} ({result['dtype']}, "
-          f"tensor {gb:.2f} GB): chose {result['chosen']} on {result['validated_identities']} identities, "
-          f"median error {result['median_error_mm']:.3f} mm (validated {result['validated_median_error_mm']:.3f})")
+          f"tensor {gb:.2f} GB)" + ("" if result["chosen"] is None else
+                                    f": chose {result['chosen']} on {result['validated_identities']} identities, "
+                                    f"median error {result['median_error_mm']:.3f} mm "
+                                    f"(validated {result['validated_median_error_mm']:.3f})"))
     base = result["baseline_gb"]
     print(f"before any data (interpreter, torch, numpy): {base:.2f} GB resident")
     print("| stage | seconds | peak resident (GB) | (peak - before data) / tensor |\n|---|---|---|---|")
     for name, s in result["stages"].items():
         print(f"| {name} | {s['seconds']:.1f} | {s['peak_gb']:.2f} | {(s['peak_gb'] - base) / gb:.2f} |")
     fit = sum(s["seconds"] for k, s in result["stages"].items() if k in ("self-validation", "completion", "model"))
-    print(f"default completion (self-validation + completion + model): {fit:.1f} s", flush=True)
+    if result["chosen"] is not None:
+        print(f"default completion (self-validation + completion + model): {fit:.1f} s", flush=True)
 
 
 def main(argv=None):
@@ -155,6 +235,12 @@ def main(argv=None):
     ap.add_argument("--sweep", default="", help="sizes d2xd3,... each run in a fresh process")
     ap.add_argument("--shape-wise", type=int, default=0,
                     help="then also a whole fit with one shape-wise iteration of this many evaluations per shape")
+    ap.add_argument("--corrupt", type=int, default=0, help="with --shape-wise: corrupt slots with simulated scans")
+    ap.add_argument("--relabel", action="store_true", help="with --shape-wise: the relabelling stage too")
+    ap.add_argument("--write-meshes", action="store_true", help="with --shape-wise: also one OFF mesh per slot")
+    ap.add_argument("--fit-only", action="store_true",
+                    help="with --shape-wise: skip the default completion's stages, measure the whole fit only")
+    ap.add_argument("--write-dir", default="", help="where the outputs' temporary folder goes (default: /tmp)")
     ap.add_argument("--json", default="", help="write the result(s) here")
     args = ap.parse_args(argv)
     if not args.sweep:
