@@ -200,9 +200,10 @@ class ConsistentIdentityEnergy(IdentityEnergy):
         r2, r3 = min(int(rank[0]), m - 1), min(int(rank[1]), d3 - 1)
         blocks = [T]
         if r2 > 0 and r3 > 0:
+            # the one O(N^2) copy of the energy (N = d2 d3: 2.8 GB at 938 x 20), centred in place
             R = gram[np.ix_(flat, flat)].reshape(m, d3, m, d3)
             for axes in ((0,), (1,), (2,), (3,)):  # double centring of both sides, O(N^2)
-                R = R - R.mean(axis=axes, keepdims=True)
+                R -= R.mean(axis=axes, keepdims=True)
             P2 = np.linalg.eigh(np.einsum("aebe->ab", R))[1][:, ::-1][:, :r2]
             P3 = np.linalg.eigh(np.einsum("aeaf->ef", R))[1][:, ::-1][:, :r3]
             C2, C3 = np.eye(m) - 1.0 / m, np.eye(d3) - 1.0 / d3
@@ -210,7 +211,10 @@ class ConsistentIdentityEnergy(IdentityEnergy):
         B = np.concatenate(blocks, 0)
         own_slots = i * d3 + np.arange(d3)
         # Z: inner products of [identity i's inputs; t; Y] with every input slot
-        self.Z = np.concatenate([gram[own_slots], B @ gram[flat]], 0)  # [K, N]
+        # B scattered over all N slots rather than gram[flat], which would copy the Gram matrix
+        B_slots = np.zeros((B.shape[0], N))
+        B_slots[:, flat] = B
+        self.Z = np.concatenate([gram[own_slots], B_slots @ gram], 0)  # [K, N]
         BZ = self.Z[d3:, flat] @ B.T
         cross = self.Z[d3:, own_slots]  # [K - d3, inputs]
         self.Q = np.block([[gram[np.ix_(own_slots, own_slots)], cross.T], [cross, (BZ + BZ.T) / 2]])
