@@ -355,7 +355,17 @@ class CorrespondenceSettings:
     stretch do not slide, :func:`unfaithful_vertices`), suspect (a shape that moves slides towards
     a prediction made without the shapes whose disagreement exceeds ``suspect`` x the predictions'
     error and that have not moved yet: their drift would pull the prediction; 0 turns it off;
-    measured on Surrey 20 x 7, 30% drifted by 2 mm: -44% instead of -17%).
+    measured on Surrey 20 x 7, 30% drifted by 2 mm: -44% instead of -17%), error_scope
+    (``expression``, default: the prediction's error is estimated per expression, over that
+    expression's unmoved registered shapes, where it has at least ``min_column`` of them, else over
+    the database; ``database``: one error for all). Why per expression: how well the others predict
+    a shape depends on its expression (an extreme or idiosyncratic expression is predicted worse
+    for every identity); measured at iteration 0 on the harder Surrey variant, 40 x 10 with 30%
+    drifted, one database-wide error flags 27 drifted and 19 undrifted shapes, per-expression errors
+    29 and 2. Why ``min_column`` = 30: from fewer shapes, a third of them drifted, the robust
+    median is itself too uncertain; at 20 x 7 (20 per expression) per-expression errors moved fewer
+    drifted shapes (plain, 2 mm: -19% against -44% with the database's; harder: +5% against 0%)
+    (README, "Vertex correspondence").
 
     Settings of ``paper`` (rmm-spec 6.2 / 6.3):
     w_reg: w_R of E_R^0 (original code 20, paper 0.5). sub_runs x sub_run_evals: L-BFGS sub-runs
@@ -394,6 +404,8 @@ class CorrespondenceSettings:
     boundary_share: float = 0.5
     spline_stretch_limit: float = 1.5
     suspect: float = 1.5
+    error_scope: str = "expression"
+    min_column: int = 30
 
     def validate(self) -> None:
         if self.criterion not in ("prediction", "paper"):
@@ -402,6 +414,10 @@ class CorrespondenceSettings:
             raise ValueError("correspondence iterations, modes, registration_runs and registration_evals must be >= 1")
         if self.suspect < 0.0:
             raise ValueError(f"correspondence suspect must be >= 0, got {self.suspect}")
+        if self.error_scope not in ("expression", "database"):
+            raise ValueError(f"correspondence error_scope must be 'expression' or 'database', got '{self.error_scope}'")
+        if self.min_column < 2:
+            raise ValueError(f"correspondence min_column must be >= 2, got {self.min_column}")
         if not self.spline_stretch_limit > 1.0:
             raise ValueError(f"correspondence spline_stretch_limit must be > 1, got {self.spline_stretch_limit}")
         if not 0.0 < self.boundary_share < 1.0:

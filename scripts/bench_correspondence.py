@@ -78,13 +78,14 @@ def model_quality(shapes: torch.Tensor) -> dict:
     return out
 
 
-def run_one(source, d2: int, d3: int, drifted: float, drift_mm: float, variant: str, criterion: str, seed: int) -> dict:
+def run_one(source, d2: int, d3: int, drifted: float, drift_mm: float, variant: str, criterion: str, seed: int,
+            overrides: dict = None) -> dict:
     syn = make_database(source, d2, d3, drifted_rate=drifted, drift_mm=drift_mm, seed=seed,
                         performance_noise=0.25 if variant == "plain" else 0.0,
                         spatial_variation=1.0 if variant == "harder" else 0.0)
     db = syn.database
     cfg = RMMConfig(vertex_correspondence=True, outer_iterations=2, seed=seed,
-                    correspondence={"criterion": criterion})
+                    correspondence={"criterion": criterion, **(overrides or {})})
     t0 = time.perf_counter()
     result = RMMTrainer(cfg).fit(db)
     seconds = time.perf_counter() - t0
@@ -122,7 +123,7 @@ def run_one(source, d2: int, d3: int, drifted: float, drift_mm: float, variant: 
     return row
 
 
-def run_example(folder: str, drifted: float, drift_mm: float, seed: int) -> dict:
+def run_example(folder: str, drifted: float, drift_mm: float, seed: int, overrides: dict = None) -> dict:
     """Real faces: the original tool's example with ``drifted`` of its registered shapes slid by a
     simulated drift (their input is the truth), corrected by the default criterion; and one outer
     iteration of each criterion on the example as it is, timed."""
@@ -144,7 +145,8 @@ def run_example(folder: str, drifted: float, drift_mm: float, seed: int) -> dict
     for i, e in chosen:
         mask[i, e] = True
     t0 = time.perf_counter()
-    result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=0, seed=seed)).fit(drifted_db)
+    cfg = RMMConfig(vertex_correspondence=True, outer_iterations=0, seed=seed, correspondence=dict(overrides or {}))
+    result = RMMTrainer(cfg).fit(drifted_db)
     seconds = time.perf_counter() - t0
     corr = correspondence_errors(result.shapes, shapes, db.shapes, db.registered, db.faces)
     m = mask[db.registered].numpy()
@@ -180,8 +182,22 @@ def main(argv=None):
     ap.add_argument("--example", default=None, help="the original tool's example folder (real faces): "
                     "30%% of its registered shapes drifted by up to 7 mm, and both criteria timed")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a correspondence setting for every run (e.g. threshold=2.5), repeatable")
     ap.add_argument("--out", default="bench_correspondence")
     args = ap.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            overrides[key] = int(value)
+        except ValueError:
+            try:
+                overrides[key] = float(value)
+            except ValueError:
+                overrides[key] = value
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     source = load_sfm(args.sfm) if args.sfm else builtin_face_model()
     out = Path(args.out)
@@ -209,7 +225,7 @@ def main(argv=None):
              "s per visit |", "|" + "---|" * 13]
     for d2, d3, share, drift, variant in jobs:
         for criterion in args.criteria.split(","):
-            r = run_one(source, d2, d3, share, drift, variant, criterion, args.seed)
+            r = run_one(source, d2, d3, share, drift, variant, criterion, args.seed, overrides)
             rows.append(r)
             q = r["quality"]
             comps = ", ".join(f"{q[k]['identity']['components_for_90']}/{q[k]['expression']['components_for_90']}"
@@ -228,7 +244,7 @@ def main(argv=None):
                                                                 indent=1))
     example = None
     if args.example:
-        example = run_example(args.example, 0.3, 7.0, args.seed)
+        example = run_example(args.example, 0.3, 7.0, args.seed, overrides)
         lines += ["", f"Real example ({args.example}): {', '.join(example['drifted'])} drifted; their error "
                   f"{example['error_before_mm']:.3f} -> {example['error_after_mm']:.3f} mm, undrifted moved "
                   f"{example['undrifted_moved_mm']:.3f} mm, {example['shapes_moved']} shapes moved"

@@ -307,6 +307,37 @@ def test_bad_correspondence_settings_are_refused():
         RMMTrainer(RMMConfig(correspondence={"suspect": -1}))
     with pytest.raises(ValueError, match="boundary_share"):
         RMMTrainer(RMMConfig(correspondence={"boundary_share": 1.0}))
+    with pytest.raises(ValueError, match="error_scope"):
+        RMMTrainer(RMMConfig(correspondence={"error_scope": "identity"}))
+    with pytest.raises(ValueError, match="min_column"):
+        RMMTrainer(RMMConfig(correspondence={"min_column": 1}))
+
+
+def test_prediction_error_per_expression():
+    """Known answer: expression 0 is predicted to ~1 mm (one drifted shape at 5 mm), expression 1
+    to ~3 mm, expression 2 has too few shapes and takes the database's error. A shape of expression
+    1 at 5 mm is within twice its expression's error, though above twice the database's."""
+    from rmm_torch.correspondence import CorrespondenceSettings
+    from rmm_torch.stages.correspondence import expression_errors, prediction_error
+
+    rng = np.random.default_rng(0)
+    disagreement = {(i, 0): float(v) for i, v in enumerate(rng.uniform(0.9, 1.1, 8))}
+    disagreement[(8, 0)] = 5.0
+    disagreement.update({(i, 1): float(v) for i, v in enumerate(rng.uniform(2.8, 3.2, 9))})
+    disagreement.update({(i, 2): 2.0 for i in range(3)})
+    settings = CorrespondenceSettings(min_column=6)
+    overall = prediction_error(list(disagreement.values()), settings.threshold)
+    errors = expression_errors(disagreement, set(), overall, settings, 3)
+    # by default an expression needs 30 shapes: these columns are too small, the database's error holds
+    assert expression_errors(disagreement, set(), overall, CorrespondenceSettings(), 3) == [overall] * 3
+    assert 0.9 < errors[0] < 1.1 and 2.8 < errors[1] < 3.2 and errors[2] == overall
+    assert 5.0 > settings.threshold * overall and 5.0 < settings.threshold * errors[1]
+    assert 5.0 > settings.threshold * errors[0]  # the drifted shape of expression 0 still stands out
+    # moved shapes do not count, and a column left with too few falls back
+    moved = {(i, 1) for i in range(4)}
+    assert expression_errors(disagreement, moved, overall, settings, 3)[1] == overall
+    database = CorrespondenceSettings(error_scope="database", min_column=6)
+    assert expression_errors(disagreement, set(), overall, database, 3) == [overall] * 3
 
 
 def test_predictions_without_the_suspects_are_not_pulled_by_their_drift():

@@ -9,9 +9,10 @@ the database agrees on. Each outer iteration:
 1. predicts every registered shape from all the others and splits its disagreement with the
    prediction along the shape's normals (:func:`rmm_torch.correspondence.tangential_disagreement`);
 2. estimates the prediction's own tangential error from the shapes not moved yet (a moved shape's
-   disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`);
+   disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`),
+   per expression (``error_scope``; :func:`expression_errors`);
 3. visits the registered shapes in a seeded order; a shape whose tangential disagreement with its
-   current prediction exceeds ``threshold`` times that error (and ``min_gap_edges`` of an edge)
+   current prediction exceeds ``threshold`` times its expression's error (and ``min_gap_edges`` of an edge)
    slides over its own surface (:func:`rmm_torch.correspondence.register_to_prediction`, a
    thin-plate spline in texture space, so the surface is kept) towards the prediction made without
    the *suspects*, the unmoved shapes whose disagreement exceeds ``suspect`` times the error (their
@@ -55,7 +56,9 @@ class CorrespondenceReport:
     """What the registration to predictions did.
 
     iterations: per outer iteration, ``estimator`` (the predicting estimator), ``prediction_error_mm``
-    (the prediction's estimated tangential error), ``threshold_mm``, ``moved`` (slots moved in it),
+    (the prediction's estimated tangential error over the database), ``prediction_error_by_expression_mm``
+    ([d3], what decided), ``threshold_mm`` and ``threshold_by_expression_mm`` (the disagreements a shape
+    had to exceed), ``moved`` (slots moved in it),
     ``rejected`` (slots whose registration would have moved them farther from their input than
     ``max_move`` x their first tangential disagreement, undone), ``seconds``. moved: per moved slot, the mean distance (mm) of its final vertices from its input.
     disagreement: per registered slot, the tangential disagreement (mm) with its prediction when
@@ -110,6 +113,21 @@ def prediction_error(values: List[float], threshold: float) -> float:
     return min(m, LOWER_QUARTILE_TO_MEDIAN * quartile)
 
 
+def expression_errors(disagreement: Dict[Slot, float], moved, error: float, settings: CorrespondenceSettings,
+                      num_expressions: int) -> List[float]:
+    """[d3] the predictions' tangential error per expression: :func:`prediction_error` over the
+    expression's registered shapes not in ``moved``, where there are at least ``settings.min_column``
+    of them; ``error`` (the database's) elsewhere, and everywhere with ``error_scope = "database"``."""
+    out = [error] * num_expressions
+    if settings.error_scope == "database":
+        return out
+    for e in range(num_expressions):
+        column = [d for s, d in disagreement.items() if s[1] == e and s not in moved]
+        if len(column) >= settings.min_column:
+            out[e] = prediction_error(column, settings.threshold)
+    return out
+
+
 def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, estimate: EstimateSettings,
                             seed: int = 0) -> Tuple[FaceDatabase, CorrespondenceReport]:
     """The database with its drifted registered shapes re-parametrised (see the module docstring),
@@ -159,15 +177,17 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
             report.disagreement = dict(disagreement)
         unmoved = [d for s, d in disagreement.items() if s not in report.moved] or list(disagreement.values())
         error = prediction_error(unmoved, settings.threshold)
-        limit = max(settings.threshold * error, floor)
+        by_expression = expression_errors(disagreement, report.moved, error, settings, db.num_expressions)
+        limits = [max(settings.threshold * p, floor) for p in by_expression]
         moved: List[Slot] = []
         rejected: List[Slot] = []
-        suspects = {s for s in slots if s not in report.moved and disagreement[s] > max(settings.suspect * error, floor)}
+        suspects = {s for s in slots if s not in report.moved
+                    and disagreement[s] > max(settings.suspect * by_expression[s[1]], floor)}
         for k in torch.randperm(len(slots), generator=generator).tolist():
             s = slots[k]
             prediction = predictions[s] if not moved else predict_slot(validator, estimator, s)
             tangential = disagreement[s] if not moved else tangential_disagreement(shapes[s], prediction, db.faces)[0]
-            if tangential <= limit:
+            if tangential <= limits[s[1]]:
                 continue
             if settings.suspect > 0 and suspects - {s}:
                 prediction = predict_slot(validator, estimator, s, tuple(sorted(suspects - {s})))
@@ -193,15 +213,18 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
             moved.append(s)
             report.moved[s] = float((shapes[s] - db.shapes[s]).norm(dim=1).mean())
             log.debug("correspondence: %s tangential disagreement %.2f mm > %.2f: moved, distance to the "
-                      "prediction %.2f -> %.2f mm", db.slot_name(*s), tangential, limit, info["distance_before"],
+                      "prediction %.2f -> %.2f mm", db.slot_name(*s), tangential, limits[s[1]], info["distance_before"],
                       info["distance_after"])
         seconds = time.perf_counter() - t0
         report.iterations.append({"iteration": iteration + 1, "estimator": str(estimator),
-                                  "prediction_error_mm": error, "threshold_mm": limit, "moved": moved,
+                                  "prediction_error_mm": error, "prediction_error_by_expression_mm": by_expression,
+                                  "threshold_mm": max(settings.threshold * error, floor),
+                                  "threshold_by_expression_mm": limits, "moved": moved,
                                   "rejected": rejected, "seconds": seconds})
-        log.info("vertex correspondence, iteration %d/%d: predictions by %s, their tangential error %.2f mm; %d of "
-                 "%d registered shapes disagreed by more than %.2f mm and slid over their surface (%.1f s)",
-                 iteration + 1, settings.iterations, estimator, error, len(moved), len(slots), limit, seconds)
+        log.info("vertex correspondence, iteration %d/%d: predictions by %s, their tangential error %.2f mm "
+                 "(per expression %.2f-%.2f); %d of %d registered shapes disagreed by more than %.1f x their "
+                 "expression's and slid over their surface (%.1f s)", iteration + 1, settings.iterations, estimator,
+                 error, min(by_expression), max(by_expression), len(moved), len(slots), settings.threshold, seconds)
         if not moved:
             break
     if not report.moved:
