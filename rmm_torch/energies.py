@@ -129,6 +129,16 @@ class GramCache:
         self.G[:, k] = row
         self.R[k] = torch.dot(new.to(torch.float64), self.S)
 
+    def compactness(self, delta2: float = DELTA, delta3: float = DELTA) -> torch.Tensor:
+        """E_C of the current tensor (float64) from the inner products: the Gram matrix centred by
+        the current mean, G - R 1^T / N - 1 R^T / N + sum(R) / N^2, then D2 and D3 by partial
+        traces. O(N^2) and no copy of the data (:func:`compactness` centres a copy of it)."""
+        N = self.values.shape[0]
+        centred = self.G - self.R[:, None] / N - self.R[None, :] / N + self.R.sum() / N ** 2
+        G4 = centred.view(self.d2, self.d3, self.d2, self.d3)
+        return compactness_from_covariances(torch.einsum("aebe->ab", G4) / self.d3,
+                                            torch.einsum("aeaf->ef", G4) / self.d2, delta2, delta3)
+
     def data(self) -> torch.Tensor:
         """[d2, d3, d1] current tensor (original coordinates; a view of the storage)."""
         return self.values.view(self.d2, self.d3, self.d1)

@@ -70,6 +70,10 @@ def test_cache_update_tracks_full_recompute():
     Xr = (X2 - cache.reference).reshape(-1, X.shape[2])
     assert torch.allclose(cache.G, Xr @ Xr.T, rtol=1e-12, atol=1e-9)
     assert torch.allclose(cache.R, Xr @ Xr.sum(0), rtol=1e-12, atol=1e-9)
+    # E_C from the kept inner products (no copy of the data) equals the direct one, after moves
+    # that changed the mean
+    assert abs(float(cache.compactness()) - float(compactness(X2))) < 1e-9
+    assert abs(float(cache.compactness(0.5, 2.0)) - float(compactness(X2, 0.5, 2.0))) < 1e-9
 
 
 def test_gradcheck_energies():

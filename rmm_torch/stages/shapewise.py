@@ -27,7 +27,7 @@ from torch import nn
 from .. import progress
 from ..correspondence import CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, optimise_correspondence
 from ..database import FaceDatabase
-from ..energies import GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator, compactness
+from ..energies import GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator
 from ..optim import LBFGSSettings, Objective, lbfgs_minimise
 from ..scans import DataTerm, icp
 from .scans import ScanSettings, ScanState
@@ -157,7 +157,8 @@ class ShapeWisePass:
         self.registered_states: Dict[Slot, RegisteredShape] = {}
         if correspondence is not None and any(db.registered[s] for s in self.slots):
             t0 = time.perf_counter()
-            self.problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[db.registered][0],
+            first = tuple(db.registered.nonzero()[0].tolist())  # not db.shapes[db.registered]: a copy of them all
+            self.problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[first],
                                                  db.outer_boundary, db.inner_boundary, correspondence,
                                                  f"{db.source}: texcoords")
             log.info("vertex correspondence: spline basis of %d control points factorised in %.1f s "
@@ -184,7 +185,7 @@ class ShapeWisePass:
         self.scans.data_energy.update(e_d)
         self.iteration += 1
         delta = self.settings.delta
-        record = {"iteration": self.iteration, "E_C": float(compactness(self.cache.data(), delta, delta)),
+        record = {"iteration": self.iteration, "E_C": float(self.cache.compactness(delta, delta)),
                   "E_R_mean": e_r_total / max(len(self.slots), 1), "seconds": time.perf_counter() - t0}
         if e_d:
             record["E_D_mean"] = sum(e_d.values()) / len(e_d)
