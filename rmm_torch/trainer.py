@@ -206,8 +206,7 @@ class RMMTrainer:
         size), and the evidence relabelling judges corrupt slots by: {slot: [n, 3] fitted to its
         scan}. ``shapes`` gets its stand-ins back at the fitted slots (relabelling compares
         labellings with them), so the fits are put back only if the labels stay."""
-        fitted = [s for s in map(tuple, db.corrupt.nonzero().tolist())]
-        stand_ins = {s: shapes[s].clone() for s in fitted}
+        stand_ins = {tuple(s): shapes[tuple(s)].clone() for s in db.corrupt.nonzero().tolist()}
         state, shapes = self._scans(db, shapes, inplace=True)
         evidence = {s: shapes[s].clone() for s in state.fits}
         for s, before in stand_ins.items():

@@ -131,7 +131,7 @@ class ScanSettings:
         if self.landmark_sigma <= 0:
             raise ValueError(f"scans.landmark_sigma must be > 0 (mm), got {self.landmark_sigma}")
         if self.fit_method not in ("subspace", "model", "both"):
-            raise ValueError(f"scans.fit_method must be 'subspace' or 'model', got '{self.fit_method}'")
+            raise ValueError(f"scans.fit_method must be 'subspace', 'model' or 'both', got '{self.fit_method}'")
         if self.frame not in ("auto", "model", "scan"):
             raise ValueError(f"scans.frame must be 'auto', 'model' or 'scan', got '{self.frame}'")
         if self.same_frame_mm < 0:
