@@ -179,7 +179,7 @@ class ShapeCompactness:
         self.i, self.j, self.d2, self.d3, self.N = i, j, d2, d3, N
         self.delta2, self.delta3 = delta2, delta3
         self.reference = cache.reference
-        self._reference64 = cache.reference.to(torch.float64)
+        self._reference64 = cache._reference64  # the cache keeps it in step with its reference
         # float64 whatever the data's dtype (V is O(d1 m), one shape's worth of work): p = V yc feeds
         # covariances regularised by delta = 0.01, below float32's rounding of mm^2 inner products
         opts = dict(dtype=torch.float64, device=cache.values.device)
