@@ -300,16 +300,22 @@ def complete(db: FaceDatabase, estimator: Estimator, gram: Optional[torch.Tensor
     return out
 
 
-def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1e-9
+def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1e-9, dense_up_to: int = 3000
                       ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Where completed shapes are uncertain: principal directions of what the least-squares
     additive fit leaves unexplained in the registered shapes (the identity x expression
     interaction, predictable or not), with their variances.
 
-    R = (I - H) X_obs with H the additive fit's hat matrix; from the Gram matrix R R^T
-    (O(N_obs^2 d1)), directions u_k = R^T v_k / s_k and variances s_k^2 / dof, dof = N_obs minus
-    the additive fit's rank (the residuals' degrees of freedom, so the variances are unbiased).
-    Used as the Gaussian prior of a scan fit (:func:`rmm_torch.scans.fit_subspace`).
+    R = P X_obs with P = I - Q Q^T the projector off the additive design's column space (Q its
+    orthonormal basis [N_obs, d2 + d3 - 1]); from P G P, G the Gram matrix (O(N_obs^2 d1)),
+    directions u_k = R^T v_k / s_k and variances s_k^2 / dof, dof = N_obs minus the additive
+    fit's rank (the residuals' degrees of freedom, so the variances are unbiased). Used as the
+    Gaussian prior of a scan fit (:func:`rmm_torch.scans.fit_subspace`).
+
+    Memory: the one N_obs^2 Gram matrix, projected in place (rank-r updates, never the N_obs^2
+    projector). Time beyond the Gram matrix: a dense eigendecomposition up to ``dense_up_to``
+    registered shapes, else the top ``components`` eigenpairs by Lanczos (scipy ``eigsh``,
+    O(N_obs^2) per iteration instead of O(N_obs^3)).
 
     Returns:
         (basis [K, n, 3] orthonormal over the 3n coordinates, variances [K] in mm^2), K <= ``components``,
@@ -320,18 +326,34 @@ def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1
     registered = db.registered.reshape(-1)
     flat, rows = registered_rows(db)
     mean, gram = centred_gram(flat, rows)
+    total = float(gram.trace())
     A = additive_design(d2, d3)[registered]
-    hat = A @ torch.linalg.pinv(A)
-    dof = max(int(registered.sum()) - int(torch.linalg.matrix_rank(A)), 1)
-    residual_projector = torch.eye(hat.shape[0], dtype=torch.float64) - hat
-    vals, vecs = sorted_eigh(residual_projector @ gram @ residual_projector)
-    keep = vals > rel_tol * float(gram.trace())
-    keep[components:] = False
+    U, S, _ = torch.linalg.svd(A, full_matrices=False)
+    Q = U[:, S > S.max() * max(A.shape) * torch.finfo(torch.float64).eps]
+    dof = max(int(registered.sum()) - Q.shape[1], 1)
+    GQ = gram @ Q
+    # P G P = G - Q (G Q)^T - (G Q) Q^T + Q (Q^T G Q) Q^T, in place
+    gram.addmm_(Q, GQ.T, alpha=-1.0).addmm_(GQ, Q.T, alpha=-1.0).addmm_(Q @ (Q.T @ GQ), Q.T)
+    del GQ
+    k = min(components, gram.shape[0])
+    if gram.shape[0] <= dense_up_to or k >= gram.shape[0] - 1:
+        vals, vecs = sorted_eigh(gram)
+        vals, vecs = vals[:k], vecs[:, :k]
+    else:
+        from scipy.sparse.linalg import eigsh
+
+        w, v = eigsh(gram.numpy(), k=k, which="LA")
+        order = torch.from_numpy(w).argsort(descending=True)
+        vals, vecs = torch.from_numpy(w)[order].clamp_min(0), torch.from_numpy(v)[:, order]
+        signs = torch.sign(vecs[vecs.abs().argmax(dim=0), torch.arange(k)])
+        vecs = vecs * torch.where(signs == 0, torch.ones_like(signs), signs)
+    del gram
+    keep = vals > rel_tol * total
     vals, vecs = vals[keep], vecs[:, keep]
-    weights = (residual_projector @ vecs).T / vals.sqrt()[:, None]
+    vecs = vecs - Q @ (Q.T @ vecs)  # P v (v already lies in P's range up to rounding)
+    weights = vecs.T / vals.sqrt()[:, None]
     basis = apply_weights(weights, flat, rows, torch.empty(weights.shape[0], flat.shape[1], dtype=torch.float64), mean)
     return basis.reshape(-1, n, 3), vals / dof
-
 
 # ---------------------------------------------------------------------------------- self-validation
 def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float = 0.05, seed: int = 0

@@ -208,6 +208,16 @@ def test_residual_subspace_finds_a_planted_interaction_direction():
     additive_only = FaceDatabase(torch.where(registered[:, :, None, None], 100 + 10 * a + 10 * b, torch.nan),
                                  registered, faces)
     assert residual_subspace(additive_only)[0].shape[0] == 0
+    # the Lanczos path (large databases) finds the same subspace as the dense eigendecomposition,
+    # on noise of full rank: the top 8 of (7 - 1) x (5 - 1) = 24 residual directions
+    noisy = FaceDatabase(torch.where(registered[:, :, None, None],
+                                     shapes + torch.randn(shapes.shape, generator=g, dtype=torch.float64), torch.nan),
+                         registered, faces)
+    dense, dense_var = residual_subspace(noisy, 8)
+    lanczos, lanczos_var = residual_subspace(noisy, 8, dense_up_to=4)
+    assert dense.shape == lanczos.shape == (8, n, 3)
+    assert torch.allclose(dense_var, lanczos_var, rtol=1e-9)
+    assert torch.allclose(dense, lanczos, atol=1e-8)
 
 
 def test_subspace_fit_recovers_known_coefficients_and_tangential_position():
