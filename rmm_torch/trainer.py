@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Tuple
 
 import torch
 
 from . import checkpoint, progress
-from .completion import ValidationReport
+from .completion import Estimator, ValidationReport
 from .config import RMMConfig, RuntimeSettings, auto_threads
 from .database import FaceDatabase, to_input_order
 from .logger import RunLogger
@@ -37,7 +37,7 @@ from .scans import Similarity
 from .stages.correspondence import CorrespondenceReport, register_to_predictions
 from .stages.initial import initial_estimate
 from .stages.relabelling import relabel
-from .stages.scans import ScanState, fit_scans, prepare_scans
+from .stages.scans import ScanState, choose_fit_method, fit_scans, prepare_scans
 from .stages.shapewise import DataTensor, ShapeWisePass
 
 log = logging.getLogger(__name__)
@@ -65,6 +65,9 @@ class RMMResult:
         ``coverage`` (share of the template within rho of the scan) and ``landmark_residuals_mm``.
     correspondence: what stage 0 did (:class:`rmm_torch.stages.correspondence.CorrespondenceReport`),
         when it ran.
+    scan_fit_choice: with ``scans.fit_method: auto``, the self-validation that chose the scan fit
+        (:func:`rmm_torch.stages.scans.choose_fit_method`: ``chosen``, ``median_mm`` and
+        ``errors_mm`` per candidate, ``probes``).
     """
 
     shapes: torch.Tensor
@@ -78,6 +81,7 @@ class RMMResult:
     relabelling: List[PassReport] = field(default_factory=list)
     scan_fits: Dict[Slot, dict] = field(default_factory=dict)
     correspondence: Optional[CorrespondenceReport] = None
+    scan_fit_choice: Optional[dict] = None
 
     def in_input_order(self) -> torch.Tensor:
         """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e].
@@ -144,7 +148,7 @@ class RMMTrainer:
             # evidence); it is redone below only if the labels changed
             scanned = evidence = None
             if cfg.relabel:
-                scanned, evidence = self._scans_for_relabelling(db, estimate.shapes)
+                scanned, evidence = self._scans_for_relabelling(db, estimate.shapes, estimate.estimator)
                 relabelled = relabel(db, estimate, cfg.relabelling, cfg.outer_iterations, cfg.seed, self.logger,
                                      evidence)
                 db, perm, passes = relabelled.database, relabelled.permutation, relabelled.passes
@@ -160,13 +164,14 @@ class RMMTrainer:
                 log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
                          int(db.corrupt.sum()))
             if scanned is None:
-                scanned = self._scans(db, estimate.shapes, inplace=True)  # the estimate is not used after this
+                scanned = self._scans(db, estimate.shapes, True, estimate.estimator)  # not used after this
             scans, initial = scanned
             shapes, history = self._shape_wise(db, initial, scans, resume, fingerprint)
             model = MultilinearModel.from_tensor(shapes, db.faces, landmark_indices=db.landmark_indices)
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimate.name)
         return RMMResult(shapes, perm, model, history, estimate.report, estimate.name, dict(scans.transforms),
-                         dict(scans.data_energy), passes, dict(scans.fits), correspondence)
+                         dict(scans.data_energy), passes, dict(scans.fits), correspondence,
+                         scans.choice)
 
     def _correspondence(self, db: FaceDatabase) -> Tuple[FaceDatabase, Optional[CorrespondenceReport]]:
         """Stage 0: the database with its drifted registered shapes re-parametrised (criterion
@@ -188,26 +193,30 @@ class RMMTrainer:
             self.logger.validation(estimate.report)
         return estimate
 
-    def _scans(self, db: FaceDatabase, initial: torch.Tensor, inplace: bool) -> Tuple[ScanState, torch.Tensor]:
-        """Stage 3 on the estimate ``initial`` [d2, d3, n, 3]: the used scans' state, and the
-        estimate with the fitted corrupt slots replaced by their fits (written into ``initial``
-        with ``inplace``)."""
+    def _scans(self, db: FaceDatabase, initial: torch.Tensor, inplace: bool, estimator: Optional[Estimator]
+               ) -> Tuple[ScanState, torch.Tensor]:
+        """Stage 3 on the estimate ``initial`` [d2, d3, n, 3] of ``estimator``: the used scans'
+        state, and the estimate with the fitted corrupt slots replaced by their fits (written into
+        ``initial`` with ``inplace``). ``scans.fit_method: auto`` is resolved here, per database."""
         cfg = self.config
         if not (cfg.use_scans and db.corrupt.any()):
             return ScanState(), initial
-        scans = prepare_scans(db, initial, cfg.scans)
-        if (cfg.scans.fit or cfg.scans.surface) and scans.scans:
-            initial = fit_scans(db, initial, scans, cfg.scans, inplace)
+        scans, settings = prepare_scans(db, initial, cfg.scans), cfg.scans
+        if settings.fit and settings.fit_method == "auto" and scans.scans:
+            scans.choice = choose_fit_method(db, estimator, settings, cfg.seed)
+            settings = replace(settings, fit_method=scans.choice["chosen"])
+        if (settings.fit or settings.surface) and scans.scans:
+            initial = fit_scans(db, initial, scans, settings, inplace)
         return scans, initial
 
-    def _scans_for_relabelling(self, db: FaceDatabase, shapes: torch.Tensor
+    def _scans_for_relabelling(self, db: FaceDatabase, shapes: torch.Tensor, estimator: Optional[Estimator]
                                ) -> Tuple[Tuple[ScanState, torch.Tensor], Dict[Slot, torch.Tensor]]:
         """The scan stage in the input labelling, written into ``shapes`` (no copy of the data's
         size), and the evidence relabelling judges corrupt slots by: {slot: [n, 3] fitted to its
         scan}. ``shapes`` gets its stand-ins back at the fitted slots (relabelling compares
         labellings with them), so the fits are put back only if the labels stay."""
         stand_ins = {tuple(s): shapes[tuple(s)].clone() for s in db.corrupt.nonzero().tolist()}
-        state, shapes = self._scans(db, shapes, inplace=True)
+        state, shapes = self._scans(db, shapes, True, estimator)
         evidence = {s: shapes[s].clone() for s in state.fits}
         for s, before in stand_ins.items():
             shapes[s] = before

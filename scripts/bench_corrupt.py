@@ -12,8 +12,9 @@ per-vertex error in the scans' valid regions (mm):
                each scan (paper section 5.2; rmm_torch.baselines.halrtc_mm)
     ignored    rmm_torch's default completion with the scans ignored (RMMConfig(use_scans=False)):
                the best completion of the same slots as if they were missing
-    default    rmm_torch's default: that completion, rigid landmark alignment + ICP, and the
-               subspace fit of each corrupt slot to its scan (RMMConfig())
+    default    rmm_torch's default: that completion, rigid landmark alignment + ICP, and the scan
+               fit chosen by self-validation on simulated scans of registered shapes (RMMConfig())
+    subspace   the default with the subspace fit named (scans={"fit_method": "subspace"})
     model_fit  the default with the model of the estimate fitted to each scan instead of the subspace
                fit (RMMConfig(scans={"fit_method": "model"}))
     both       the model fit, then the subspace fit from it (scans={"fit_method": "both"})
@@ -39,12 +40,27 @@ from rmm_torch import RMMConfig, RMMTrainer, baselines
 from rmm_torch.metrics import valid_region_mask, vertex_distances
 from rmm_torch.synthetic import load_sfm, make_database
 
-METHODS = ("avs", "halrtc_mm", "ignored", "default", "model_fit", "both", "refined", "rmm")
+METHODS = ("avs", "halrtc_mm", "ignored", "default", "subspace", "model_fit", "both", "refined", "rmm")
+
+
+def scan_overrides(name):
+    """``default:auto_probes=10:same_frame_mm=2`` -> ("default", {"auto_probes": 10, "same_frame_mm": 2})."""
+    import yaml
+
+    base, *pairs = name.split(":")
+    return base, {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in pairs)}
 
 
 def run(name, db, seed, iterations):
     t = time.perf_counter()
-    if name == "avs":
+    name, extra = scan_overrides(name)
+    if extra:
+        if name not in ("default", "model_fit", "both"):
+            raise ValueError(f"scan settings only apply to default, model_fit and both, not '{name}'")
+        method = {"default": "auto", "model_fit": "model", "both": "both"}[name]
+        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations,
+                                      scans={"fit_method": method, **extra})).fit(db).shapes
+    elif name == "avs":
         shapes = baselines.avs(db)
     elif name == "ignored":
         shapes = RMMTrainer(RMMConfig(use_scans=False, seed=seed)).fit(db).shapes
@@ -52,6 +68,8 @@ def run(name, db, seed, iterations):
         shapes = baselines.halrtc_mm(db)
     elif name == "default":
         shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations)).fit(db).shapes
+    elif name == "subspace":
+        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations, scans={"fit_method": "subspace"})).fit(db).shapes
     elif name in ("model_fit", "both"):
         method = "model" if name == "model_fit" else "both"
         shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations, scans={"fit_method": method})).fit(db).shapes

@@ -11,7 +11,9 @@ along the true surface normal and along the surface (tangential: the corresponde
 database's frame (no motion), as the example's real scan is. Methods:
 
     ignored    RMMConfig(use_scans=False): the slot completed as if missing
-    default    RMMConfig(): alignment, ICP, the subspace fit; the frame judged per scan ("auto")
+    default    RMMConfig(): alignment, ICP, the scan fit chosen by self-validation on the other
+               registered shapes (scans.fit_method "auto"); the frame judged per scan ("auto")
+    subspace   RMMConfig(scans={"fit_method": "subspace"}): the subspace fit (the default until 2026-12-17)
     scan_frame RMMConfig(scans={"frame": "scan"}): the same, always mapped back by the transform
     surface    RMMConfig(scans={"surface": True}): the default plus the surface fit
     halrtc_mm  rmm_torch.baselines.halrtc_mm (paper section 5.2)
@@ -33,10 +35,17 @@ from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer, baselines
 from rmm_torch.scans import vertex_normals
 from rmm_torch.synthetic import with_simulated_scan
 
-METHODS = ("ignored", "default", "scan_frame", "surface", "halrtc_mm", "rmm", "fit_scan", "model_fit", "both")
+METHODS = ("ignored", "default", "subspace", "scan_frame", "surface", "halrtc_mm", "rmm", "fit_scan", "model_fit", "both")
 
 
 def reconstruct(name, db, i, e, iterations):
+    base, *pairs = name.split(":")
+    if pairs:  # default:auto_probes=10 -> the default with those scan settings
+        import yaml
+
+        method = {"default": "auto", "model_fit": "model", "both": "both"}[base]
+        extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in pairs)}
+        return RMMTrainer(RMMConfig(scans={"fit_method": method, **extra})).fit(db).shapes[i, e]
     if name == "halrtc_mm":
         return baselines.halrtc_mm(db)[i, e]
     if name == "fit_scan":
@@ -51,6 +60,8 @@ def reconstruct(name, db, i, e, iterations):
         cfg = RMMConfig(scans={"surface": True})
     elif name == "default":
         cfg = RMMConfig()
+    elif name == "subspace":
+        cfg = RMMConfig(scans={"fit_method": "subspace"})
     elif name == "both":
         cfg = RMMConfig(scans={"fit_method": "both"})
     elif name == "model_fit":
@@ -76,7 +87,7 @@ def main():
     rng = np.random.default_rng(args.seed)
     rows = []
     motion = dict(rotation_deg=0.0, translation=0.0) if args.in_model_frame else {}
-    print(f"{'slot':>14} " + " ".join(f"{m:>22}" for m in methods), flush=True)
+    print(f"{'slot':>14} " + " ".join(f"{m[-22:]:>22}" for m in methods), flush=True)
     for i, e in db.registered.nonzero().tolist():
         truth = db.shapes[i, e]
         normals = torch.from_numpy(vertex_normals(truth.numpy(), db.faces.numpy()))

@@ -25,6 +25,7 @@ from rmm_torch.scans import vertex_normals
 CONFIGS = {
     "ignored": dict(use_scans=False),
     "default": dict(),
+    "subspace": dict(scans={"fit_method": "subspace"}),
     "scan_frame": dict(scans={"frame": "scan"}),
     "surface": dict(scans={"surface": True}),
     "surface_only": dict(scans={"fit": False, "surface": True}),

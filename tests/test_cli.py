@@ -47,6 +47,11 @@ def test_reference_example_run(tmp_path):
     proc = run(["data=reference_layout", f"data.root={EXAMPLE}", "metrics.specificity_samples=100"], tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert len(list((tmp_path / "run" / "shapes").glob("*.off"))) == 12
+    # on these real faces the self-validation picks the model fit for the corrupt scan (README)
+    assert "scan fit: both (chosen by self-validation on 6 simulated scans" in proc.stdout
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["scan_fit_choice"]["chosen"] == "both"
+    assert "model" in metrics["corrupt_scans"]["Id_4_Exp2.off"]["fit"]
 
 
 def test_help_is_the_projects_own():

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+import rmm_torch
 from rmm_torch import DataError, RMMConfig, RMMTrainer, Scan, baselines
 from rmm_torch.metrics import valid_region_errors
 from rmm_torch.scans import (DataTerm, PreparedScan, Similarity, fit_similarity, icp, landmark_alignment,
@@ -263,11 +264,19 @@ def test_with_simulated_scan_turns_a_registered_slot_into_a_corrupt_one():
 
 
 def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(caplog):
+    """Exactly additive data leave no residual subspace: the subspace fit cannot run, so a slot
+    gets the shape-wise pass when that fit is named, and the model fit when the choice is automatic
+    (the subspace candidate marked unusable, never chosen)."""
     syn = make_database(None, 6, 4, corrupt_rate=0.1, seed=2, identity_dependence=0.0)  # exactly additive
+    cfg = dict(completion="additive", outer_iterations=1, shape_wise={"lbfgs": {"max_eval": 5}})
     with caplog.at_level(logging.WARNING):
-        result = RMMTrainer(RMMConfig(completion="additive", outer_iterations=1, shape_wise={"lbfgs": {"max_eval": 5}})).fit(syn.database)
+        result = RMMTrainer(RMMConfig(scans={"fit_method": "subspace"}, **cfg)).fit(syn.database)
     assert "no residual subspace" in caplog.text
     assert not result.scan_fits and result.history and "E_D_mean" in result.history[0]
+    auto = RMMTrainer(RMMConfig(**cfg)).fit(syn.database)
+    assert auto.scan_fit_choice["chosen"] == "both" and "subspace" not in auto.scan_fit_choice["median_mm"]
+    assert all(x is None for x in auto.scan_fit_choice["errors_mm"]["subspace"])
+    assert set(auto.scan_fits) == set(syn.database.scans) and all("model" in r for r in auto.scan_fits.values())
 
 
 def test_surface_fit_brings_a_smooth_normal_offset_onto_the_scan_and_keeps_the_correspondence():
@@ -299,6 +308,10 @@ def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
     syn = make_database(None, 8, 4, corrupt_rate=0.1, seed=3)
     db = syn.database
     cfg = dict(outer_iterations=0, estimate={"validation_folds": 3})
+
+    def RMMConfig(scans=None, **kw):  # one scan fit for all of them (the automatic choice depends on the frame)
+        return rmm_torch.RMMConfig(scans={"fit_method": "subspace", **(scans or {})}, **kw)
+
     scan_frame = RMMTrainer(RMMConfig(scans={"frame": "scan"}, **cfg)).fit(db)
     default = RMMTrainer(RMMConfig(**cfg)).fit(db)  # "auto": each slot by how far its alignment moves it
     for slot, report in scan_frame.scan_fits.items():
@@ -325,3 +338,45 @@ def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
     assert all(r["surface"]["movement_mm"] > 0.05 for r in unruled.scan_fits.values())
     auto = RMMTrainer(RMMConfig(scans={"same_frame_mm": 100.0}, **cfg)).fit(db)
     assert all(r["frame"] == "model" for r in auto.scan_fits.values())
+
+
+def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces():
+    """``scans.fit_method: auto`` hides registered shapes, simulates scans of them and keeps the
+    candidate that reconstructs them best. On the built-in faces that is the subspace fit (the
+    model fit is 10x worse there: README); the run then equals one with that method named, the
+    probes are spread over distinct identities, the choice is seeded, and the database's own
+    corrupt scans are never read by it."""
+    from rmm_torch.stages.scans import ScanSettings, choose_fit_method
+
+    syn = make_database(None, 10, 5, corrupt_rate=0.1, seed=2, performance_noise=0.25)
+    db = syn.database
+    cfg = dict(outer_iterations=0, estimate={"validation_folds": 3})
+    auto = RMMTrainer(RMMConfig(scans={"fit_method": "auto"}, **cfg)).fit(db)
+    choice = auto.scan_fit_choice
+    assert choice["chosen"] == "subspace"
+    assert set(choice["errors_mm"]) == {"subspace", "both"} and len(choice["probes"]) == 6
+    assert len({name.split("_Exp")[0] for name in choice["probes"]}) == 6
+    assert all(len(v) == 6 for v in choice["errors_mm"].values())
+    assert choice["median_mm"]["subspace"] == min(choice["median_mm"].values())
+    assert choice["median_mm"]["subspace"] < 0.1 < choice["median_mm"]["both"]
+    named = RMMTrainer(RMMConfig(scans={"fit_method": "subspace"}, **cfg)).fit(db)
+    assert named.scan_fit_choice is None
+    assert torch.equal(auto.shapes, named.shapes)
+    # garbage in the real corrupt scans changes the fits, not the choice
+    junk = {slot: Scan(scan.vertices + 40.0 * torch.randn_like(scan.vertices), None, scan.landmarks, scan.name)
+            for slot, scan in db.scans.items()}
+    settings = ScanSettings(fit_method="auto")
+    from rmm_torch.completion import Estimator
+    est = Estimator("additive")
+    with_junk = choose_fit_method(dataclasses.replace(db, scans=junk), est, settings, 0)
+    plain = choose_fit_method(db, est, settings, 0)
+    assert with_junk.pop("seconds") > 0 and plain.pop("seconds") > 0
+    assert with_junk == plain
+
+
+@pytest.mark.parametrize("bad", [dict(auto_candidates=[]), dict(auto_candidates=["auto"]),
+                                 dict(auto_candidates=["subspace", "nearest"]), dict(auto_probes=0),
+                                 dict(auto_max_shapes=2)])
+def test_auto_fit_method_settings_are_checked(bad):
+    with pytest.raises(ValueError, match="scans.auto_"):
+        RMMTrainer(RMMConfig(scans={"fit_method": "auto", **bad}))

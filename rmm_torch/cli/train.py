@@ -93,6 +93,8 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
             "E_D_mm2": result.data_energy.get((i, e)), "model_to_scan": result.transforms[(i, e)].as_dict(),
             **({"fit": result.scan_fits[(i, e)]} if (i, e) in result.scan_fits else {})}
             for (i, e) in sorted(result.transforms)}
+    if result.scan_fit_choice is not None:
+        metrics["scan_fit_choice"] = result.scan_fit_choice
     if result.correspondence is not None:
         metrics["correspondence"] = result.correspondence.as_dict(db)
     if result.relabelling:
@@ -220,6 +222,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         summary.append(f"  self-validated median completion error: {result.validation.estimated_median_error:.2f} mm")
     if "completion_error_mm" in metrics:
         summary.append(f"  true median completion error: {metrics['completion_error_mm']['median']:.2f} mm")
+    if result.scan_fit_choice is not None:
+        c = result.scan_fit_choice
+        summary.append(f"  scan fit: {c['chosen']} (chosen by self-validation on {len(c['probes'])} simulated scans: "
+                       + ", ".join(f"{m} {v:.2f} mm" for m, v in c["median_mm"].items()) + ")")
     if result.correspondence is not None:
         rep = result.correspondence
         summary.append(f"  vertex correspondence: {rep.skipped}" if rep.skipped else

@@ -5,13 +5,16 @@ All transforms map model coordinates to scan coordinates; the scan itself is nev
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
+import numpy as np
 import torch
 
-from ..completion import residual_subspace
+from ..completion import Estimator, complete, residual_subspace, validation_identities
 from ..database import FaceDatabase
 from ..errors import DataError
 from ..fitting import Fit, fit_scan
@@ -22,6 +25,7 @@ from ..scans import (DataTerm, PreparedScan, Similarity, fit_subspace, fit_surfa
 log = logging.getLogger(__name__)
 
 Slot = Tuple[int, int]
+FIT_METHODS = ("subspace", "model", "both")
 
 
 @dataclass
@@ -45,16 +49,20 @@ class ScanSettings:
             it off): point-to-plane E_D only informs the surface-normal part of a vertex's error,
             a third of it on Surrey-model data (README), and the prior recovers the rest.
         fit_components, fit_iterations: the subspace's size and the fit's rounds (ICP + solve).
-        fit_method: ``"subspace"`` (default) the fit above; ``"model"``: the multilinear model learned
-            from the estimate (corrupt slots completed as missing; one more tensor of the data's
-            size) is fitted to the scan (:func:`rmm_torch.fitting.fit_scan`: landmarks, truncated
+        fit_method: ``"subspace"``: the fit above; ``"model"``: the multilinear model learned from
+            the estimate (corrupt slots completed as missing; one more tensor of the data's size) is
+            fitted to the scan (:func:`rmm_torch.fitting.fit_scan`: landmarks, truncated
             point-to-plane pairs, pose and coefficients jointly), starting at the slot's own
             coefficients and pose, its prior centred there; ``"both"``: the model fit, then the
-            subspace fit from it. Not the default: better on the real example (its corrupt slot's
-            covered region 0.985 / 0.907 mm against 1.165; real-face self-validation 0.874 / 0.852
-            against 0.914) but worse on synthetic faces (Surrey 30 x 7, 10% corrupt: 0.202 / 0.211
-            against 0.139; the built-in faces of the tests: 0.34 against 0.015, worse than ignoring
-            the scan, 0.046): its many coefficients follow the scan's noise and occluder edges (README).
+            subspace fit from it; ``"auto"`` (default): chosen per database among
+            ``auto_candidates`` by self-validation on simulated scans of ``auto_probes`` of its
+            registered shapes (:func:`choose_fit_method`, on at most ``auto_max_shapes`` slots).
+            Which fit pays depends on the faces (README, measured): the subspace fit on the plain
+            Surrey-model generator (30 x 7, 10% corrupt: 0.139 mm against 0.211 for ``both``) and
+            the built-in faces (0.015 against 0.35), the model fit on real faces (the example's
+            corrupt slot, covered region: 0.907 against 1.165) and on the harder Surrey-model
+            variant (30 x 7, 25%: 2.23 against 3.34); its many coefficients follow the scan's noise
+            where the subspace's few directions explain the faces.
         surface: after the subspace fit (or from the completion where there is none), fit the
             slot's surface to the scan by a smooth displacement field that keeps the estimate's
             correspondence (:func:`rmm_torch.scans.fit_surface`: truncated point-to-plane, robust
@@ -99,7 +107,10 @@ class ScanSettings:
     fit: bool = True
     fit_components: int = 50
     fit_iterations: int = 10
-    fit_method: str = "subspace"
+    fit_method: str = "auto"
+    auto_candidates: List[str] = field(default_factory=lambda: ["subspace", "both"])
+    auto_probes: int = 6
+    auto_max_shapes: int = 400
     surface: bool = False
     surface_components: int = 200
     surface_stiffness: List[float] = field(default_factory=lambda: [100.0, 30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01])
@@ -130,8 +141,15 @@ class ScanSettings:
             raise ValueError(f"scans.surface_noise must be >= 0 (mm) or null, got {self.surface_noise}")
         if self.landmark_sigma <= 0:
             raise ValueError(f"scans.landmark_sigma must be > 0 (mm), got {self.landmark_sigma}")
-        if self.fit_method not in ("subspace", "model", "both"):
-            raise ValueError(f"scans.fit_method must be 'subspace', 'model' or 'both', got '{self.fit_method}'")
+        if self.fit_method not in FIT_METHODS + ("auto",):
+            raise ValueError(f"scans.fit_method must be 'auto', 'subspace', 'model' or 'both', got '{self.fit_method}'")
+        if not self.auto_candidates or any(m not in FIT_METHODS for m in self.auto_candidates):
+            raise ValueError(f"scans.auto_candidates must be a non-empty list of {FIT_METHODS}, "
+                             f"got {list(self.auto_candidates)}")
+        if self.auto_probes < 1:
+            raise ValueError(f"scans.auto_probes must be >= 1, got {self.auto_probes}")
+        if self.auto_max_shapes < 6:
+            raise ValueError(f"scans.auto_max_shapes must be >= 6, got {self.auto_max_shapes}")
         if self.frame not in ("auto", "model", "scan"):
             raise ValueError(f"scans.frame must be 'auto', 'model' or 'scan', got '{self.frame}'")
         if self.same_frame_mm < 0:
@@ -147,6 +165,7 @@ class ScanState:
     transforms: Dict[Slot, Similarity] = field(default_factory=dict)
     data_energy: Dict[Slot, float] = field(default_factory=dict)
     fits: Dict[Slot, dict] = field(default_factory=dict)
+    choice: Optional[dict] = None
 
     def state_dict(self) -> dict:
         return {"transforms": {f"{i},{e}": {"s": float(t.s), "R": t.R, "t": t.t}
@@ -162,9 +181,10 @@ class ScanState:
                                  for k, x in state["data_energy"].items()})
 
 
-def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSettings) -> ScanState:
+def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSettings, quiet: bool = False) -> ScanState:
     """Normals and kd-tree once per scan, the landmark alignment of the initial estimate
-    [d2, d3, n, 3], one ICP, and the overlap check (a scan that does not overlap is not used)."""
+    [d2, d3, n, 3], one ICP, and the overlap check (a scan that does not overlap is not used;
+    ``quiet``: said at DEBUG, not as a warning)."""
     if db.landmark_indices is None:
         raise DataError(f"{db.source}: corrupt scans need template landmark indices to be aligned")
     state = ScanState()
@@ -176,7 +196,7 @@ def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSetting
         transform, _ = icp(prepared, v, transform, settings.icp_iterations, settings.rho)
         share = overlap(prepared, v, transform, settings.rho)
         if share < settings.min_overlap:
-            log.warning("%s (%s): only %.0f%% of the template lies within %.1f mm of the scan after alignment; "
+            log.log(logging.DEBUG if quiet else logging.WARNING, "%s (%s): only %.0f%% of the template lies within %.1f mm of the scan after alignment; "
                         "the scan is not used and the slot is completed as missing", slot, scan.name,
                         100 * share, settings.rho)
             continue
@@ -184,76 +204,119 @@ def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSetting
     return state
 
 
+@dataclass
+class FitTools:
+    """What every slot's scan fit shares: the residual subspace (``basis`` [K, n, 3], ``variances``
+    [K]), the multilinear ``model`` of the estimate, the surface fit's ``smooth`` basis; None where
+    the settings do not use it."""
+
+    basis: Optional[torch.Tensor] = None
+    variances: Optional[torch.Tensor] = None
+    model: Optional[MultilinearModel] = None
+    smooth: Optional[tuple] = None
+
+    @property
+    def empty(self) -> bool:
+        return self.basis is None and self.model is None and self.smooth is None
+
+
+def fit_tools(db: FaceDatabase, initial: torch.Tensor, settings: ScanSettings, quiet: bool = False) -> FitTools:
+    """The :class:`FitTools` of ``settings`` (``fit_method`` resolved, not ``"auto"``) on ``db`` and its
+    estimate ``initial`` [d2, d3, n, 3]."""
+    tools = FitTools()
+    if settings.fit and settings.fit_method in ("model", "both"):
+        tools.model = MultilinearModel.from_tensor(initial, db.faces, landmark_indices=db.landmark_indices)
+    if settings.fit and settings.fit_method != "model":
+        tools.basis, tools.variances = residual_subspace(db, settings.fit_components)
+        if tools.basis.shape[0] == 0:
+            if not quiet:
+                log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
+                            "additive); %s", db.source, "the subspace fit is skipped" if settings.surface else
+                            "the corrupt slots go through the shape-wise E_C + E_D + E_R pass instead")
+            tools.basis = tools.variances = None
+    if settings.surface:
+        tools.smooth = smooth_basis(db.faces, db.num_vertices, settings.surface_components)
+    return tools
+
+
+def fit_slot(db: FaceDatabase, shape: torch.Tensor, i: int, e: int, scan: PreparedScan, transform: Similarity,
+             settings: ScanSettings, tools: FitTools) -> Tuple[torch.Tensor, Similarity, dict]:
+    """Fit slot (i, e)'s estimate ``shape`` [n, 3] to its prepared ``scan`` from the model -> scan
+    ``transform``: the model fit, the subspace fit, the surface fit, as ``tools`` hold them.
+    Returns (the fitted shape [n, 3] float64 in the frame ``settings.frame`` judges, the transform
+    from then on (the identity when the scan's frame is the model's), the slot's report)."""
+    slot = db.slot_name(i, e)
+    shape, report = shape.to(torch.float64), {}
+    model = tools.model
+    if model is not None:
+        start = Fit(model.U_id[i:i + 1], model.U_exp[e:e + 1], None,
+                    torch.tensor([float(transform.s)], dtype=model.core.dtype), transform.R[None].to(model.core.dtype),
+                    transform.t[None].to(model.core.dtype), None, None, 0)
+        fit = fit_scan(model, db.scans[(i, e)], db.landmark_indices, start=start, rho=settings.rho,
+                       scale=settings.scale, prior_mean=(model.U_id[i], model.U_exp[e]))
+        movement = float((fit.shapes[0].to(torch.float64) - shape).norm(dim=1).mean())
+        shape, transform = fit.shapes[0].to(torch.float64), fit.transform(0)
+        report["model"] = {"movement_mm": movement, "ranks": list(model.ranks),
+                           **{k: fit.report[0][k] for k in ("scan_distance_mm", "coverage", "noise_mm", "rounds")
+                              if k in fit.report[0]}}
+        log.debug("%s: model fit to %s (ranks %s): moved %.2f mm on average, median distance to the scan %.2f mm",
+                  slot, scan.name, tuple(model.ranks), movement, fit.report[0].get("scan_distance_mm", float("nan")))
+    if tools.basis is not None:
+        fit = fit_subspace(scan, shape, tools.basis, tools.variances, transform, settings.fit_iterations, settings.rho)
+        shape, transform = fit.shape, fit.transform
+        report["subspace"] = {"sigma_mm": fit.sigma, "inlier_share": fit.inlier_share,
+                              "movement_mm": fit.movement, "components": int(tools.basis.shape[0])}
+        log.debug("%s: subspace fit to %s (%d components): moved %.2f mm on average, noise %.2f mm, "
+                  "%.0f%% of the template within %.1f mm", slot, scan.name, tools.basis.shape[0],
+                  fit.movement, fit.sigma, 100 * fit.inlier_share, settings.rho)
+    motion = mean_motion(transform, shape)
+    frame = settings.frame if settings.frame != "auto" else \
+        ("model" if motion <= settings.same_frame_mm else "scan")
+    if tools.smooth is not None:
+        noise = scan_noise(scan) if settings.surface_noise is None else settings.surface_noise
+        surf = fit_surface(scan, shape, db.faces, transform, tools.smooth, db.landmark_indices,
+                           tuple(settings.surface_stiffness), rho=settings.rho,
+                           landmark_sigma=settings.landmark_sigma, tangential=settings.surface_tangential,
+                           noise=noise or None, rounds=2)
+        on_scan = surf.shape
+        report["surface"] = {"sigma_mm": surf.sigma, "scan_noise_mm": noise, "inlier_share": surf.inlier_share,
+                             "movement_mm": surf.movement, "components": int(tools.smooth[0].shape[1])}
+        log.debug("%s: surface fit to %s: moved %.2f mm on average, noise %.2f mm, %.0f%% of the template "
+                  "paired with the scan", slot, scan.name, surf.movement, surf.sigma, 100 * surf.inlier_share)
+    else:
+        on_scan = transform.apply(shape)
+    if frame == "model":
+        shape, transform = on_scan, Similarity.identity()
+    else:
+        shape = transform.inverse_apply(on_scan)
+    report.update({"frame": frame, "alignment_motion_mm": motion})
+    return shape, transform, report
+
+
 def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, settings: ScanSettings,
               inplace: bool = False) -> torch.Tensor:
-    """Fit every used corrupt slot to its scan: the subspace fit (``settings.fit``), then the
-    surface fit (``settings.surface``). Returns ``initial`` [d2, d3, n, 3] with those slots
-    replaced by their fits (a new tensor, or ``initial`` itself with ``inplace``: no copy of the
-    data's size); transforms, E_D and reports go into ``state``. A slot kept in the scan's frame
-    (``settings.frame``) gets the identity transform from then on."""
-    basis = variances = model = None
-    if settings.fit and settings.fit_method in ("model", "both"):
-        model = MultilinearModel.from_tensor(initial, db.faces, landmark_indices=db.landmark_indices)
-    if settings.fit and settings.fit_method != "model":
-        basis, variances = residual_subspace(db, settings.fit_components)
-        if basis.shape[0] == 0:
-            log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
-                        "additive); %s", db.source, "the subspace fit is skipped" if settings.surface else
-                        "the corrupt slots go through the shape-wise E_C + E_D + E_R pass instead")
-            basis = None
-    if basis is None and model is None and not settings.surface:
+    """Fit every used corrupt slot to its scan (:func:`fit_slot`; ``settings.fit_method`` resolved,
+    not ``"auto"``). Returns ``initial`` [d2, d3, n, 3] with those slots replaced by their fits (a
+    new tensor, or ``initial`` itself with ``inplace``: no copy of the data's size); transforms, E_D
+    and reports go into ``state``. A slot kept in the scan's frame (``settings.frame``) gets the
+    identity transform from then on."""
+    if settings.fit_method == "auto":
+        raise ValueError("fit_scans needs a resolved scans.fit_method; choose_fit_method resolves 'auto'")
+    tools = fit_tools(db, initial, settings)
+    if tools.empty:
         return initial
-    smooth = smooth_basis(db.faces, db.num_vertices, settings.surface_components) if settings.surface else None
     if not inplace:
         initial = initial.clone()
     for (i, e), scan in sorted(state.scans.items()):
         slot = db.slot_name(i, e)
-        shape, transform, report = initial[i, e].to(torch.float64), state.transforms[(i, e)], {}
-        if model is not None:
-            start = Fit(model.U_id[i:i + 1], model.U_exp[e:e + 1], None,
-                        torch.tensor([float(transform.s)], dtype=model.core.dtype), transform.R[None].to(model.core.dtype),
-                        transform.t[None].to(model.core.dtype), None, None, 0)
-            fit = fit_scan(model, db.scans[(i, e)], db.landmark_indices, start=start, rho=settings.rho,
-                           scale=settings.scale, prior_mean=(model.U_id[i], model.U_exp[e]))
-            movement = float((fit.shapes[0].to(torch.float64) - shape).norm(dim=1).mean())
-            shape, transform = fit.shapes[0].to(torch.float64), fit.transform(0)
-            report["model"] = {"movement_mm": movement, "ranks": list(model.ranks),
-                               **{k: fit.report[0][k] for k in ("scan_distance_mm", "coverage", "noise_mm", "rounds")
-                                  if k in fit.report[0]}}
-            log.info("%s: model fit to %s (ranks %s): moved %.2f mm on average, median distance to the scan %.2f mm",
-                     slot, scan.name, tuple(model.ranks), movement, fit.report[0].get("scan_distance_mm", float("nan")))
-        if basis is not None:
-            fit = fit_subspace(scan, shape, basis, variances, transform, settings.fit_iterations, settings.rho)
-            shape, transform = fit.shape, fit.transform
-            report["subspace"] = {"sigma_mm": fit.sigma, "inlier_share": fit.inlier_share,
-                                  "movement_mm": fit.movement, "components": int(basis.shape[0])}
-            log.info("%s: subspace fit to %s (%d components): moved %.2f mm on average, noise %.2f mm, "
-                     "%.0f%% of the template within %.1f mm", slot, scan.name, basis.shape[0],
-                     fit.movement, fit.sigma, 100 * fit.inlier_share, settings.rho)
-        motion = mean_motion(transform, shape)
-        frame = settings.frame if settings.frame != "auto" else \
-            ("model" if motion <= settings.same_frame_mm else "scan")
-        if smooth is not None:
-            noise = scan_noise(scan) if settings.surface_noise is None else settings.surface_noise
-            surf = fit_surface(scan, shape, db.faces, transform, smooth, db.landmark_indices,
-                               tuple(settings.surface_stiffness), rho=settings.rho,
-                               landmark_sigma=settings.landmark_sigma, tangential=settings.surface_tangential,
-                               noise=noise or None, rounds=2)
-            on_scan = surf.shape
-            report["surface"] = {"sigma_mm": surf.sigma, "scan_noise_mm": noise, "inlier_share": surf.inlier_share,
-                                 "movement_mm": surf.movement, "components": int(smooth[0].shape[1])}
-            log.info("%s: surface fit to %s: moved %.2f mm on average, noise %.2f mm, %.0f%% of the template "
-                     "paired with the scan", slot, scan.name, surf.movement, surf.sigma, 100 * surf.inlier_share)
-        else:
-            on_scan = transform.apply(shape)
-        if frame == "model":
-            shape, transform = on_scan, Similarity.identity()
-        else:
-            shape = transform.inverse_apply(on_scan)
+        shape, transform, report = fit_slot(db, initial[i, e], i, e, scan, state.transforms[(i, e)], settings, tools)
+        for part in ("model", "subspace", "surface"):
+            if part in report:
+                log.info("%s: %s fit to %s moved the estimate by %.2f mm on average", slot, part, scan.name,
+                         report[part]["movement_mm"])
         d, _ = scan.nearest(transform.apply(shape))
         residuals = landmark_residuals(scan, transform.apply(shape), db.landmark_indices)
         report.update({
-            "frame": frame, "alignment_motion_mm": motion,
             "scan_distance_mm": float(d.median()),
             "coverage": float((d <= settings.rho).double().mean()),
             "landmark_residuals_mm": {name: (None if r != r else float(r))
@@ -263,9 +326,102 @@ def fit_scans(db: FaceDatabase, initial: torch.Tensor, state: ScanState, setting
         state.data_energy[(i, e)] = DataTerm(scan, transform, settings.rho).value_and_grad(shape)[0]
         state.fits[(i, e)] = report
         log.info("%s: %s frame (the alignment moves the estimate by %.2f mm), median distance to the scan "
-                 "%.2f mm, %.0f%% of the template within %.1f mm of it", slot, frame, motion,
-                 report["scan_distance_mm"], 100 * report["coverage"], settings.rho)
+                 "%.2f mm, %.0f%% of the template within %.1f mm of it", slot, report["frame"],
+                 report["alignment_motion_mm"], report["scan_distance_mm"], 100 * report["coverage"], settings.rho)
     return initial
+
+
+def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings: ScanSettings, seed: int
+                      ) -> dict:
+    """Self-validation of the scan fit (``scans.fit_method: auto``): which of
+    ``settings.auto_candidates`` reconstructs *this database's* faces best from scans of them.
+
+    Up to ``auto_probes`` registered shapes (seeded, spread over identities and expressions; on a
+    seeded subset of at most ``auto_max_shapes`` slots, whole identities) are each hidden in turn,
+    completed by ``estimator`` (the initial estimate's, not chosen again; None: additive) from the
+    other registered shapes, given a scan simulated from the hidden shape
+    (:func:`rmm_torch.synthetic.simulate_scan`: resampled, occluded, noisy, spiked, moved) and
+    fitted by each candidate; the database's own corrupt scans are not read. Each probe's error is
+    the median valid-region error; the candidate with the lowest median over the probes of
+    log(its error / the best candidate's error on that probe) wins (paired: the probes' own
+    difficulty varies 5x), the first candidate on a tie. A candidate that cannot fit (no residual subspace for ``subspace``) gets None errors and
+    is not chosen. The same rule as the completion's estimator choice, on scans: which fit pays depends on
+    the faces (README, Corrupt scans).
+
+    Returns ``{"chosen": name, "errors_mm": {candidate: [per probe]}, "median_mm": {candidate: x},
+    "median_log_ratio_to_best": {candidate: x}, "probes": [slot names], "seconds": s}``; with no usable probe, the first candidate and empty errors.
+    """
+    from ..synthetic import with_simulated_scan
+
+    t0 = time.perf_counter()
+    candidates = list(settings.auto_candidates)
+    ids = validation_identities(db.registered, settings.auto_max_shapes, seed)
+    sub = db if ids is None else dataclasses.replace(
+        db, shapes=db.shapes[ids], registered=db.registered[ids], scans={},
+        names=None if db.names is None else [db.names[i] for i in ids.tolist()])
+    sub = dataclasses.replace(sub, scans={})
+    estimator = estimator or Estimator("additive")
+    gen = torch.Generator().manual_seed(seed + 7919)
+    order = [tuple(s) for s in sub.registered.nonzero().tolist()]
+    order = [order[k] for k in torch.randperm(len(order), generator=gen).tolist()]
+    usable = [(i, e) for i, e in order if sub.registered[i].sum() > 1 and sub.registered[:, e].sum() > 1]
+    probes: List[Slot] = []
+    for rule in (lambda i, e: i not in {p[0] for p in probes} and e not in {p[1] for p in probes},
+                 lambda i, e: i not in {p[0] for p in probes}, lambda i, e: True):
+        for i, e in usable:  # spread: distinct identities and expressions first
+            if len(probes) < settings.auto_probes and (i, e) not in probes and rule(i, e):
+                probes.append((i, e))
+    rng = np.random.default_rng(seed + 31337)
+    errors: Dict[str, List[float]] = {m: [] for m in candidates}
+    names = []
+    for i, e in probes:
+        trial, valid = with_simulated_scan(sub, i, e, rng)
+        estimate = complete(trial, estimator)
+        try:
+            state = prepare_scans(trial, estimate, settings, quiet=True)
+        except DataError:  # too few landmarks left by the simulated occluder
+            continue
+        if (i, e) not in state.scans or not valid.any():
+            continue
+        truth, valid = sub.shapes[i, e].to(torch.float64), torch.from_numpy(valid)
+        row = {}
+        for method in candidates:
+            s_m = dataclasses.replace(settings, fit_method=method)
+            tools = fit_tools(trial, estimate, s_m, quiet=True)
+            if tools.empty:  # e.g. no residual subspace: this candidate cannot fit here
+                row[method] = None
+                continue
+            shape, _, _ = fit_slot(trial, estimate[i, e], i, e, state.scans[(i, e)], state.transforms[(i, e)], s_m, tools)
+            row[method] = float((shape - truth).norm(dim=1)[valid].median())
+        for m, v in row.items():
+            errors[m].append(v)
+        names.append(sub.slot_name(i, e))
+    if not names:
+        log.warning("%s: no registered shape could serve the scan fit's self-validation; scans.fit_method %s",
+                    db.source, candidates[0])
+        return {"chosen": candidates[0], "errors_mm": errors, "median_mm": {}, "probes": [],
+                "seconds": time.perf_counter() - t0}
+    medians = {m: float(np.median([x for x in v if x is not None])) for m, v in errors.items()
+               if any(x is not None for x in v)}
+    if not medians:
+        log.warning("%s: no scan fit candidate could fit the self-validation's scans; scans.fit_method %s",
+                    db.source, candidates[0])
+        return {"chosen": candidates[0], "errors_mm": errors, "median_mm": {}, "probes": names,
+                "seconds": time.perf_counter() - t0}
+    # paired: each probe's error relative to the best candidate on that probe (probes differ by
+    # 5x in difficulty, which would swamp a comparison of plain medians)
+    usable = [m for m in candidates if m in medians]
+    table = np.array([[errors[m][p] if errors[m][p] is not None else np.inf for m in usable]
+                      for p in range(len(names))])
+    regret = {m: float(np.median(np.log(np.maximum(table[:, k], 1e-9) / np.maximum(table.min(1), 1e-9))))
+              for k, m in enumerate(usable)}
+    chosen = min(usable, key=lambda m: (regret[m], candidates.index(m)))
+    seconds = time.perf_counter() - t0
+    log.info("%s: scan fit chosen by self-validation on %d simulated scans of registered shapes: %s (median "
+             "error %s; %.1f s)", db.source, len(names), chosen,
+             ", ".join(f"{m} {medians[m]:.3f} mm" if m in medians else f"{m} unusable" for m in candidates), seconds)
+    return {"chosen": chosen, "errors_mm": errors, "median_mm": medians, "median_log_ratio_to_best": regret,
+            "probes": names, "seconds": seconds}
 
 
 def landmark_names(count: int):
