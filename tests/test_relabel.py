@@ -334,3 +334,30 @@ def test_flagship_demo_restores_the_permuted_and_keeps_the_correct():
     outcome = relabelling_outcome(result.permutation, data.true_permutation, ~db.missing)
     assert outcome == {"permuted": 3, "restored": 3, "correct": 9, "correct_changed": 0}
     assert all(c.gain > rep.margin for rep in result.relabelling for c in rep.changes if c.accepted)
+
+
+def test_relabel_stage_works_on_the_estimate_in_place_and_leaves_it_as_it_was():
+    """The stage permutes the estimate in place (no copy of the data's size) and writes the corrupt
+    slots' fits in during a pass: with no change, the caller's estimate comes back the same tensor
+    with the same values (stand-ins, not fits, at the corrupt slots); with a change it becomes the
+    new labelling's estimate, and the input database is untouched."""
+    from rmm_torch.logger import RunLogger
+    from rmm_torch.stages.initial import EstimateSettings, initial_estimate
+    from rmm_torch.stages.relabelling import relabel
+
+    syn = make_database(None, 10, 5, corrupt_rate=0.06, seed=3)
+    db = syn.database
+    estimate = initial_estimate(db, "additive", EstimateSettings(), 0)
+    tensor, before = estimate.shapes, estimate.shapes.clone()
+    fits = {tuple(s): syn.truth[tuple(s)] for s in db.corrupt.nonzero().tolist()}
+    out = relabel(db, estimate, RelabelSettings(), 3, 0, RunLogger(), fits)
+    assert not out.changed and out.shapes is tensor and estimate.shapes is tensor
+    assert torch.equal(tensor, before)
+    inputs_before = db.shapes.clone()
+    mixed = make_database(None, 10, 5, permuted_rate=0.3, seed=3)
+    estimate = initial_estimate(mixed.database, "additive", EstimateSettings(), 0)
+    out = relabel(mixed.database, estimate, RelabelSettings(), 3, 0, RunLogger())
+    assert out.changed and estimate.shapes is out.shapes
+    assert torch.equal(out.shapes, estimate.again(out.database))
+    assert restored_fraction(out.permutation, mixed.true_permutation) == 1.0
+    assert torch.equal(db.shapes.nan_to_num(), inputs_before.nan_to_num())

@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Tuple
 
 import torch
 
-from ..database import FaceDatabase, to_input_order
+from ..database import FaceDatabase
 from ..errors import DataError
 from ..logger import RunLogger
 from ..relabel import PassReport, RelabelSettings, centred_gram, relabel_pass
@@ -46,6 +46,10 @@ def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettin
     corrupt slots' shapes fitted to their scans, which relabelling judges like registered shapes;
     corrupt inputs without such a shape keep their positions (pinned), since E_C would see only a
     stand-in there.
+
+    Memory: ``estimate.shapes`` is worked on in place (permuted and given the fits during a pass,
+    restored after it); when the labels change, it is released before the new estimate is made
+    and ``estimate.shapes`` becomes the result's ``shapes``.
     """
     d2, d3 = db.num_identities, db.num_expressions
     scanned = scanned or {}
@@ -54,28 +58,50 @@ def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettin
         judged[slot] = True
     out = Relabelled(db, estimate.shapes, torch.arange(d3).repeat(d2, 1))
     for it in range(max(max_passes, 1)):
-        # relabelling re-indexes input slots: the current estimate in the input labelling
-        inputs = to_input_order(out.shapes, out.permutation)  # a copy, in the run's dtype
-        for slot, fitted in scanned.items():
-            inputs[slot] = fitted.to(inputs.dtype)
-        gram = centred_gram(inputs.reshape(d2, d3, -1))
-        rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
-                           registered=db.registered | judged, interaction_rank=estimate.interaction_rank,
-                           pinned=db.corrupt & ~judged, shapes=inputs.reshape(d2, d3, -1))
+        # relabelling re-indexes input slots: the current estimate, permuted in place to the input
+        # labelling (no copy of the data's size), the corrupt slots' fits written in; both undone
+        # after the pass unless the labels change
+        inputs = _permute_identities(out.shapes, out.permutation.argsort(1))
+        stand_ins = {slot: inputs[slot].clone() for slot in scanned}
+        try:
+            for slot, fitted in scanned.items():
+                inputs[slot] = fitted.to(inputs.dtype)
+            gram = centred_gram(inputs.reshape(d2, d3, -1))
+            rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
+                               registered=db.registered | judged, interaction_rank=estimate.interaction_rank,
+                               pinned=db.corrupt & ~judged, shapes=inputs.reshape(d2, d3, -1))
+        finally:
+            for slot, before in stand_ins.items():
+                inputs[slot] = before
+        del gram
         out.passes.append(rep)
         logger.relabel_pass(it + 1, rep, db)
+        candidate = None
         if rep.skipped:
             log.warning("relabelling skipped for %s: %s", db.source, rep.skipped)
-            break
-        if not rep.changed:
-            break
-        try:
-            candidate = db.relabelled(rep.permutation)
-        except DataError as exc:
-            log.warning("relabelling pass %d would leave the database unusable (%s); keeping the previous "
-                        "labelling", it + 1, exc)
+        elif rep.changed:
+            try:
+                candidate = db.relabelled(rep.permutation)
+            except DataError as exc:
+                log.warning("relabelling pass %d would leave the database unusable (%s); keeping the previous "
+                            "labelling", it + 1, exc)
+        if candidate is None:
+            _permute_identities(inputs, out.permutation)  # back to the current labelling
             break
         out.database, out.permutation = candidate, rep.permutation
-        del inputs, gram  # before the new estimate: at most three tensors of the data's size at a time
-        out.shapes = estimate.again(candidate)
+        # the old estimate goes before the new one is made: at most three tensors of the data's
+        # size (the input, the relabelled database, the estimate); the caller's estimate follows
+        del inputs
+        out.shapes = estimate.shapes = None
+        out.shapes = estimate.shapes = estimate.again(candidate)
     return out
+
+
+def _permute_identities(shapes: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+    """``shapes`` [d2, d3, ...] with identity i's expressions reordered in place,
+    shapes[i] <- shapes[i][order[i]] (one identity's copy at a time); returns ``shapes``."""
+    arange = torch.arange(order.shape[1])
+    for i in range(order.shape[0]):
+        if not torch.equal(order[i], arange):
+            shapes[i] = shapes[i][order[i]]
+    return shapes
