@@ -204,7 +204,8 @@ class RMMTrainer:
         scans, settings = prepare_scans(db, initial, cfg.scans), cfg.scans
         if settings.fit and settings.fit_method == "auto" and scans.scans:
             scans.choice = choose_fit_method(db, estimator, settings, cfg.seed)
-            settings = replace(settings, fit_method=scans.choice["chosen"])
+            settings = replace(settings, fit_method=scans.choice["fit_method"],
+                               model_prior_weight=scans.choice["model_prior_weight"])
         if (settings.fit or settings.surface) and scans.scans:
             initial = fit_scans(db, initial, scans, settings, inplace)
         return scans, initial

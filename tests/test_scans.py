@@ -274,7 +274,8 @@ def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(cap
     assert "no residual subspace" in caplog.text
     assert not result.scan_fits and result.history and "E_D_mean" in result.history[0]
     auto = RMMTrainer(RMMConfig(**cfg)).fit(syn.database)
-    assert auto.scan_fit_choice["chosen"] == "both" and "subspace" not in auto.scan_fit_choice["median_mm"]
+    assert auto.scan_fit_choice["fit_method"] == "both" and "subspace" not in auto.scan_fit_choice["median_mm"]
+    assert auto.scan_fit_choice["chosen"] == "both" and auto.scan_fit_choice["model_prior_weight"] == 10.0
     assert all(x is None for x in auto.scan_fit_choice["errors_mm"]["subspace"])
     assert set(auto.scan_fits) == set(syn.database.scans) and all("model" in r for r in auto.scan_fits.values())
 
@@ -353,7 +354,7 @@ def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces
     cfg = dict(outer_iterations=0, estimate={"validation_folds": 3})
     auto = RMMTrainer(RMMConfig(scans={"fit_method": "auto"}, **cfg)).fit(db)
     choice = auto.scan_fit_choice
-    assert choice["chosen"] == "subspace"
+    assert choice["chosen"] == choice["fit_method"] == "subspace"
     assert set(choice["errors_mm"]) == {"subspace", "both"} and len(choice["probes"]) == 6
     assert len({name.split("_Exp")[0] for name in choice["probes"]}) == 6
     assert all(len(v) == 6 for v in choice["errors_mm"].values())
@@ -376,7 +377,19 @@ def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces
 
 @pytest.mark.parametrize("bad", [dict(auto_candidates=[]), dict(auto_candidates=["auto"]),
                                  dict(auto_candidates=["subspace", "nearest"]), dict(auto_probes=0),
-                                 dict(auto_max_shapes=2)])
+                                 dict(auto_max_shapes=2), dict(model_prior_weight=-0.5)])
 def test_auto_fit_method_settings_are_checked(bad):
-    with pytest.raises(ValueError, match="scans.auto_"):
+    with pytest.raises(ValueError, match="scans.(auto_|model_prior)"):
         RMMTrainer(RMMConfig(scans={"fit_method": "auto", **bad}))
+
+
+def test_model_prior_weight_holds_the_model_fit_at_the_slots_own_coefficients():
+    """``scans.model_prior_weight`` is the model fit's prior weight: a strong prior (centred at the
+    slot's own coefficients) keeps the fit near the estimate, a weak one lets it follow the scan."""
+    syn = make_database(None, 10, 5, corrupt_rate=0.1, seed=2, performance_noise=0.25)
+    cfg = dict(outer_iterations=0, estimate={"validation_folds": 3})
+    moved = {}
+    for weight in (0.1, 1e4):
+        result = RMMTrainer(RMMConfig(scans={"fit_method": "model", "model_prior_weight": weight}, **cfg)).fit(syn.database)
+        moved[weight] = np.mean([r["model"]["movement_mm"] for r in result.scan_fits.values()])
+    assert moved[1e4] < 0.5 * moved[0.1]

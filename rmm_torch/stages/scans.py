@@ -63,6 +63,12 @@ class ScanSettings:
             corrupt slot, covered region: 0.907 against 1.165) and on the harder Surrey-model
             variant (30 x 7, 25%: 2.23 against 3.34); its many coefficients follow the scan's noise
             where the subspace's few directions explain the faces.
+        model_prior_weight: the model fit's prior weight (:func:`rmm_torch.fitting.fit_scan`'s
+            ``prior_weight``, the prior centred at the slot's own coefficients). Measured on the
+            harder Surrey-model variant, 30 x 7: 1 or 0.1 beat 10 on the corrupt slots (10%: 2.57
+            / 2.49 against 2.82 mm; 25%: 2.09 at 1 against 2.23), but offered to the self-validation
+            as candidates they tied with 10 on its probes (median log-ratios 0.006-0.015) and
+            quadrupled its cost, so 10 stays and is not chosen automatically.
         surface: after the subspace fit (or from the completion where there is none), fit the
             slot's surface to the scan by a smooth displacement field that keeps the estimate's
             correspondence (:func:`rmm_torch.scans.fit_surface`: truncated point-to-plane, robust
@@ -109,6 +115,7 @@ class ScanSettings:
     fit_iterations: int = 10
     fit_method: str = "auto"
     auto_candidates: List[str] = field(default_factory=lambda: ["subspace", "both"])
+    model_prior_weight: float = 10.0
     auto_probes: int = 6
     auto_max_shapes: int = 400
     surface: bool = False
@@ -146,6 +153,8 @@ class ScanSettings:
         if not self.auto_candidates or any(m not in FIT_METHODS for m in self.auto_candidates):
             raise ValueError(f"scans.auto_candidates must be a non-empty list of {FIT_METHODS}, "
                              f"got {list(self.auto_candidates)}")
+        if self.model_prior_weight < 0:
+            raise ValueError(f"scans.model_prior_weight must be >= 0, got {self.model_prior_weight}")
         if self.auto_probes < 1:
             raise ValueError(f"scans.auto_probes must be >= 1, got {self.auto_probes}")
         if self.auto_max_shapes < 6:
@@ -253,7 +262,8 @@ def fit_slot(db: FaceDatabase, shape: torch.Tensor, i: int, e: int, scan: Prepar
                     torch.tensor([float(transform.s)], dtype=model.core.dtype), transform.R[None].to(model.core.dtype),
                     transform.t[None].to(model.core.dtype), None, None, 0)
         fit = fit_scan(model, db.scans[(i, e)], db.landmark_indices, start=start, rho=settings.rho,
-                       scale=settings.scale, prior_mean=(model.U_id[i], model.U_exp[e]))
+                       scale=settings.scale, prior_mean=(model.U_id[i], model.U_exp[e]),
+                       prior_weight=settings.model_prior_weight)
         movement = float((fit.shapes[0].to(torch.float64) - shape).norm(dim=1).mean())
         shape, transform = fit.shapes[0].to(torch.float64), fit.transform(0)
         report["model"] = {"movement_mm": movement, "ranks": list(model.ranks),
@@ -348,13 +358,15 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
     is not chosen. The same rule as the completion's estimator choice, on scans: which fit pays depends on
     the faces (README, Corrupt scans).
 
-    Returns ``{"chosen": name, "errors_mm": {candidate: [per probe]}, "median_mm": {candidate: x},
+    Returns ``{"chosen": candidate name, "fit_method": ..., "model_prior_weight": ...,
+    "errors_mm": {candidate: [per probe]}, "median_mm": {candidate: x},
     "median_log_ratio_to_best": {candidate: x}, "probes": [slot names], "seconds": s}``; with no usable probe, the first candidate and empty errors.
     """
     from ..synthetic import with_simulated_scan
 
     t0 = time.perf_counter()
-    candidates = list(settings.auto_candidates)
+    options = {m: dataclasses.replace(settings, fit_method=m) for m in settings.auto_candidates}
+    candidates = list(options)
     ids = validation_identities(db.registered, settings.auto_max_shapes, seed)
     sub = db if ids is None else dataclasses.replace(
         db, shapes=db.shapes[ids], registered=db.registered[ids], scans={},
@@ -384,44 +396,50 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
         if (i, e) not in state.scans or not valid.any():
             continue
         truth, valid = sub.shapes[i, e].to(torch.float64), torch.from_numpy(valid)
-        row = {}
-        for method in candidates:
-            s_m = dataclasses.replace(settings, fit_method=method)
-            tools = fit_tools(trial, estimate, s_m, quiet=True)
+        row, tools_of = {}, {}
+        for name, s_m in options.items():
+            if s_m.fit_method not in tools_of:  # the prior weight does not change the tools
+                tools_of[s_m.fit_method] = fit_tools(trial, estimate, s_m, quiet=True)
+            tools = tools_of[s_m.fit_method]
             if tools.empty:  # e.g. no residual subspace: this candidate cannot fit here
-                row[method] = None
+                row[name] = None
                 continue
             shape, _, _ = fit_slot(trial, estimate[i, e], i, e, state.scans[(i, e)], state.transforms[(i, e)], s_m, tools)
-            row[method] = float((shape - truth).norm(dim=1)[valid].median())
+            row[name] = float((shape - truth).norm(dim=1)[valid].median())
+        del tools_of
         for m, v in row.items():
             errors[m].append(v)
         names.append(sub.slot_name(i, e))
+    def result(chosen, **extra):
+        return {"chosen": chosen, "fit_method": options[chosen].fit_method,
+                "model_prior_weight": options[chosen].model_prior_weight, "errors_mm": errors, **extra,
+                "probes": names, "seconds": time.perf_counter() - t0}
+
     if not names:
         log.warning("%s: no registered shape could serve the scan fit's self-validation; scans.fit_method %s",
                     db.source, candidates[0])
-        return {"chosen": candidates[0], "errors_mm": errors, "median_mm": {}, "probes": [],
-                "seconds": time.perf_counter() - t0}
+        return result(candidates[0], median_mm={})
     medians = {m: float(np.median([x for x in v if x is not None])) for m, v in errors.items()
                if any(x is not None for x in v)}
     if not medians:
         log.warning("%s: no scan fit candidate could fit the self-validation's scans; scans.fit_method %s",
                     db.source, candidates[0])
-        return {"chosen": candidates[0], "errors_mm": errors, "median_mm": {}, "probes": names,
-                "seconds": time.perf_counter() - t0}
+        return result(candidates[0], median_mm={})
     # paired: each probe's error relative to the best candidate on that probe (probes differ by
     # 5x in difficulty, which would swamp a comparison of plain medians)
     usable = [m for m in candidates if m in medians]
     table = np.array([[errors[m][p] if errors[m][p] is not None else np.inf for m in usable]
                       for p in range(len(names))])
+    table = table[np.isfinite(table.min(1))]
     regret = {m: float(np.median(np.log(np.maximum(table[:, k], 1e-9) / np.maximum(table.min(1), 1e-9))))
               for k, m in enumerate(usable)}
     chosen = min(usable, key=lambda m: (regret[m], candidates.index(m)))
-    seconds = time.perf_counter() - t0
+    out = result(chosen, median_mm=medians, median_log_ratio_to_best=regret)
     log.info("%s: scan fit chosen by self-validation on %d simulated scans of registered shapes: %s (median "
              "error %s; %.1f s)", db.source, len(names), chosen,
-             ", ".join(f"{m} {medians[m]:.3f} mm" if m in medians else f"{m} unusable" for m in candidates), seconds)
-    return {"chosen": chosen, "errors_mm": errors, "median_mm": medians, "median_log_ratio_to_best": regret,
-            "probes": names, "seconds": seconds}
+             ", ".join(f"{m} {medians[m]:.3f} mm" if m in medians else f"{m} unusable" for m in candidates),
+             out["seconds"])
+    return out
 
 
 def landmark_names(count: int):
