@@ -355,6 +355,7 @@ def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1
     basis = apply_weights(weights, flat, rows, torch.empty(weights.shape[0], flat.shape[1], dtype=torch.float64), mean)
     return basis.reshape(-1, n, 3), vals / dof
 
+
 # ---------------------------------------------------------------------------------- self-validation
 def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float = 0.05, seed: int = 0
                      ) -> List[torch.Tensor]:

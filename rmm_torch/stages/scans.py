@@ -1,5 +1,6 @@
-"""Stage 3, the corrupt slots' scans: landmark alignment, ICP, the overlap check and (by default)
-the subspace fit of each slot's estimate to its scan (:mod:`rmm_torch.scans` holds the math).
+"""Stage 3, the corrupt slots' scans: landmark alignment, ICP, the overlap check and the fit of
+each slot's estimate to its scan, by the subspace fit or the model fit as self-validation on the
+database's own faces chooses (:func:`choose_fit_method`; :mod:`rmm_torch.scans` holds the math).
 
 All transforms map model coordinates to scan coordinates; the scan itself is never moved.
 """
@@ -205,9 +206,10 @@ def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSetting
         transform, _ = icp(prepared, v, transform, settings.icp_iterations, settings.rho)
         share = overlap(prepared, v, transform, settings.rho)
         if share < settings.min_overlap:
-            log.log(logging.DEBUG if quiet else logging.WARNING, "%s (%s): only %.0f%% of the template lies within %.1f mm of the scan after alignment; "
-                        "the scan is not used and the slot is completed as missing", slot, scan.name,
-                        100 * share, settings.rho)
+            log.log(logging.DEBUG if quiet else logging.WARNING,
+                    "%s (%s): only %.0f%% of the template lies within %.1f mm of the scan after alignment; "
+                    "the scan is not used and the slot is completed as missing", slot, scan.name,
+                    100 * share, settings.rho)
             continue
         state.scans[(i, e)], state.transforms[(i, e)] = prepared, transform
     return state
@@ -354,13 +356,15 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
     fitted by each candidate; the database's own corrupt scans are not read. Each probe's error is
     the median valid-region error; the candidate with the lowest median over the probes of
     log(its error / the best candidate's error on that probe) wins (paired: the probes' own
-    difficulty varies 5x), the first candidate on a tie. A candidate that cannot fit (no residual subspace for ``subspace``) gets None errors and
-    is not chosen. The same rule as the completion's estimator choice, on scans: which fit pays depends on
-    the faces (README, Corrupt scans).
+    difficulty varies 5x), the first candidate on a tie. A candidate that cannot fit (no residual
+    subspace for ``subspace``) gets None errors and is not chosen. The same rule as the
+    completion's estimator choice, on scans: which fit pays depends on the faces (README, Corrupt
+    scans).
 
-    Returns ``{"chosen": candidate name, "fit_method": ..., "model_prior_weight": ...,
+    Returns ``{"chosen": candidate, "fit_method": the same, "model_prior_weight": the settings',
     "errors_mm": {candidate: [per probe]}, "median_mm": {candidate: x},
-    "median_log_ratio_to_best": {candidate: x}, "probes": [slot names], "seconds": s}``; with no usable probe, the first candidate and empty errors.
+    "median_log_ratio_to_best": {candidate: x}, "probes": [slot names], "seconds": s}``; with no
+    usable probe, the first candidate and empty errors.
     """
     from ..synthetic import with_simulated_scan
 
@@ -368,10 +372,9 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
     options = {m: dataclasses.replace(settings, fit_method=m) for m in settings.auto_candidates}
     candidates = list(options)
     ids = validation_identities(db.registered, settings.auto_max_shapes, seed)
-    sub = db if ids is None else dataclasses.replace(
+    sub = dataclasses.replace(db, scans={}) if ids is None else dataclasses.replace(
         db, shapes=db.shapes[ids], registered=db.registered[ids], scans={},
         names=None if db.names is None else [db.names[i] for i in ids.tolist()])
-    sub = dataclasses.replace(sub, scans={})
     estimator = estimator or Estimator("additive")
     gen = torch.Generator().manual_seed(seed + 7919)
     order = [tuple(s) for s in sub.registered.nonzero().tolist()]
