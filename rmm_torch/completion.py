@@ -300,8 +300,8 @@ def complete(db: FaceDatabase, estimator: Estimator, gram: Optional[torch.Tensor
     return out
 
 
-def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1e-9, dense_up_to: int = 3000
-                      ) -> Tuple[torch.Tensor, torch.Tensor]:
+def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1e-9, dense_up_to: int = 3000,
+                      centred: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Tuple[torch.Tensor, torch.Tensor]:
     """Where completed shapes are uncertain: principal directions of what the least-squares
     additive fit leaves unexplained in the registered shapes (the identity x expression
     interaction, predictable or not), with their variances.
@@ -315,7 +315,9 @@ def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1
     Memory: the one N_obs^2 Gram matrix, projected in place (rank-r updates, never the N_obs^2
     projector). Time beyond the Gram matrix: a dense eigendecomposition up to ``dense_up_to``
     registered shapes, else the top ``components`` eigenpairs by Lanczos (scipy ``eigsh``,
-    O(N_obs^2) per iteration instead of O(N_obs^3)).
+    O(N_obs^2) per iteration instead of O(N_obs^3)). ``centred``: (mean, Gram matrix) of the
+    registered shapes from :func:`registered_gram`, when already computed; the Gram matrix is
+    consumed (projected in place).
 
     Returns:
         (basis [K, n, 3] orthonormal over the 3n coordinates, variances [K] in mm^2), K <= ``components``,
@@ -325,7 +327,7 @@ def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1
     d2, d3, n, _ = db.shapes.shape
     registered = db.registered.reshape(-1)
     flat, rows = registered_rows(db)
-    mean, gram = centred_gram(flat, rows)
+    mean, gram = centred if centred is not None else centred_gram(flat, rows)
     total = float(gram.trace())
     A = additive_design(d2, d3)[registered]
     U, S, _ = torch.linalg.svd(A, full_matrices=False)

@@ -15,7 +15,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from ..completion import Estimator, complete, residual_subspace, validation_identities
+from ..completion import Estimator, complete, registered_gram, residual_subspace, validation_identities
 from ..database import FaceDatabase
 from ..errors import DataError
 from ..fitting import Fit, fit_scan
@@ -231,14 +231,16 @@ class FitTools:
         return self.basis is None and self.model is None and self.smooth is None
 
 
-def fit_tools(db: FaceDatabase, initial: torch.Tensor, settings: ScanSettings, quiet: bool = False) -> FitTools:
+def fit_tools(db: FaceDatabase, initial: torch.Tensor, settings: ScanSettings, quiet: bool = False,
+              centred: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> FitTools:
     """The :class:`FitTools` of ``settings`` (``fit_method`` resolved, not ``"auto"``) on ``db`` and its
-    estimate ``initial`` [d2, d3, n, 3]."""
+    estimate ``initial`` [d2, d3, n, 3]; ``centred``: the registered shapes' (mean, Gram matrix)
+    if already computed, consumed by the residual subspace."""
     tools = FitTools()
     if settings.fit and settings.fit_method in ("model", "both"):
         tools.model = MultilinearModel.from_tensor(initial, db.faces, landmark_indices=db.landmark_indices)
     if settings.fit and settings.fit_method != "model":
-        tools.basis, tools.variances = residual_subspace(db, settings.fit_components)
+        tools.basis, tools.variances = residual_subspace(db, settings.fit_components, centred=centred)
         if tools.basis.shape[0] == 0:
             if not quiet:
                 log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
@@ -391,7 +393,8 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
     names = []
     for i, e in probes:
         trial, valid = with_simulated_scan(sub, i, e, rng)
-        estimate = complete(trial, estimator)
+        mean, gram = registered_gram(trial)  # once for the completion and the residual subspace
+        estimate = complete(trial, estimator, gram)
         try:
             state = prepare_scans(trial, estimate, settings, quiet=True)
         except DataError:  # too few landmarks left by the simulated occluder
@@ -401,8 +404,12 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
         truth, valid = sub.shapes[i, e].to(torch.float64), torch.from_numpy(valid)
         row, tools_of = {}, {}
         for name, s_m in options.items():
-            if s_m.fit_method not in tools_of:  # the prior weight does not change the tools
-                tools_of[s_m.fit_method] = fit_tools(trial, estimate, s_m, quiet=True)
+            if s_m.fit_method not in tools_of:
+                uses_gram = s_m.fit_method != "model" and gram is not None
+                tools_of[s_m.fit_method] = fit_tools(trial, estimate, s_m, quiet=True,
+                                                     centred=(mean, gram) if uses_gram else None)
+                if uses_gram:
+                    gram = None  # consumed
             tools = tools_of[s_m.fit_method]
             if tools.empty:  # e.g. no residual subspace: this candidate cannot fit here
                 row[name] = None
