@@ -45,6 +45,7 @@ hydra:
         trainer.completion=NAME            auto (default) | interaction | additive | two_way | avs | halrtc | rmm
         trainer.relabel=true               relabel mislabelled expressions
         trainer.use_scans=false            complete corrupt slots like missing ones
+        trainer.scans.fit_method=NAME      auto (default: chosen by self-validation) | subspace | model | both
         trainer.vertex_correspondence=true slide drifted registered shapes over their surface
                                            towards what the other shapes predict
                                            (trainer.correspondence.criterion=paper: the paper's E_C)
