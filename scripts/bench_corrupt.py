@@ -43,23 +43,26 @@ from rmm_torch.synthetic import load_sfm, make_database
 METHODS = ("avs", "halrtc_mm", "ignored", "default", "subspace", "model_fit", "both", "refined", "rmm")
 
 
-def scan_overrides(name):
-    """``default:auto_probes=10:same_frame_mm=2`` -> ("default", {"auto_probes": 10, "same_frame_mm": 2})."""
+def override_config(name, **config):
+    """``default:auto_probes=10:same_frame_mm=2`` -> that method's RMMConfig(**config) with those scan
+    settings (methods default, model_fit, both); None for a name without settings."""
     import yaml
 
     base, *pairs = name.split(":")
-    return base, {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in pairs)}
+    if not pairs:
+        return None
+    methods = {"default": "auto", "model_fit": "model", "both": "both"}
+    if base not in methods:
+        raise ValueError(f"scan settings only apply to {', '.join(methods)}, not '{base}'")
+    extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in pairs)}
+    return RMMConfig(**config, scans={"fit_method": methods[base], **extra})
 
 
 def run(name, db, seed, iterations):
     t = time.perf_counter()
-    name, extra = scan_overrides(name)
-    if extra:
-        if name not in ("default", "model_fit", "both"):
-            raise ValueError(f"scan settings only apply to default, model_fit and both, not '{name}'")
-        method = {"default": "auto", "model_fit": "model", "both": "both"}[name]
-        shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations,
-                                      scans={"fit_method": method, **extra})).fit(db).shapes
+    overridden = override_config(name, seed=seed, outer_iterations=iterations)
+    if overridden is not None:
+        shapes = RMMTrainer(overridden).fit(db).shapes
     elif name == "avs":
         shapes = baselines.avs(db)
     elif name == "ignored":

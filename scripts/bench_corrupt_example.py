@@ -35,17 +35,15 @@ from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer, baselines
 from rmm_torch.scans import vertex_normals
 from rmm_torch.synthetic import with_simulated_scan
 
+from bench_corrupt import override_config
+
 METHODS = ("ignored", "default", "subspace", "scan_frame", "surface", "halrtc_mm", "rmm", "fit_scan", "model_fit", "both")
 
 
 def reconstruct(name, db, i, e, iterations):
-    base, *pairs = name.split(":")
-    if pairs:  # default:auto_probes=10 -> the default with those scan settings
-        import yaml
-
-        method = {"default": "auto", "model_fit": "model", "both": "both"}[base]
-        extra = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in pairs)}
-        return RMMTrainer(RMMConfig(scans={"fit_method": method, **extra})).fit(db).shapes[i, e]
+    overridden = override_config(name)  # default:auto_probes=10 -> the default with those scan settings
+    if overridden is not None:
+        return RMMTrainer(overridden).fit(db).shapes[i, e]
     if name == "halrtc_mm":
         return baselines.halrtc_mm(db)[i, e]
     if name == "fit_scan":
