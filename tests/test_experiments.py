@@ -35,6 +35,9 @@ def test_experiment_composes_and_runs(name, tmp_path):
         for rep in saved["relabelling"]:  # what the misfit rule did, by identity name
             assert set(rep["left_alone"]) <= names and set(rep["least_misfit_labelling"]) <= names
             assert all(not drop >= 0.3 for drop in rep["left_alone"].values())
+            if not rep["skipped"]:  # the misfit's shrinkage is one of its candidates, with their counts
+                assert set(rep["misfit_agreement"]) == {"1.0", "0.5", "0.2", "0.1"}
+                assert str(rep["misfit_shrinkage"]) in rep["misfit_agreement"]
         outcome = saved["relabelling_outcome"]
         assert outcome["permuted"] + outcome["correct"] == 8 and 0 <= outcome["restored"] <= outcome["permuted"]
         # the written collection lists, expression-major, the input file now at each position

@@ -235,6 +235,11 @@ def test_bad_relabel_settings():
         RelabelSettings(levels=0).validate()
     with pytest.raises(ValueError, match="misfit_drop"):
         RelabelSettings(misfit_drop=1.0).validate()
+    for shrinkage in ([], [1.5], [0.0], ["a"]):
+        with pytest.raises(ValueError, match="misfit_shrinkage"):
+            RelabelSettings(misfit_shrinkage=shrinkage).validate()
+    with pytest.raises(ValueError, match="misfit_covariance_rows"):
+        RelabelSettings(misfit_covariance_rows=1).validate()
 
 
 def test_reported_gain_is_the_whole_passs_measured_gain():
@@ -361,3 +366,105 @@ def test_relabel_stage_works_on_the_estimate_in_place_and_leaves_it_as_it_was():
     assert torch.equal(out.shapes, estimate.again(out.database))
     assert restored_fraction(out.permutation, mixed.true_permutation) == 1.0
     assert torch.equal(db.shapes.nan_to_num(), inputs_before.nan_to_num())
+
+
+def test_shrunk_misfit_is_a_mahalanobis_distance_under_the_others_residual_covariance():
+    """shrinkage a < 1: c x' (a c I + (1 - a) S)^-1 x in weighted coordinates, S the covariance of
+    the *other* identities' residuals about their own medians (their farthest quarter trimmed), c
+    its mean variance; a = 1 is the weighted distance itself."""
+    from rmm_torch.relabel.misfit import MisfitTable
+
+    rng = np.random.default_rng(0)
+    d2, d3, k = 9, 3, 6
+    offsets = rng.normal(size=(d2, d3, k)) * np.array([1.0, 2.0, 0.5, 1.0, 3.0, 1.0])
+    judged = np.ones((d2, d3), bool)
+    judged[4, 2] = False
+    labels = np.tile(np.arange(d3), (d2, 1))
+    a = 0.3
+    table = MisfitTable(offsets, judged, labels, shrinkage=a)
+    w = table.weight
+    for i in (0, 4):
+        # the others' residuals about their own medians (identity i left out), weighted
+        med = np.stack([np.median(offsets[[j for j in range(d2) if j != i and judged[j, e]], e], axis=0)
+                        for e in range(d3)])
+        assert np.allclose(med, table.median_without(i))
+        R = np.stack([(offsets[j, e] - med[e]) * np.sqrt(w) for j in range(d2) for e in range(d3)
+                      if j != i and judged[j, e]])
+        norms = (R ** 2).sum(1)
+        R = R[norms <= np.quantile(norms, 0.75)]  # the farthest quarter trimmed
+        assert np.allclose(np.sort((table.residuals_without(i) ** 2).sum(1)), np.sort((R ** 2).sum(1)))
+        S = R.T @ R / len(R)
+        c = np.trace(S) / k
+        C = a * c * np.eye(k) + (1 - a) * S
+        diff = rng.normal(size=(4, k))
+        x = diff * np.sqrt(w)
+        expected = c * np.einsum("bk,kl,bl->b", x, np.linalg.inv(C), x)
+        assert table.misfit(i).distance(diff) == pytest.approx(expected, rel=1e-9)
+        plain = table.misfit(i, shrinkage=1.0)
+        assert plain.distance(diff) == pytest.approx(((diff ** 2) * w).sum(1), rel=1e-12)
+
+
+def shared_direction_offsets(spread, seed=0, d2=12, d3=5, k=200, permuted_ids=(2, 7)):
+    """Expression offsets: class means m_e (unit variance per coordinate) plus, per shape, a
+    variation of size ``spread`` along 4 directions shared by every identity (each person's own
+    way of performing the expression), plus 0.1 noise; identities ``permuted_ids`` with their
+    inputs rotated one place. Returns (offsets [d2, d3, k] by input, true labelling [d2, d3])."""
+    rng = np.random.default_rng(seed)
+    means = rng.normal(size=(d3, k))
+    B = rng.normal(size=(4, k))
+    X = means[None] + spread * np.einsum("iej,jk->iek", rng.normal(size=(d2, d3, 4)), B)
+    X = X + 0.1 * rng.normal(size=X.shape)
+    truth = np.tile(np.arange(d3), (d2, 1))
+    for i in permuted_ids:
+        truth[i] = np.roll(truth[i], 1)  # position e holds input truth[i, e]
+    offsets = np.empty_like(X)
+    for i in range(d2):
+        offsets[i, truth[i]] = X[i]
+    return offsets, truth
+
+
+def test_misfit_shrinkage_is_chosen_where_identities_vary_along_shared_directions():
+    """With large per-identity variation along shared directions the per-coordinate misfit sends
+    identities to wrong labellings; the shrinkage the labels agree with best (below 1) gives every
+    identity, the two permuted ones included, its true labelling. With isotropic variation the
+    choice stays at 1 (the weighted distance)."""
+    from rmm_torch.relabel.misfit import MisfitTable, choose_shrinkage
+
+    candidates = [1.0, 0.5, 0.2, 0.1]
+    offsets, truth = shared_direction_offsets(spread=3.0)
+    d2, d3, _ = offsets.shape
+    judged = np.ones((d2, d3), bool)
+    start = np.tile(np.arange(d3), (d2, 1))
+    alpha, agree = choose_shrinkage(offsets, judged, start, candidates)
+    assert alpha < 1.0 and agree[alpha] > agree[1.0]
+
+    def best(shrinkage):
+        table = MisfitTable(offsets, judged, start, shrinkage=shrinkage)
+        return np.stack([table.misfit(i).best(keep=start[i]) for i in range(d2)])
+
+    assert (best(1.0) != truth).any(1).sum() >= 3
+    assert np.array_equal(best(alpha), truth)
+    plain, truth = shared_direction_offsets(spread=0.0)
+    alpha, agree = choose_shrinkage(plain, judged, start, candidates)
+    assert alpha == 1.0 and agree[1.0] == d2 - 2
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_shrunk_misfit_restores_identities_that_perform_expressions_their_own_way(seed):
+    """Built-in 12 x 6, harder variant (expressions differing per identity in space), 25% permuted:
+    with the per-coordinate misfit alone (shrinkage [1.0], the rule before) 2 and 0 of the 3 permuted
+    identities were restored; with the chosen shrinkage (below 1 here) all 3, and still no correct
+    identity changes."""
+    from rmm_torch.metrics import relabelling_outcome
+
+    syn = make_database(None, 12, 6, permuted_rate=0.25, seed=seed, performance_noise=0.25, spatial_variation=1.0)
+    outcome = {}
+    for name, shrinkage in (("before", [1.0]), ("default", RelabelSettings().misfit_shrinkage)):
+        cfg = RMMConfig(relabel=True, seed=seed, outer_iterations=0, runtime={"threads": 1},
+                        relabelling={"misfit_shrinkage": shrinkage})
+        result = RMMTrainer(cfg).fit(syn.database)
+        outcome[name] = relabelling_outcome(result.permutation, syn.true_permutation)
+        if name == "default":
+            assert all(rep.misfit_shrinkage < 1 for rep in result.relabelling if not rep.skipped)
+    assert outcome["before"]["restored"] <= 2
+    assert outcome["default"]["restored"] == 3 and outcome["default"]["correct_changed"] == 0

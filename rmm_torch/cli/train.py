@@ -105,7 +105,10 @@ def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) 
                 "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted},
             # E_C preferred other labels for these, but their misfit did not drop enough (its drop)
             "left_alone": {db.identity_name(i): drop for i, drop in rep.left_alone},
-            "least_misfit_labelling": [db.identity_name(i) for i in rep.misfit_moves]}
+            "least_misfit_labelling": [db.identity_name(i) for i in rep.misfit_moves],
+            # the misfit's shrinkage, and per candidate how many identities it left at their labels
+            "misfit_shrinkage": rep.misfit_shrinkage,
+            "misfit_agreement": {str(a): n for a, n in rep.misfit_agreement.items()}}
             for rep in result.relabelling]
         metrics["permutation"] = perm.tolist()
         if true_permutation is not None:

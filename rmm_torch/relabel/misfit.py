@@ -7,6 +7,14 @@ idiosyncratic expressions can fit "better" elsewhere). The misfit is a plain, ro
 measure: per position, the per-coordinate median of the other identities' expression offsets, and
 the mean squared distance of identity i's offsets to those medians. A mislabelled identity's misfit
 drops by most of its value when its labels are restored; a correct one has little to gain.
+
+**Shrinkage** (``shrinkage`` alpha < 1): where identities perform an expression each in their own
+way, their offsets differ from the medians along a few shared directions (a region moved further,
+a per-person way of moving it), and the per-coordinate weights alone charge those differences as
+if they were label errors. The distance is then Mahalanobis under the others' residual covariance
+shrunk towards the per-coordinate weights, C = alpha c I + (1 - alpha) S in weighted coordinates
+(S from the other identities' residuals about their medians, c its mean variance): directions along
+which identities vary anyway count less. Which alpha, the data say (:func:`choose_shrinkage`).
 """
 from __future__ import annotations
 
@@ -25,8 +33,10 @@ class MisfitTable:
     order: inputs with data of their own), ``labels`` [d2, d3] (the input at each position).
     """
 
-    def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, weighted: bool = True):
+    def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, weighted: bool = True,
+                 shrinkage: float = 1.0, covariance_rows: int = 400, seed: int = 0):
         d2, d3, k = offsets.shape
+        self.shrinkage = float(shrinkage)
         self.offsets, self.judged = offsets, judged
         rows = np.arange(d2)[:, None]
         self.at = offsets[rows, labels]  # [d2, d3, k] by position
@@ -44,10 +54,48 @@ class MisfitTable:
             ok = self.count > 0
             pooled = spread[ok].mean(0) if ok.any() else np.ones(k)
             self.weight = 1.0 / (pooled + 1e-3 * max(float(pooled.mean()), 1e-12))
+        self.covariance_rows, self.seed = int(covariance_rows), int(seed)
 
-    def misfit(self, i: int) -> "ExpressionMisfit":
-        """Identity i's misfit against the others in this table."""
-        return ExpressionMisfit(self.offsets, self.judged, None, i, table=self)
+    def residuals_without(self, i: int) -> np.ndarray:
+        """[m, k] the other identities' residuals about their own medians (:meth:`median_without`
+        (i), so that nothing of identity i enters the covariance it is judged by), in weighted
+        coordinates, their farthest quarter trimmed, at most ``covariance_rows`` of them."""
+        median = self.median_without(i)
+        has = self.has.copy()
+        has[i] = False
+        who, where = np.nonzero(has & np.isfinite(median).all(1)[None])
+        R = (self.at[who, where] - median[where]) * np.sqrt(self.weight)
+        if R.shape[0] > 3:
+            # a mislabelled identity's shapes sit far from the medians: they would teach the
+            # covariance the differences *between* expressions, the very signal being measured
+            norm = (R ** 2).sum(1)
+            R = R[norm <= np.quantile(norm, 0.75)]
+        if R.shape[0] > self.covariance_rows:  # bounds the eigenproblem at rows^2 on large databases
+            pick = np.random.default_rng(self.seed).choice(R.shape[0], self.covariance_rows, replace=False)
+            R = R[np.sort(pick)]
+        return R
+
+    def low_rank(self, i: int):
+        """(V [k, r], variances [r], c) of the covariance of :meth:`residuals_without` (i): its
+        eigenvectors with non-zero variance and c its mean variance per coordinate; None when fewer
+        than two residuals are left or they are all zero. O(m^2 (m + k))."""
+        R = self.residuals_without(i)
+        if R.shape[0] < 2:
+            return None
+        lam, U = np.linalg.eigh(R @ R.T)
+        ok = lam > 1e-10 * max(float(lam[-1]), 1e-300)
+        if not ok.any():
+            return None
+        lam, U = lam[ok], U[:, ok]
+        V = R.T @ (U / np.sqrt(lam))  # [k, r] orthonormal
+        variances = lam / R.shape[0]
+        return V, variances, float(variances.sum()) / R.shape[1]
+
+    def misfit(self, i: int, shrinkage: Optional[float] = None, low_rank=None) -> "ExpressionMisfit":
+        """Identity i's misfit against the others in this table (at the table's ``shrinkage``, or
+        another; ``low_rank``: :meth:`low_rank` (i), reused)."""
+        return ExpressionMisfit(self.offsets, self.judged, None, i, table=self, shrinkage=shrinkage,
+                                low_rank=low_rank)
 
     def median_without(self, i: int) -> np.ndarray:
         """[d3, k] per-coordinate median over the identities other than i at each position (NaN
@@ -86,7 +134,8 @@ class ExpressionMisfit:
     """Identity i's expression misfit under a labelling: the mean over its judged inputs of the
     squared distance of the input's expression offset (shape minus the identity's mean shape) to the
     per-coordinate median of the other identities' offsets at the input's position, each coordinate
-    weighted by the inverse of the identities' spread there (``weighted``).
+    weighted by the inverse of the identities' spread there (``weighted``); with ``shrinkage`` < 1 a
+    Mahalanobis distance instead (module docstring), scaled so that both read in the same units.
 
     ``offsets`` [d2, d3, k] (input order, a subset of coordinates), ``judged`` bool [d2, d3] (input
     order: inputs with data of their own). The medians are the others' at ``labels`` [d2, d3]; a
@@ -95,17 +144,37 @@ class ExpressionMisfit:
     """
 
     def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: Optional[np.ndarray], i: int,
-                 weighted: bool = True, table: Optional[MisfitTable] = None):
-        table = table if table is not None else MisfitTable(offsets, judged, labels, weighted)
+                 weighted: bool = True, table: Optional[MisfitTable] = None, shrinkage: Optional[float] = None,
+                 low_rank=None):
+        table = table if table is not None else MisfitTable(offsets, judged, labels, weighted,
+                                                            shrinkage if shrinkage is not None else 1.0)
         self.median = table.median_without(i)
         self.weight = table.weight
         self.offsets, self.judged = offsets[i], judged[i]
+        self.shrinkage = table.shrinkage if shrinkage is None else float(shrinkage)
+        self.projection = None  # (V [k, r], shrink [r], scale): the Mahalanobis part, shrinkage < 1
+        if self.shrinkage < 1.0:
+            low_rank = low_rank if low_rank is not None else table.low_rank(i)
+            if low_rank is not None:
+                V, variances, c = low_rank
+                a = self.shrinkage
+                shrink = (1 - a) * variances / (a * c + (1 - a) * variances)
+                # (x' C^-1 x) c: alpha = 1 gives the weighted distance itself
+                self.projection = (V, shrink, 1.0 / a)
+
+    def distance(self, diff: np.ndarray) -> np.ndarray:
+        """[...] the measure of offset differences ``diff`` [..., k]."""
+        if self.projection is None:
+            return ((diff ** 2) * self.weight).sum(-1)
+        V, shrink, scale = self.projection
+        x = diff * np.sqrt(self.weight)
+        return scale * ((x ** 2).sum(-1) - (((x @ V) ** 2) * shrink).sum(-1))
 
     def __call__(self, sigma: np.ndarray) -> float:
         keep = self.judged[sigma] & np.isfinite(self.median).all(1)
         if not keep.any():
             return float("nan")
-        return float((((self.offsets[sigma[keep]] - self.median[keep]) ** 2) * self.weight).sum(1).mean())
+        return float(self.distance(self.offsets[sigma[keep]] - self.median[keep]).mean())
 
     def best(self, keep: Optional[np.ndarray] = None) -> np.ndarray:
         """The labelling [d3] of least misfit (a linear assignment problem: input u at position e
@@ -116,7 +185,7 @@ class ExpressionMisfit:
         from scipy.optimize import linear_sum_assignment
 
         median = np.nan_to_num(self.median)
-        cost = (((self.offsets[:, None, :] - median[None]) ** 2) * self.weight).sum(-1)  # [input u, position e]
+        cost = self.distance(self.offsets[:, None, :] - median[None])  # [input u, position e]
         cost[:, ~np.isfinite(self.median).all(1)] = 0.0
         hair = 1e-9 * max(float(cost[self.judged].mean()) if self.judged.any() else 1.0, 1e-30)
         cost[~self.judged] = hair
@@ -133,6 +202,31 @@ class ExpressionMisfit:
         """Relative drop (before - after) / before; nan where nothing can be measured."""
         m0, m1 = self(before), self(after)
         return (m0 - m1) / m0 if m0 > 0 else float("nan")
+
+
+def choose_shrinkage(offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, candidates,
+                     covariance_rows: int = 400, seed: int = 0):
+    """The shrinkage (of ``candidates``, each in (0, 1]) under which the labels ``labels`` [d2, d3]
+    agree best with themselves: per candidate, how many identities (with data) have their
+    least-misfit labelling equal to their current one, the others at theirs; ties go to the larger
+    shrinkage (1: per-coordinate weights only, which need no covariance). Most identities of a
+    database are labelled right, so a measure that sends many of them elsewhere is the wrong one.
+
+    Returns (shrinkage, {candidate: identities agreeing})."""
+    candidates = sorted({float(a) for a in candidates}, reverse=True)
+    if not candidates:
+        raise ValueError("choose_shrinkage needs at least one candidate")
+    agree = {a: 0 for a in candidates}
+    table = MisfitTable(offsets, judged, labels, covariance_rows=covariance_rows, seed=seed)
+    for i in range(offsets.shape[0]):
+        if not judged[i].any():
+            continue
+        low = table.low_rank(i) if candidates[-1] < 1 else None  # one eigenproblem for every candidate
+        for a in candidates:
+            best = table.misfit(i, shrinkage=a, low_rank=low).best(keep=labels[i])
+            agree[a] += int(np.array_equal(best, labels[i]))
+    chosen = max(candidates, key=lambda a: (agree[a], a))
+    return chosen, agree
 
 
 def misfit_offsets(shapes: torch.Tensor, coordinates: int, seed: int) -> np.ndarray:

@@ -55,13 +55,13 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
 
 from .energy import ConsistentIdentityEnergy, IdentityEnergy, virtual_shapes
-from .misfit import MisfitTable, misfit_offsets
+from .misfit import MisfitTable, choose_shrinkage, misfit_offsets
 from .search import neighbour, assignment_candidates, group_moves, threshold_accepting
 
 log = logging.getLogger(__name__)
@@ -110,6 +110,17 @@ class RelabelSettings:
             (taken where the evidence rule, E_C against the pass's start, and the misfit rule hold).
         misfit_coordinates: the misfit is measured on at most this many coordinates (a fixed
             random subset), which keeps it O(d2 d3 misfit_coordinates) on large meshes.
+        misfit_shrinkage: the misfit's shrinkage candidates (:mod:`.misfit`: 1 weights each
+            coordinate by the identities' spread there, below 1 a Mahalanobis distance under the
+            identities' own ways of performing an expression). Each pass takes the candidate under
+            which the most identities' least-misfit labelling is their labelling at the start of
+            the pass (:func:`~.misfit.choose_shrinkage`); ``[1.0]`` is the rule as before
+            2026-12-17. Surrey-model 12x6 / 20x6 with expressions varying per identity in space,
+            the others at their input labels: 5 -> 8 of 9 and 13 -> 15 of 15 permuted identities
+            get their true labels as the least-misfit labelling (1.0 -> the chosen 0.5); the plain
+            generator chooses 1.0.
+        misfit_covariance_rows: the covariance of the shrunk misfit is estimated from at most this
+            many residuals (a seeded subset), so each identity costs O(rows^2 (rows + k)).
     """
 
     levels: int = 10
@@ -127,6 +138,8 @@ class RelabelSettings:
     misfit_drop: float = 0.3
     misfit_candidates: bool = True
     misfit_coordinates: int = 3000
+    misfit_shrinkage: List[float] = field(default_factory=lambda: [1.0, 0.5, 0.2, 0.1])
+    misfit_covariance_rows: int = 400
 
     def validate(self) -> None:
         if self.neighbours not in NEIGHBOURS:
@@ -141,6 +154,12 @@ class RelabelSettings:
             raise ValueError(f"relabel misfit_drop must be in [0, 1), got {self.misfit_drop}")
         if self.misfit_coordinates < 1:
             raise ValueError(f"relabel misfit_coordinates must be >= 1, got {self.misfit_coordinates}")
+        shrinkage = list(self.misfit_shrinkage)
+        if not shrinkage or not all(isinstance(a, (int, float)) and 0 < a <= 1 for a in shrinkage):
+            raise ValueError(f"relabel misfit_shrinkage must be a non-empty list of numbers in (0, 1], "
+                             f"got {shrinkage}")
+        if self.misfit_covariance_rows < 2:
+            raise ValueError(f"relabel misfit_covariance_rows must be >= 2, got {self.misfit_covariance_rows}")
 
 
 @dataclass
@@ -184,6 +203,9 @@ class PassReport:
     left_alone: List[tuple] = field(default_factory=list)
     misfit_drop: float = 0.0  # the rule's threshold in this pass (0: not applied)
     misfit_moves: List[int] = field(default_factory=list)  # identities given their least-misfit labelling
+    misfit_shrinkage: float = 1.0  # the misfit's shrinkage in this pass
+    # per shrinkage candidate: identities whose least-misfit labelling was their start labelling
+    misfit_agreement: Dict[float, int] = field(default_factory=dict)
 
     @property
     def changed(self) -> List[int]:
@@ -346,11 +368,18 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     if shapes is not None and settings.misfit_drop > 0:
         offsets = misfit_offsets(shapes, settings.misfit_coordinates, seed)
         report.misfit_drop = settings.misfit_drop
+        rows = settings.misfit_covariance_rows
+        alpha, report.misfit_agreement = choose_shrinkage(offsets, has_data, start, settings.misfit_shrinkage,
+                                                          rows, seed)
+        report.misfit_shrinkage = alpha
+
+        def misfit_table(labels):
+            return MisfitTable(offsets, has_data, labels, shrinkage=alpha, covariance_rows=rows, seed=seed)
         # first undo what E_C changed without the misfit's support (a wrong group move can relabel
         # most identities, and the medians would follow it): all failing changes at once, then again
         # with the medians of what is left, until every change left holds
         for _ in range(d2):
-            table = MisfitTable(offsets, has_data, current)
+            table = misfit_table(current)
             failing = []
             for i in np.flatnonzero((current != start).any(1)).tolist():
                 drop = table.misfit(i).drop(start[i], current[i])
@@ -364,7 +393,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         # rounds until none moves: each restored identity sharpens the medians the others are judged by
         for _ in range(settings.sweeps if settings.misfit_candidates else 0):
             moved = False
-            table = MisfitTable(offsets, has_data, current)
+            table = misfit_table(current)
             for i in rng.permutation(d2).tolist():
                 misfit = table.misfit(i)
                 cand = misfit.best(keep=start[i])
@@ -375,7 +404,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
                 if misfit.drop(start[i], cand) >= settings.misfit_drop and \
                         supported(i, f, start[i], cand, f(start[i]), f(cand)):
                     current[i], moved = cand, True
-                    table = MisfitTable(offsets, has_data, current)
+                    table = misfit_table(current)
                     if i not in report.misfit_moves:
                         report.misfit_moves.append(i)
             if not moved:
