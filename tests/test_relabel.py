@@ -468,3 +468,23 @@ def test_shrunk_misfit_restores_identities_that_perform_expressions_their_own_wa
             assert all(rep.misfit_shrinkage < 1 for rep in result.relabelling if not rep.skipped)
     assert outcome["before"]["restored"] <= 2
     assert outcome["default"]["restored"] == 3 and outcome["default"]["correct_changed"] == 0
+
+
+def test_misfit_drop_is_measured_on_the_inputs_a_change_moves():
+    """Identity 0: input 0 in place but 3 away from the others' median (its own way of performing
+    it), inputs 1 and 2 exchanged. Restoring them removes all of *their* misfit (drop 1); over every
+    input it would read 2 x 4 / (9 + 2 x 4), and one misplaced input next to several idiosyncratic
+    ones could never clear the rule."""
+    from rmm_torch.relabel.misfit import ExpressionMisfit
+
+    offsets = np.zeros((6, 3, 1))
+    offsets[:, :, 0] = [-2.0, 0.0, 2.0]
+    offsets[0, 0, 0] = -5.0
+    judged = np.ones((6, 3), bool)
+    labels = np.tile(np.arange(3), (6, 1))
+    f = ExpressionMisfit(offsets, judged, labels, 0, weighted=False)
+    wrong, right = np.array([0, 2, 1]), np.array([0, 1, 2])
+    assert f(wrong) == pytest.approx((9 + 4 + 4) / 3) and f(right) == pytest.approx(3.0)
+    assert f(wrong, wrong != right) == pytest.approx(4.0)
+    assert f.drop(wrong, right) == pytest.approx(1.0)
+    assert np.isnan(f.drop(right, wrong))  # the moved inputs had no misfit to lose

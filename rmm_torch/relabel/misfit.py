@@ -76,9 +76,11 @@ class MisfitTable:
         return R
 
     def low_rank(self, i: int):
-        """(V [k, r], variances [r], c) of the covariance of :meth:`residuals_without` (i): its
-        eigenvectors with non-zero variance and c its mean variance per coordinate; None when fewer
-        than two residuals are left or they are all zero. O(m^2 (m + k))."""
+        """(R [m, k], W [m, r], variances [r], c): the covariance of the residuals R =
+        :meth:`residuals_without` (i) through its eigenvectors with non-zero variance, V = R' W
+        [k, r] (orthonormal; kept as R and W, so that projecting costs O(m k) per offset and V is
+        never formed), and c its mean variance per coordinate; None when fewer than two residuals
+        are left or they are all zero. O(m^2 (m + k))."""
         R = self.residuals_without(i)
         if R.shape[0] < 2:
             return None
@@ -87,9 +89,8 @@ class MisfitTable:
         if not ok.any():
             return None
         lam, U = lam[ok], U[:, ok]
-        V = R.T @ (U / np.sqrt(lam))  # [k, r] orthonormal
         variances = lam / R.shape[0]
-        return V, variances, float(variances.sum()) / R.shape[1]
+        return R, U / np.sqrt(lam), variances, float(variances.sum()) / R.shape[1]
 
     def misfit(self, i: int, shrinkage: Optional[float] = None, low_rank=None) -> "ExpressionMisfit":
         """Identity i's misfit against the others in this table (at the table's ``shrinkage``, or
@@ -152,26 +153,30 @@ class ExpressionMisfit:
         self.weight = table.weight
         self.offsets, self.judged = offsets[i], judged[i]
         self.shrinkage = table.shrinkage if shrinkage is None else float(shrinkage)
-        self.projection = None  # (V [k, r], shrink [r], scale): the Mahalanobis part, shrinkage < 1
+        self.projection = None  # (R, W, shrink [r], scale): the Mahalanobis part, shrinkage < 1
         if self.shrinkage < 1.0:
             low_rank = low_rank if low_rank is not None else table.low_rank(i)
             if low_rank is not None:
-                V, variances, c = low_rank
+                R, W, variances, c = low_rank
                 a = self.shrinkage
                 shrink = (1 - a) * variances / (a * c + (1 - a) * variances)
                 # (x' C^-1 x) c: alpha = 1 gives the weighted distance itself
-                self.projection = (V, shrink, 1.0 / a)
+                self.projection = (R, W, shrink, 1.0 / a)
 
     def distance(self, diff: np.ndarray) -> np.ndarray:
         """[...] the measure of offset differences ``diff`` [..., k]."""
         if self.projection is None:
             return ((diff ** 2) * self.weight).sum(-1)
-        V, shrink, scale = self.projection
+        R, W, shrink, scale = self.projection
         x = diff * np.sqrt(self.weight)
-        return scale * ((x ** 2).sum(-1) - (((x @ V) ** 2) * shrink).sum(-1))
+        return scale * ((x ** 2).sum(-1) - ((((x @ R.T) @ W) ** 2) * shrink).sum(-1))
 
-    def __call__(self, sigma: np.ndarray) -> float:
+    def __call__(self, sigma: np.ndarray, positions: Optional[np.ndarray] = None) -> float:
+        """The misfit of labelling ``sigma`` [d3] (input at each position), over the positions
+        ``positions`` (bool [d3]; None: all)."""
         keep = self.judged[sigma] & np.isfinite(self.median).all(1)
+        if positions is not None:
+            keep = keep & positions
         if not keep.any():
             return float("nan")
         return float(self.distance(self.offsets[sigma[keep]] - self.median[keep]).mean())
@@ -199,8 +204,13 @@ class ExpressionMisfit:
         return out
 
     def drop(self, before: np.ndarray, after: np.ndarray) -> float:
-        """Relative drop (before - after) / before; nan where nothing can be measured."""
-        m0, m1 = self(before), self(after)
+        """Relative drop (before - after) / before of the misfit of the inputs the change moves
+        (the positions where ``before`` [d3] and ``after`` differ hold the same inputs in both);
+        nan where nothing can be measured. Measured over every input, an identity with one input
+        in a wrong place could not show the drop of restoring it: 20x6 Surrey, 10% missing, one
+        registered input misplaced by a missing one, 0.25 over all inputs."""
+        moved = before != after
+        m0, m1 = self(before, moved), self(after, moved)
         return (m0 - m1) / m0 if m0 > 0 else float("nan")
 
 

@@ -27,10 +27,11 @@ too few identities to estimate that scale (``min_identities``) the pass changes 
 **Misfit rule** (not in the paper): at small sizes E_C alone moves correctly labelled identities
 (Surrey-model 12x6, expressions varying per identity in space: 12 of 27 correct identities moved,
 some onto labellings whose shapes fit the others' expressions *worse*). So at the end of a pass
-every change must also lower identity i's expression misfit (:class:`~.misfit.ExpressionMisfit`:
-the weighted mean squared distance of its expression offsets to the per-coordinate median of the
-other identities' offsets at each position, the others at their final labels) by at least
-``misfit_drop`` of its value; a change that does not is undone and reported
+every change must also lower the expression misfit of the inputs it moves
+(:class:`~.misfit.ExpressionMisfit`: the weighted mean squared distance of their expression
+offsets to the per-coordinate median of the other identities' offsets at each position, the others
+at their final labels; a Mahalanobis distance where identities perform expressions their own way,
+``misfit_shrinkage``) by at least ``misfit_drop`` of its value; a change that does not is undone and reported
 (``PassReport.left_alone``): E_C prefers it, but the identity's shapes give no independent sign of
 a label error. Then, in rounds until none moves, each identity is offered its least-misfit labelling
 (an assignment problem), taken where it clears the misfit rule and E_C's evidence rule against the
@@ -103,8 +104,8 @@ class RelabelSettings:
             to the smallest eigenvalues, which are performance noise; a floor at 0.1% of the mean (the default) makes E_C prefer
             the true labels where the noise alone decided before (Surrey-model 30x17 at 100%
             permuted: 0.90 restored with 0, 1.00 with 1e-3; see the README). 0 is the original.
-        misfit_drop: the misfit rule (module docstring): the least relative drop of an identity's
-            expression misfit for a change to stand; 0 turns the rule off (E_C alone, as the paper).
+        misfit_drop: the misfit rule (module docstring): the least relative drop of the expression
+            misfit of the inputs a change moves for the change to stand; 0 turns the rule off (E_C alone, as the paper).
             Needs the shapes (``relabel_pass(shapes=...)``).
         misfit_candidates: offer each identity its least-misfit labelling at the end of a pass
             (taken where the evidence rule, E_C against the pass's start, and the misfit rule hold).
