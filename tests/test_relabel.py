@@ -235,7 +235,7 @@ def test_bad_relabel_settings():
         RelabelSettings(levels=0).validate()
     with pytest.raises(ValueError, match="misfit_drop"):
         RelabelSettings(misfit_drop=1.0).validate()
-    for shrinkage in ([], [1.5], [0.0], ["a"]):
+    for shrinkage in ([], [1.5], [0.0], ["a"], 0.5, [True]):
         with pytest.raises(ValueError, match="misfit_shrinkage"):
             RelabelSettings(misfit_shrinkage=shrinkage).validate()
     with pytest.raises(ValueError, match="misfit_covariance_rows"):

@@ -56,7 +56,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -155,10 +155,12 @@ class RelabelSettings:
             raise ValueError(f"relabel misfit_drop must be in [0, 1), got {self.misfit_drop}")
         if self.misfit_coordinates < 1:
             raise ValueError(f"relabel misfit_coordinates must be >= 1, got {self.misfit_coordinates}")
-        shrinkage = list(self.misfit_shrinkage)
-        if not shrinkage or not all(isinstance(a, (int, float)) and 0 < a <= 1 for a in shrinkage):
+        shrinkage = self.misfit_shrinkage
+        is_list = isinstance(shrinkage, Sequence) and not isinstance(shrinkage, str)
+        numbers = is_list and all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in shrinkage)
+        if not numbers or not shrinkage or not all(0 < a <= 1 for a in shrinkage):
             raise ValueError(f"relabel misfit_shrinkage must be a non-empty list of numbers in (0, 1], "
-                             f"got {shrinkage}")
+                             f"got {shrinkage!r}")
         if self.misfit_covariance_rows < 2:
             raise ValueError(f"relabel misfit_covariance_rows must be >= 2, got {self.misfit_covariance_rows}")
 
