@@ -56,11 +56,12 @@ class MisfitTable:
             self.weight = 1.0 / (pooled + 1e-3 * max(float(pooled.mean()), 1e-12))
         self.covariance_rows, self.seed = int(covariance_rows), int(seed)
 
-    def residuals_without(self, i: int) -> np.ndarray:
+    def residuals_without(self, i: int, median: Optional[np.ndarray] = None) -> np.ndarray:
         """[m, k] the other identities' residuals about their own medians (:meth:`median_without`
-        (i), so that nothing of identity i enters the covariance it is judged by), in weighted
-        coordinates, their farthest quarter trimmed, at most ``covariance_rows`` of them."""
-        median = self.median_without(i)
+        (i), so that nothing of identity i enters the covariance it is judged by; ``median``: it,
+        already computed), in weighted coordinates, their farthest quarter trimmed, at most
+        ``covariance_rows`` of them."""
+        median = self.median_without(i) if median is None else median
         has = self.has.copy()
         has[i] = False
         who, where = np.nonzero(has & np.isfinite(median).all(1)[None])
@@ -75,13 +76,13 @@ class MisfitTable:
             R = R[np.sort(pick)]
         return R
 
-    def low_rank(self, i: int):
+    def low_rank(self, i: int, median: Optional[np.ndarray] = None):
         """(R [m, k], W [m, r], variances [r], c): the covariance of the residuals R =
         :meth:`residuals_without` (i) through its eigenvectors with non-zero variance, V = R' W
         [k, r] (orthonormal; kept as R and W, so that projecting costs O(m k) per offset and V is
         never formed), and c its mean variance per coordinate; None when fewer than two residuals
         are left or they are all zero. O(m^2 (m + k))."""
-        R = self.residuals_without(i)
+        R = self.residuals_without(i, median)
         if R.shape[0] < 2:
             return None
         lam, U = np.linalg.eigh(R @ R.T)
@@ -155,7 +156,7 @@ class ExpressionMisfit:
         self.shrinkage = table.shrinkage if shrinkage is None else float(shrinkage)
         self.projection = None  # (R, W, shrink [r], scale): the Mahalanobis part, shrinkage < 1
         if self.shrinkage < 1.0:
-            low_rank = low_rank if low_rank is not None else table.low_rank(i)
+            low_rank = low_rank if low_rank is not None else table.low_rank(i, self.median)
             if low_rank is not None:
                 R, W, variances, c = low_rank
                 a = self.shrinkage
