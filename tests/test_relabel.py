@@ -488,3 +488,24 @@ def test_misfit_drop_is_measured_on_the_inputs_a_change_moves():
     assert f(wrong, wrong != right) == pytest.approx(4.0)
     assert f.drop(wrong, right) == pytest.approx(1.0)
     assert np.isnan(f.drop(right, wrong))  # the moved inputs had no misfit to lose
+
+
+def test_shrunk_misfit_covariance_rows_are_bounded_on_large_databases():
+    """Above covariance_rows / 0.75 candidate residuals a seeded draw of that many comes first, then
+    the trim: at most covariance_rows residuals, the same ones on every call, none of identity i."""
+    from rmm_torch.relabel.misfit import MisfitTable
+
+    rng = np.random.default_rng(1)
+    d2, d3, k = 60, 5, 8
+    offsets = rng.normal(size=(d2, d3, k))
+    judged = np.ones((d2, d3), bool)
+    labels = np.tile(np.arange(d3), (d2, 1))
+    table = MisfitTable(offsets, judged, labels, shrinkage=0.5, covariance_rows=40, seed=3)
+    R = table.residuals_without(0)
+    assert R.shape == (40, k) and np.array_equal(R, table.residuals_without(0))
+    own = (offsets[0] - table.median_without(0)) * np.sqrt(table.weight)
+    assert not any(np.allclose(r, o) for r in R for o in own)
+    # 7 others x 5 = 35 rows, fewer than 40 / 0.75: no draw, only the trim (26 at or below the
+    # 0.75 quantile of 35 distinct norms)
+    small = MisfitTable(offsets[:8], judged[:8], labels[:8], shrinkage=0.5, covariance_rows=40)
+    assert small.residuals_without(0).shape[0] == 26

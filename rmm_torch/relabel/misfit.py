@@ -60,18 +60,22 @@ class MisfitTable:
         """[m, k] the other identities' residuals about their own medians (:meth:`median_without`
         (i), so that nothing of identity i enters the covariance it is judged by; ``median``: it,
         already computed), in weighted coordinates, their farthest quarter trimmed, at most
-        ``covariance_rows`` of them."""
+        ``covariance_rows`` of them (a seeded draw of rows / 0.75 before the trim on large databases)."""
         median = self.median_without(i) if median is None else median
         has = self.has.copy()
         has[i] = False
         who, where = np.nonzero(has & np.isfinite(median).all(1)[None])
+        drawn = int(np.ceil(self.covariance_rows / 0.75))
+        if who.size > drawn:  # a seeded draw first: R of all N rows would be O(N k) per identity
+            pick = np.sort(np.random.default_rng(self.seed).choice(who.size, drawn, replace=False))
+            who, where = who[pick], where[pick]
         R = (self.at[who, where] - median[where]) * np.sqrt(self.weight)
         if R.shape[0] > 3:
             # a mislabelled identity's shapes sit far from the medians: they would teach the
             # covariance the differences *between* expressions, the very signal being measured
             norm = (R ** 2).sum(1)
             R = R[norm <= np.quantile(norm, 0.75)]
-        if R.shape[0] > self.covariance_rows:  # bounds the eigenproblem at rows^2 on large databases
+        if R.shape[0] > self.covariance_rows:  # bounds the eigenproblem at rows^2
             pick = np.random.default_rng(self.seed).choice(R.shape[0], self.covariance_rows, replace=False)
             R = R[np.sort(pick)]
         return R
