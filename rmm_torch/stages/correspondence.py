@@ -171,13 +171,7 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
             validator = SelfValidator(current, estimate.validation_folds, estimate.validation_fraction, seed,
                                       estimate.validation_margin)
         estimator = validator.choose().chosen
-        # into one buffer allocated before the predictions' temporaries: each prediction as its own
-        # tensor would land above the freed temporaries of the next and pin the heap (40x10x3448:
-        # 8.7 GB resident for 33 MB of predictions)
-        predicted = torch.empty(len(slots), n, 3, dtype=torch.float64)
-        for k, s in enumerate(slots):
-            predicted[k] = predict_slot(validator, estimator, s)
-        predictions = {s: predicted[k] for k, s in enumerate(slots)}
+        predictions = {s: predict_slot(validator, estimator, s) for s in slots}
         disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces)[0] for s in slots}
         if iteration == 0:
             report.disagreement = dict(disagreement)
