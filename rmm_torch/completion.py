@@ -425,6 +425,12 @@ def rank_grid(d2: int, d3: int, max_rank: int = 24) -> Tuple[List[int], List[int
     return grid2, list(range(1, d3))
 
 
+#: what the self-validation can rank estimators by (SelfValidator.score)
+VALIDATION_SCORES = ("typical", "rms")
+#: the share of hidden shapes, best predicted first, whose errors make the typical error
+TYPICAL_SHARE = 0.75
+
+
 @dataclass
 class ValidationReport:
     """What self-validation measured."""
@@ -432,28 +438,33 @@ class ValidationReport:
     chosen: Estimator
     estimated_median_error: float  # mm, median per-vertex error of the chosen estimator on hidden shapes
     estimated_mean_error: float
-    scores: Dict[str, float] = field(default_factory=dict)  # RMS per-vertex error (mm) per candidate
+    scores: Dict[str, float] = field(default_factory=dict)  # per candidate: its score (mm, SelfValidator.score)
     folds: int = 0
     hidden_per_fold: float = 0.0
     identities: int = 0  # identities it ran on (0: all of them)
+    score: str = "typical"  # what the candidates were ranked by
 
     def as_dict(self) -> dict:
         return {"chosen": str(self.chosen), "estimated_median_error_mm": self.estimated_median_error,
-                "estimated_mean_error_mm": self.estimated_mean_error, "candidate_rms_error_mm": self.scores,
+                "estimated_mean_error_mm": self.estimated_mean_error, "candidate_score_mm": self.scores,
                 "folds": self.folds, "hidden_per_fold": self.hidden_per_fold,
-                "identities_validated": self.identities or "all"}
+                "identities_validated": self.identities or "all", "score": self.score}
 
 
 class SelfValidator:
     """k-fold hide-and-complete validation of linear estimators on one database."""
 
     def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0, margin: float = 0.05,
-                 identities: Optional[torch.Tensor] = None):
+                 identities: Optional[torch.Tensor] = None, score: str = "typical"):
         """``identities``: long [S] the identities to validate on (all their expressions), e.g. a
         subset of a large database (:func:`validation_identities`); default all. Slots (i, e)
-        in ``hide`` masks, ``registered`` and ``obs_index`` are then positions in that subset."""
+        in ``hide`` masks, ``registered`` and ``obs_index`` are then positions in that subset.
+        ``score``: what estimators are ranked by, ``"typical"`` or ``"rms"`` (:meth:`score`)."""
+        if score not in VALIDATION_SCORES:
+            raise ValueError(f"self-validation score must be one of {VALIDATION_SCORES}, got {score!r}")
         self.db = db
         self.margin = margin
+        self.score_name = score
         d2, d3, n, _ = db.shapes.shape
         self.n = n
         self.identities = (torch.arange(d2) if identities is None
@@ -467,7 +478,8 @@ class SelfValidator:
         self.obs_index = torch.full(tuple(self.registered.shape), -1, dtype=torch.long)
         self.obs_index[self.registered] = torch.arange(slots.shape[0])
         self.folds = validation_folds(self.registered, folds, fraction, seed)
-        self._cache: Dict[Estimator, float] = {}
+        self._cache: Dict[Tuple[str, Estimator], float] = {}  # (score name, estimator) -> score
+        self._errors: Dict[Estimator, torch.Tensor] = {}  # per-hidden-shape errors
 
     def _fold_weights(self, est: Estimator, hide: torch.Tensor):
         keep = self.registered & ~hide
@@ -477,23 +489,47 @@ class SelfValidator:
         position[u] = torch.arange(u.numel())
         return Wu[position[hide.reshape(-1).nonzero().squeeze(1)]], kept_idx, self.obs_index[hide]
 
-    def rms_error(self, est: Estimator) -> float:
-        """Root-mean-square per-vertex error (mm) over all hidden shapes, from the Gram matrix."""
-        if est in self._cache:
-            return self._cache[est]
-        total, count = 0.0, 0
+    def hidden_errors(self, est: Estimator) -> torch.Tensor:
+        """[H] float64 each hidden shape's RMS per-vertex error (mm) under ``est``, fold by fold,
+        from Gram blocks: |W x_kept - x_hidden|^2 = W G_kk W' - 2 W G_kh + G_hh, no coordinates."""
+        if est in self._errors:
+            return self._errors[est]
+        per = []
         for hide in self.folds:
             Wh, kept_idx, hid_idx = self._fold_weights(est, hide)
-            # residual r = Wh @ x_kept - x_hidden, |r|^2 from Gram blocks
             Gkk = self.gram[kept_idx][:, kept_idx]
             Gkh = self.gram[kept_idx][:, hid_idx]
             sq = torch.einsum("ha,ab,hb->h", Wh, Gkk, Wh) - 2 * torch.einsum("ha,ah->h", Wh, Gkh) \
                 + torch.diagonal(self.gram)[hid_idx]
-            total += float(sq.clamp_min(0).sum())
-            count += hid_idx.numel()
-        err = math.sqrt(total / max(count, 1) / self.n)
-        self._cache[est] = err
-        return err
+            per.append((sq.clamp_min(0) / self.n).sqrt())
+        errors = torch.cat(per) if per else torch.zeros(0, dtype=torch.float64)
+        self._errors[est] = errors
+        return errors
+
+    def rms_error(self, est: Estimator) -> float:
+        """Root-mean-square per-vertex error (mm) over all hidden shapes."""
+        errors = self.hidden_errors(est)
+        return math.sqrt(float((errors ** 2).mean())) if errors.numel() else 0.0
+
+    def typical_error(self, est: Estimator) -> float:
+        """Mean RMS per-vertex error (mm) of the three quarters of hidden shapes ``est`` predicts
+        best: the typical shape's error, without the quarter that decides an RMS (below)."""
+        errors = self.hidden_errors(est).sort().values
+        keep = max(1, math.ceil(TYPICAL_SHARE * errors.numel()))
+        return float(errors[:keep].mean()) if errors.numel() else 0.0
+
+    def score(self, est: Estimator, score: Optional[str] = None) -> float:
+        """What :meth:`choose` ranks by (mm): :meth:`typical_error` (``score="typical"``) or
+        :meth:`rms_error` (``"rms"``). A few shapes that every estimator predicts badly (an
+        unusual face, an idiosyncratic expression) dominate an RMS and hide an interaction's gain on
+        the others: Surrey-model 20 x 17, harder variant, 25% missing, seeds 1-3, the RMS chose ranks
+        at 0.99 / 1.68 / 1.87 mm, the typical error 0.70 / 0.79 / 0.68 (the best rank: 0.70 / 0.79 /
+        0.68). The RMS is for stages that compare *every* shape with its prediction.
+        ``score``: the validator's own (``score=`` at construction) by default."""
+        name = score or self.score_name
+        if (name, est) not in self._cache:
+            self._cache[name, est] = self.rms_error(est) if name == "rms" else self.typical_error(est)
+        return self._cache[name, est]
 
     def centred(self, positions: torch.Tensor) -> torch.Tensor:
         """[R, d1] float64 registered shapes number ``positions`` (long [R], registered order) minus ``mean``."""
@@ -517,6 +553,7 @@ class SelfValidator:
         self.gram[r, :] = row
         self.gram[:, r] = row
         self._cache.clear()
+        self._errors.clear()
 
     def predict_hidden(self, est: Estimator, hide: torch.Tensor) -> torch.Tensor:
         """[H, d1] float64 the registered shapes in ``hide`` (bool [d2, d3], slot order) completed by
@@ -533,43 +570,48 @@ class SelfValidator:
             out.append((pred - self.centred(self.obs_index[hide])).view(pred.shape[0], -1, 3).norm(dim=-1))
         return torch.cat(out) if out else torch.zeros(0, self.n)
 
-    def choose(self, candidates: Optional[Sequence[Estimator]] = None, max_rank: int = 24) -> ValidationReport:
-        """Pick the estimator with the lowest validated RMS error.
+    def choose(self, candidates: Optional[Sequence[Estimator]] = None, max_rank: int = 24,
+               score: Optional[str] = None) -> ValidationReport:
+        """Pick the estimator with the lowest validated :meth:`score` (``score``: which one; the
+        validator's own by default; a second choice by another score reuses the folds' errors).
 
         Without explicit candidates: the additive fit, then a coordinate search over interaction
         ranks (r3 = 1..d3-1, r2 on a doubling grid up to ``max_rank``), stopping along a direction
         once the validated error rises.
         """
+        name = score or self.score_name
+        if name not in VALIDATION_SCORES:
+            raise ValueError(f"self-validation score must be one of {VALIDATION_SCORES}, got {name!r}")
         if not self.folds:
             est = Estimator("additive")
-            return ValidationReport(est, float("nan"), float("nan"), {}, 0, 0.0)
+            return ValidationReport(est, float("nan"), float("nan"), {}, 0, 0.0, score=name)
         if candidates is None:
-            best = self._search(max_rank)
+            best = self._search(max_rank, name)
         else:
-            best = min(candidates, key=self.rms_error)
+            best = min(candidates, key=lambda est: self.score(est, name))
         dist = self.vertex_errors(best)
-        scores = {str(k): v for k, v in sorted(self._cache.items(), key=lambda kv: kv[1])}
+        scores = {str(k): v for (n, k), v in sorted(self._cache.items(), key=lambda kv: kv[1]) if n == name}
         subset = self.identities.numel() < self.db.num_identities
         if subset and best.kind == "interaction" and best.ranks[0] >= self.identities.numel() - 1:
             best = Estimator("interaction", (self.db.num_identities - 1,) + tuple(best.ranks[1:]))  # full mode
         return ValidationReport(best, float(dist.median()), float(dist.mean()), scores, len(self.folds),
                                 sum(int(f.sum()) for f in self.folds) / len(self.folds),
-                                self.identities.numel() if subset else 0)
+                                self.identities.numel() if subset else 0, name)
 
-    def _search(self, max_rank: int) -> Estimator:
+    def _search(self, max_rank: int, score: str) -> Estimator:
         """Additive fit, then the two edges of the rank grid (full identity mode with r3 = 1..d3-1,
         full expression mode with r2 on a doubling grid), then a local coordinate search around
         the best of those."""
         d2, d3 = self.registered.shape
         grid2, grid3 = rank_grid(d2, d3, max_rank)
         best = Estimator("interaction", (0, 0))
-        best_err = self.rms_error(best)
+        best_err = self.score(best, score)
         if d2 < 2 or d3 < 2:
             return best
         edge = [(len(grid2) - 1, b) for b in range(len(grid3))] + [(a, len(grid3) - 1) for a in range(len(grid2))]
         n_obs = self.rows.numel()
         flops = 10.0 * len(self.folds) * len(edge) * (0.1 * n_obs) * n_obs ** 2
-        scored = {(a, b): self.rms_error(Estimator("interaction", (grid2[a], grid3[b])))
+        scored = {(a, b): self.score(Estimator("interaction", (grid2[a], grid3[b])), score)
                   for a, b in progress.bar(edge, desc="self-validation", unit="ranks", flops=flops)}
         (a, b), err = min(scored.items(), key=lambda kv: kv[1])
         improved = True
@@ -578,7 +620,7 @@ class SelfValidator:
             for da, db_ in ((-1, 0), (0, -1), (-1, -1), (1, 0), (0, 1)):
                 na, nb = a + da, b + db_
                 if 0 <= na < len(grid2) and 0 <= nb < len(grid3):
-                    e = self.rms_error(Estimator("interaction", (grid2[na], grid3[nb])))
+                    e = self.score(Estimator("interaction", (grid2[na], grid3[nb])), score)
                     if e < err - 1e-9:
                         a, b, err, improved = na, nb, e, True
                         break

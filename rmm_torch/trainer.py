@@ -142,7 +142,11 @@ class RMMTrainer:
                            if cfg.runtime.checkpoint or resume_from is not None else None)
             resume = checkpoint.load(resume_from, cfg, fingerprint, db.source) if resume_from is not None else None
             db, correspondence = self._correspondence(db)
-            estimate = self._estimate(db)
+            # relabelling starts from the estimator the RMS error chooses: it judges every
+            # identity's shapes against the others' (as the correspondence stage does), and a rank
+            # chosen for the typical shape left one of the flagship demo's permuted identities
+            # unrestored; the final estimate is chosen by the configured score below
+            estimate = self._estimate(db, score="rms" if cfg.relabel else None)
             perm, passes = torch.arange(db.num_expressions).repeat(db.num_identities, 1), []
             # with relabelling, the scan stage runs first in the input labelling (the corrupt slots'
             # evidence); it is redone below only if the labels changed
@@ -153,13 +157,19 @@ class RMMTrainer:
                                      evidence)
                 db, perm, passes = relabelled.database, relabelled.permutation, relabelled.passes
                 if relabelled.changed:
+                    estimate.validator = None
                     estimate.shapes = relabelled.shapes
                     if (~db.registered).any():
                         estimate = self._estimate(db)  # chosen under the old labels: choose again
                     scanned = None
-                else:  # the fits back in place (the estimate's stand-ins were only for relabelling)
-                    for slot, fitted in evidence.items():
-                        scanned[1][slot] = fitted
+                else:
+                    final = estimate.rechoose(db, cfg.estimate.validation_score)
+                    if final is not estimate:  # another estimator: its own scan stage below
+                        estimate, scanned, evidence = final, None, {}
+                        self.logger.validation(estimate.report)
+                    else:  # the fits back in place (the estimate's stand-ins were only for relabelling)
+                        for slot, fitted in evidence.items():
+                            scanned[1][slot] = fitted
             if db.corrupt.any() and not cfg.use_scans:
                 log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
                          int(db.corrupt.sum()))
@@ -187,8 +197,8 @@ class RMMTrainer:
         self.logger.correspondence(report)
         return db, report
 
-    def _estimate(self, db: FaceDatabase):
-        estimate = initial_estimate(db, self.config.completion, self.config.estimate, self.config.seed)
+    def _estimate(self, db: FaceDatabase, score: Optional[str] = None):
+        estimate = initial_estimate(db, self.config.completion, self.config.estimate, self.config.seed, score)
         if estimate.report is not None:
             self.logger.validation(estimate.report)
         return estimate

@@ -1,6 +1,6 @@
 """Does the default completion choose the interaction term where some rank would pay?
 
-    python scripts/bench_completion_choice.py --sfm ../shared/data/sfm_face_3448.npz [--seeds 1]
+    python scripts/bench_completion_choice.py --sfm ../shared/data/sfm_face_3448.npz [--seeds 1,2,3] [--score rms]
 
 For Surrey-model databases (``--cases``: identities x expressions @ missing share) drawn by
 :func:`rmm_torch.synthetic.make_database`, plain and harder variant (``spatial_variation=1``,
@@ -10,7 +10,8 @@ mean per-vertex error, mm). Reported per case: the additive fit's error, the bes
 and rank (an oracle: it sees the truth), what the default (``RMMConfig()``'s self-validated choice,
 no ground truth) chose, its true error and its own estimate of it, and two checks: "pays" (the best
 rank beats the additive fit by 10%) implies "chose interaction", and the estimate lies within 25%
-of the true error (both the median per-vertex errors the self-validation estimates).
+of the true error (both the median per-vertex errors the self-validation estimates). ``--score``:
+what the self-validation ranks by (``estimate.validation_score``; default its default, ``typical``).
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ def main():
     ap.add_argument("--sfm", default="../shared/data/sfm_face_3448.npz")
     ap.add_argument("--cases", default=CASES)
     ap.add_argument("--seeds", default="1")
+    ap.add_argument("--score", default=None, help="estimate.validation_score (default: the library's default)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     source = load_sfm(args.sfm)
@@ -59,7 +61,8 @@ def main():
                 scores = {r: shape_error(complete(db, Estimator("interaction", r)), truth, missing)
                           for r in grid(d2, d3)}
                 best_rank = min(scores, key=scores.get)
-                result = RMMTrainer(RMMConfig(seed=seed, runtime={"threads": 1})).fit(db)
+                estimate = {"validation_score": args.score} if args.score else {}
+                result = RMMTrainer(RMMConfig(seed=seed, runtime={"threads": 1}, estimate=estimate)).fit(db)
                 chosen = str(result.validation.chosen) if result.validation else result.estimator
                 true = shape_error(result.shapes, truth, missing)
                 true_median = completion_errors(result.shapes, truth, missing)["median"]

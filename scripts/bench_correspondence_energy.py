@@ -78,7 +78,7 @@ def main(argv=None):
         print(f"| {db.slot_name(i, e)} | {kind} | {error(db.shapes[i, e], truth[i, e]):.3f} | "
               f"{error(after, truth[i, e]):.3f} | {info['energy_before']:.5f} | {info['energy_after']:.5f} |")
 
-    validator = SelfValidator(db, seed=args.seed)
+    validator = SelfValidator(db, seed=args.seed, score="rms")  # as the correspondence stage ranks
     estimator = validator.choose().chosen
     predicted = leave_one_out(validator, estimator)
     errs = (predicted - truth).norm(dim=-1).mean(-1)

@@ -120,7 +120,7 @@ def run_one(args) -> dict:
         settings = EstimateSettings()
         identities = validation_identities(db.registered, settings.validation_max_shapes, 0)
         validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, 0,
-                                  settings.validation_margin, identities)
+                                  settings.validation_margin, identities, settings.validation_score)
         report = validator.choose()
         del validator
         stage("self-validation")

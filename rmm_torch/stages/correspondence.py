@@ -138,8 +138,10 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
         return db, report
     slots = [tuple(s) for s in db.registered.nonzero().tolist()]
     shapes = db.shapes.clone()  # the validator writes moved shapes here, never into the caller's database
+    # ranked by the RMS error, not the typical one: every shape is compared with its prediction
+    # here, and an estimator that predicts a few shapes badly would flag them as drifted
     validator = SelfValidator(replace(db, shapes=shapes), estimate.validation_folds, estimate.validation_fraction,
-                              seed, estimate.validation_margin)
+                              seed, estimate.validation_margin, score="rms")
     if not validator.folds or db.num_identities < 3 or db.num_expressions < 2:
         report.skipped = (f"{db.num_identities} identities x {db.num_expressions} expressions are too few to "
                           "predict one shape from the others (at least 3 x 2); correspondence left as it is")
@@ -169,7 +171,7 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
         current = replace(db, shapes=shapes)
         if iteration:
             validator = SelfValidator(current, estimate.validation_folds, estimate.validation_fraction, seed,
-                                      estimate.validation_margin)
+                                      estimate.validation_margin, score="rms")
         estimator = validator.choose().chosen
         predictions = {s: predict_slot(validator, estimator, s) for s in slots}
         disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces)[0] for s in slots}

@@ -9,13 +9,14 @@ the shape-wise pass then refines.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional
 
 import torch
 
 from .. import baselines
-from ..completion import Estimator, SelfValidator, ValidationReport, complete, validation_identities
+from ..completion import (VALIDATION_SCORES, Estimator, SelfValidator, ValidationReport, complete,
+                          validation_identities)
 from ..database import FaceDatabase
 
 log = logging.getLogger(__name__)
@@ -33,6 +34,9 @@ class EstimateSettings:
         validation_max_shapes: above this many slots, self-validation runs on a seeded subset of
             about this many shapes (whole identities), and the ranks it chooses complete the whole
             database (:func:`rmm_torch.completion.validation_identities`; README, Scale).
+        validation_score: what the estimators are ranked by, ``"typical"`` (the mean error of the
+            best-predicted three quarters of hidden shapes) or ``"rms"`` (over all of them);
+            :meth:`rmm_torch.completion.SelfValidator.score`.
     """
 
     ranks: Optional[List[int]] = None
@@ -40,6 +44,7 @@ class EstimateSettings:
     validation_fraction: float = 0.05
     validation_margin: float = 0.05
     validation_max_shapes: int = 2500
+    validation_score: str = "typical"
 
     def validate(self, completion: str) -> None:
         if completion not in ESTIMATORS:
@@ -52,6 +57,9 @@ class EstimateSettings:
             raise ValueError(f"estimate.validation_fraction must lie in (0, 1), got {self.validation_fraction}")
         if not 0.0 <= self.validation_margin < 1.0:
             raise ValueError(f"estimate.validation_margin must lie in [0, 1), got {self.validation_margin}")
+        if self.validation_score not in VALIDATION_SCORES:
+            raise ValueError(f"estimate.validation_score must be one of {VALIDATION_SCORES}, "
+                             f"got {self.validation_score!r}")
         if self.validation_max_shapes < 6:
             raise ValueError(f"estimate.validation_max_shapes must be >= 6, got {self.validation_max_shapes}")
 
@@ -67,6 +75,22 @@ class InitialEstimate:
     report: Optional[ValidationReport] = None
     estimator: Optional[Estimator] = None
     completion: str = ""
+    validator: Optional[SelfValidator] = field(default=None, repr=False)  # kept for rechoose()
+
+    def rechoose(self, db: FaceDatabase, score: str) -> "InitialEstimate":
+        """The estimate again with the estimator the kept self-validation chooses by ``score``
+        (its folds' errors reused, no second validation); itself when the choice is the same or
+        no validator was kept. ``db``: the database the validation ran on (same labels)."""
+        if self.validator is None:
+            return self
+        report = self.validator.choose(score=score)
+        self.validator = None
+        if report.chosen == self.estimator:
+            self.report = report
+            return self
+        log.info("self-validation by the %s error: chose %s instead of %s", score, report.chosen, self.estimator)
+        self.shapes = None  # released before the new estimate is made
+        return InitialEstimate(complete(db, report.chosen), str(report.chosen), report, report.chosen, "auto")
 
     @property
     def interaction_rank(self) -> tuple:
@@ -98,18 +122,20 @@ def _interaction(db: FaceDatabase, settings: EstimateSettings, seed: int) -> Ini
     return InitialEstimate(complete(db, est), str(est), None, est, "interaction")
 
 
-def _auto(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
+def _auto(db: FaceDatabase, settings: EstimateSettings, seed: int, score: Optional[str] = None) -> InitialEstimate:
     identities = validation_identities(db.registered, settings.validation_max_shapes, seed)
     validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, seed,
-                              settings.validation_margin, identities)
-    report = validator.choose()
+                              settings.validation_margin, identities, settings.validation_score)
+    report = validator.choose(score=score)
     est = report.chosen
-    log.info("self-validation: chose %s, estimated median completion error %.2f mm (%d folds%s)",
-             est, report.estimated_median_error, report.folds,
+    log.info("self-validation (%s error): chose %s, estimated median completion error %.2f mm (%d folds%s)",
+             report.score, est, report.estimated_median_error, report.folds,
              "" if identities is None else f", on {identities.numel()} of {db.num_identities} identities")
     gram = validator.gram if identities is None else None
-    del validator
-    return InitialEstimate(complete(db, est, gram), str(est), report, est, "auto")
+    out = InitialEstimate(complete(db, est, gram), str(est), report, est, "auto")
+    if score is not None and score != settings.validation_score:
+        out.validator = validator
+    return out
 
 
 def _paper(db: FaceDatabase, settings: EstimateSettings, seed: int) -> InitialEstimate:
@@ -125,6 +151,13 @@ ESTIMATORS: Dict[str, Callable[[FaceDatabase, EstimateSettings, int], InitialEst
 }
 
 
-def initial_estimate(db: FaceDatabase, completion: str, settings: EstimateSettings, seed: int) -> InitialEstimate:
-    """Estimate every unregistered slot of ``db`` with the estimator named ``completion``."""
+def initial_estimate(db: FaceDatabase, completion: str, settings: EstimateSettings, seed: int,
+                     score: Optional[str] = None) -> InitialEstimate:
+    """Estimate every unregistered slot of ``db`` with the estimator named ``completion``.
+
+    ``score``: for ``auto``, rank by this self-validation score instead of the settings'; the
+    validator is then kept on the result, so :meth:`InitialEstimate.rechoose` can choose by the
+    settings' score later without validating again."""
+    if completion == "auto":
+        return _auto(db, settings, seed, score)
     return ESTIMATORS[completion](db, settings, seed)

@@ -1,0 +1,124 @@
+"""What the self-validation ranks estimators by, and that its choice holds on faces it was not
+tuned to (#20 item 6)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import SFM, needs_sfm
+from rmm_torch import RMMConfig, RMMTrainer
+from rmm_torch.completion import Estimator, SelfValidator, complete
+from rmm_torch.metrics import completion_errors
+from rmm_torch.synthetic import make_database
+
+
+def test_scores_from_gram_blocks_equal_those_of_the_completed_coordinates():
+    """Per hidden shape its RMS per-vertex error, from Gram blocks alone, equals that of the
+    completed coordinates; the typical error is the mean of the best three quarters, the RMS over
+    all of them."""
+    syn = make_database(None, 10, 5, missing_rate=0.1, seed=4, performance_noise=0.25, spatial_variation=1.0)
+    sv = SelfValidator(syn.database, folds=4, seed=2)
+    est = Estimator("interaction", (2, 2))
+    per_shape = sv.vertex_errors(est).pow(2).mean(dim=1).sqrt()  # [H] from coordinates
+    assert torch.allclose(sv.hidden_errors(est), per_shape, atol=1e-9)
+    best = per_shape.sort().values[:math.ceil(0.75 * per_shape.numel())]
+    assert sv.typical_error(est) == pytest.approx(float(best.mean()), rel=1e-9)
+    assert sv.score(est) == sv.typical_error(est)
+    assert sv.rms_error(est) == pytest.approx(math.sqrt(float(per_shape.pow(2).mean())), rel=1e-9)
+    assert sv.score(est, "rms") == sv.rms_error(est)
+    assert SelfValidator(syn.database, folds=4, seed=2, score="rms").score(est) == sv.rms_error(est)
+
+
+def _two_estimators(errors_a, errors_b):
+    """A validator with 12 hidden shapes whose per-shape errors for the additive fit (a) and an
+    interaction (b) are the given ones."""
+    sv = SelfValidator(make_database(None, 6, 4, missing_rate=0.0, seed=1).database, folds=2, fraction=0.25, seed=0)
+    a, b = Estimator("interaction", (0, 0)), Estimator("interaction", (1, 1))
+    assert sv.hidden_errors(a).numel() == 12
+    sv._errors[a] = torch.tensor(errors_a, dtype=torch.float64)
+    sv._errors[b] = torch.tensor(errors_b, dtype=torch.float64)
+    return sv, a, b
+
+
+def test_a_few_badly_predicted_shapes_do_not_decide_the_typical_ranking():
+    """Estimator a is better on 10 of 12 shapes and 10x worse on two: the RMS prefers b, the
+    typical error a; each validator chooses by its own score, or by the one asked for."""
+    sv, a, b = _two_estimators([1.0] * 10 + [10.0, 10.0], [1.5] * 12)
+    assert sv.rms_error(a) > sv.rms_error(b) and sv.typical_error(a) < sv.typical_error(b)
+    assert sv.choose([a, b]).chosen == a and sv.choose([a, b]).score == "typical"
+    assert sv.choose([a, b], score="rms").chosen == b
+    assert sv.choose([a, b]).as_dict()["score"] == "typical"
+
+
+def test_unknown_scores_are_refused():
+    db = make_database(None, 6, 4, missing_rate=0.0, seed=1).database
+    with pytest.raises(ValueError, match="score must be one of"):
+        SelfValidator(db, score="median")
+    with pytest.raises(ValueError, match="score must be one of"):
+        SelfValidator(db).choose(score="mean")
+    from rmm_torch.stages.initial import EstimateSettings
+    with pytest.raises(ValueError, match="estimate.validation_score"):
+        EstimateSettings(validation_score="best").validate("auto")
+
+
+def test_relabelling_starts_from_the_rms_choice_and_the_result_uses_the_typical_one(monkeypatch):
+    """With relabelling, the estimate it starts from is chosen by the RMS error; with no label
+    changed, the result's estimator is the typical error's choice on the same validation (no second
+    one); without relabelling, the typical error's choice directly."""
+    import rmm_torch.stages.initial as initial
+
+    syn = make_database(None, 10, 5, missing_rate=0.15, seed=2, performance_noise=0.25)
+    db = syn.database
+    typical = SelfValidator(db, 5, 0.05, 0).choose()
+    rms = SelfValidator(db, 5, 0.05, 0, score="rms").choose()
+    assert typical.chosen != rms.chosen  # the case this test is about
+    built = []
+    real = initial.SelfValidator
+
+    def counting(*args, **kwargs):
+        built.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(initial, "SelfValidator", counting)
+    seen = []
+    import rmm_torch.trainer as trainer_module
+    real_relabel = trainer_module.relabel
+
+    def spy(db_, estimate, *args, **kwargs):
+        seen.append(estimate.estimator)
+        return real_relabel(db_, estimate, *args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "relabel", spy)
+    res = RMMTrainer(RMMConfig(relabel=True)).fit(db)
+    assert seen == [rms.chosen] and not any(p.changes and any(c.accepted for c in p.changes) for p in res.relabelling)
+    assert res.validation.chosen == typical.chosen and res.validation.score == "typical" and len(built) == 1
+    assert torch.allclose(res.shapes, complete(db, typical.chosen), atol=1e-9)  # thread counts round differently
+    plain = RMMTrainer(RMMConfig()).fit(db)
+    assert plain.validation.chosen == typical.chosen and torch.allclose(plain.shapes, res.shapes, atol=1e-9)
+
+
+@needs_sfm
+@pytest.mark.parametrize("seed", [1])
+def test_interaction_chosen_where_it_pays_on_the_harder_surrey_variant(seed):
+    """Surrey model, 12 x 6, harder variant (expressions that differ per identity in space), 10%
+    missing: the interaction beats the additive fit by more than 10% on the missing shapes. Ranked
+    by the RMS error, the self-validation kept the additive fit (3.83 mm); by the typical error it
+    chooses an interaction, at least 10% better than the additive fit against the truth, and its
+    estimate of the median error stays within 25%."""
+    from rmm_torch.synthetic import load_sfm
+
+    syn = make_database(load_sfm(SFM), 12, 6, missing_rate=0.1, seed=seed, performance_noise=0.25,
+                        spatial_variation=1.0)
+    db, truth = syn.database, syn.truth
+
+    def error(shapes):
+        return float(np.median(completion_errors(shapes, truth, db.missing)["per_shape_mean"]))
+
+    additive = error(complete(db, Estimator("additive")))
+    result = RMMTrainer(RMMConfig(seed=seed, runtime={"threads": 1})).fit(db)
+    assert result.validation is not None and result.validation.chosen.kind == "interaction"
+    assert result.validation.chosen.ranks != (0, 0)
+    assert error(result.shapes) < 0.9 * additive
+    true_median = completion_errors(result.shapes, truth, db.missing)["median"]
+    assert 0.75 < result.validation.estimated_median_error / true_median < 1.25
