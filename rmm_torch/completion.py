@@ -132,9 +132,37 @@ def _additive_unknown_rows(registered: torch.Tensor, u: torch.Tensor) -> torch.T
     return design[u] @ torch.linalg.pinv(design[registered.reshape(-1)])
 
 
+#: above this many registered shapes and from LOW_RANK_EM_UNKNOWN unknown slots, the interaction
+#: EM uses the Gram matrix's top eigenpairs (:func:`gram_factor`) for the unknown rows' products
+#: instead of the whole matrix. The factorisation, O(N_obs^2 k) once, costs about as much as 8 EM
+#: iterations with the whole matrix when U = k, so with fewer unknown slots it may not pay; at U = k
+#: it did (scripts/bench_em.py, 200 x 20 x 3600, 400 unknown: 2.3-3.3 s against 3.9-10.2 s)
+LOW_RANK_EM_ABOVE = 3000
+LOW_RANK_EM_UNKNOWN = 400
+#: how many eigenpairs it keeps
+LOW_RANK_EM_COMPONENTS = 400
+
+
+def gram_factor(gram: torch.Tensor, components: int = LOW_RANK_EM_COMPONENTS, seed: int = 0
+                ) -> Tuple[torch.Tensor, torch.Tensor, float]:
+    """(V [N_obs, k], eigenvalues [k], the share of the trace they leave out) of the Gram matrix's
+    top k eigenpairs, by a seeded randomised range finder with power iterations (torch.svd_lowrank):
+    O(N_obs^2 k), against the EM's O(U N_obs^2) per iteration with the whole matrix."""
+    k = min(int(components), gram.shape[0])
+    state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        V, lam, _ = torch.svd_lowrank(gram, q=k, niter=3)
+    finally:
+        torch.random.set_rng_state(state)
+    total = float(torch.diagonal(gram).sum())
+    left_out = max(0.0, 1.0 - float(lam.sum()) / total) if total > 0 else 0.0
+    return V, lam, left_out
+
+
 def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2: int, r3: int,
-                                max_outer: int = 20, tol: float = 1e-7, start: Optional[torch.Tensor] = None
-                                ) -> Tuple[torch.Tensor, torch.Tensor]:
+                                max_outer: int = 20, tol: float = 1e-7, start: Optional[torch.Tensor] = None,
+                                low_rank_above: int = LOW_RANK_EM_ABOVE) -> Tuple[torch.Tensor, torch.Tensor]:
     """(unknown slots u long [U], their completion weights [U, N_obs]) of the additive + rank-(r2, r3)
     interaction model, by the EM of :func:`interaction_weights`.
 
@@ -144,6 +172,12 @@ def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2
     never stored: the mode covariances are summed over blocks of W's columns, so the memory is the
     Gram matrix plus O(U N_obs), and each iteration costs O(U N_obs^2 + d2 d3 N_obs (d2 + d3)).
     ``start``: full weights [N, N_obs] to start from (default: the additive fit's).
+
+    Above ``low_rank_above`` registered shapes (and from LOW_RANK_EM_UNKNOWN unknown slots; 0:
+    always), the Gram matrix is replaced by its top k eigenpairs (:func:`gram_factor`, once): it
+    enters the EM only through the two mode covariances, whose leading subspaces the fit keeps, and
+    with W G W' = (W V) diag(lam) (W V)' an iteration costs O(U N_obs k + d2 d3 k (d2 + d3)) instead
+    of O(U N_obs^2 + d2 d3 N_obs (d2 + d3)); exact where the Gram matrix has rank <= k.
     """
     registered = registered.to(torch.bool)
     d2, d3 = registered.shape
@@ -159,25 +193,43 @@ def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2
     a_u, e_u = u // d3, u % d3
     base = -(C2[a_u][:, :, None] * C3[e_u][:, None, :]).reshape(u.numel(), -1)  # rows u of -kron(C2, C3)
     base[torch.arange(u.numel()), u] += 1.0  # rows u of M_add = I - H
-    WGu = Wu @ gram
+    low_rank = n_obs > low_rank_above and u.numel() >= min(LOW_RANK_EM_UNKNOWN, low_rank_above)
+    if low_rank:
+        t0 = time.perf_counter()
+        V, lam, left_out = gram_factor(gram, LOW_RANK_EM_COMPONENTS)
+        _log_long("interaction EM: top %d eigenpairs of the %d x %d Gram matrix (%.2g of its trace left out) "
+                  "in %.1f s", lam.numel(), n_obs, n_obs, left_out, time.perf_counter() - t0)
+        WuV = Wu @ V  # [U, k]: W G W' = (W V) diag(lam) (W V)', the registered rows of W V are V's
+        flops = float(u.numel()) * n_obs * lam.numel() + float(d2 * d3) * lam.numel() * (d2 + d3)
+    else:
+        WGu = Wu @ gram
+        flops = float(u.numel()) * n_obs ** 2 + float(d2 * d3) * n_obs * (d2 + d3)
     scale = torch.diagonal(gram).mean().clamp_min(1e-300)
     prev_change = math.inf
-    flops = float(u.numel()) * n_obs ** 2 + float(d2 * d3) * n_obs * (d2 + d3)
     for it in progress.bar(range(max_outer), desc=f"interaction EM ({r2}, {r3})", unit="iteration", flops=flops):
-        D2 = torch.zeros(d2, d2, dtype=dtype)
-        D3 = torch.zeros(d3, d3, dtype=dtype)
-        for cols in column_blocks(2 * d2 * d3, n_obs):
-            width = cols.stop - cols.start
-            Wc = torch.zeros(d2 * d3, width, dtype=dtype)
-            Wc[obs_rows[cols], torch.arange(width)] = 1.0
-            Wc[u] = Wu[:, cols]
-            WGc = torch.zeros(d2 * d3, width, dtype=dtype)
-            WGc[obs_rows] = gram[:, cols]
-            WGc[u] = WGu[:, cols]
-            R = _double_centre(Wc, d2, d3).view(d2, d3, -1)
-            RG = _double_centre(WGc, d2, d3).view(d2, d3, -1)
-            D2 += torch.einsum("aek,bek->ab", RG, R)
-            D3 += torch.einsum("aek,afk->ef", RG, R)
+        if low_rank:
+            WV = torch.zeros(d2 * d3, lam.numel(), dtype=dtype)
+            WV[obs_rows] = V
+            WV[u] = WuV
+            Z = _double_centre(WV, d2, d3).view(d2, d3, -1)  # H W V
+            Zl = Z * lam
+            D2 = torch.einsum("aej,bej->ab", Zl, Z)
+            D3 = torch.einsum("aej,afj->ef", Zl, Z)
+        else:
+            D2 = torch.zeros(d2, d2, dtype=dtype)
+            D3 = torch.zeros(d3, d3, dtype=dtype)
+            for cols in column_blocks(2 * d2 * d3, n_obs):
+                width = cols.stop - cols.start
+                Wc = torch.zeros(d2 * d3, width, dtype=dtype)
+                Wc[obs_rows[cols], torch.arange(width)] = 1.0
+                Wc[u] = Wu[:, cols]
+                WGc = torch.zeros(d2 * d3, width, dtype=dtype)
+                WGc[obs_rows] = gram[:, cols]
+                WGc[u] = WGu[:, cols]
+                R = _double_centre(Wc, d2, d3).view(d2, d3, -1)
+                RG = _double_centre(WGc, d2, d3).view(d2, d3, -1)
+                D2 += torch.einsum("aek,bek->ab", RG, R)
+                D3 += torch.einsum("aek,afk->ef", RG, R)
         _, P2 = sorted_eigh(D2)
         _, P3 = sorted_eigh(D3)
         Q2 = P2[:, :r2] @ P2[:, :r2].T @ C2
@@ -189,9 +241,16 @@ def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2
             Wu_new = torch.linalg.solve(A, rhs)
         except RuntimeError:  # not identifiable at these ranks: minimum-norm solution
             Wu_new = torch.linalg.lstsq(A, rhs, driver="gelsd").solution
-        WGu_new = Wu_new @ gram
-        change = float(torch.einsum("ua,ua->", Wu_new - Wu, WGu_new - WGu) / (scale * u.numel()))
-        Wu, WGu = Wu_new, WGu_new
+        if low_rank:
+            WuV_new = Wu_new @ V
+            step = WuV_new - WuV
+            change = float((step * step * lam).sum() / (scale * u.numel()))
+            WuV = WuV_new
+        else:
+            WGu_new = Wu_new @ gram
+            change = float(torch.einsum("ua,ua->", Wu_new - Wu, WGu_new - WGu) / (scale * u.numel()))
+            WGu = WGu_new
+        Wu = Wu_new
         if change < tol or (change >= prev_change and it > 10):
             break
         prev_change = change

@@ -101,3 +101,47 @@ def test_kronecker_em_equals_dense_reference():
         fast = interaction_weights(syn.database.registered, gram, ranks)
         dense = _dense_interaction_weights(syn.database.registered, gram, ranks)
         assert torch.allclose(fast, dense, atol=1e-9), ranks
+
+
+def test_low_rank_gram_em_agrees_with_the_whole_gram_matrix(monkeypatch):
+    """The EM with the Gram matrix's top eigenpairs for the unknown rows' products (large databases)
+    gives the whole matrix's weights where the Gram matrix has that rank; with a third of the
+    eigenpairs and a full-rank noise tail (0.2 mm per coordinate) left out, a completion as accurate
+    (within 1%) and close to the whole matrix's (4% of its error apart on average)."""
+    import rmm_torch.completion as completion
+    from rmm_torch.completion import (apply_weights, gram_factor, interaction_unknown_weights, registered_gram,
+                                      registered_rows)
+    from rmm_torch.metrics import completion_errors
+
+    syn = make_database(None, 12, 8, missing_rate=0.25, seed=4, performance_noise=0.25)
+    db = syn.database
+    _, gram = registered_gram(db)
+    monkeypatch.setattr(completion, "LOW_RANK_EM_COMPONENTS", gram.shape[0])  # the whole rank
+    u, exact = interaction_unknown_weights(db.registered, gram, 3, 4, low_rank_above=10 ** 9)
+    u2, low = interaction_unknown_weights(db.registered, gram, 3, 4, low_rank_above=0)
+    assert torch.equal(u, u2) and torch.allclose(low, exact, atol=1e-8)
+
+    syn = make_database(None, 40, 10, missing_rate=0.25, seed=4, performance_noise=0.25)
+    db = syn.database
+    u = (~db.registered).reshape(-1).nonzero().squeeze(1)
+    g = torch.Generator().manual_seed(3)
+    noisy = db.shapes.clone()
+    noisy[db.registered] += 0.2 * torch.randn(noisy[db.registered].shape, generator=g, dtype=noisy.dtype)
+    ndb = type(db)(noisy, db.registered, db.faces)
+    _, gram = registered_gram(ndb)
+    V, lam, left_out = gram_factor(gram, 100)
+    assert V.shape == (gram.shape[0], 100) and 0.0 <= left_out < 1e-3
+    flat, rows = registered_rows(ndb)
+
+    def completed(weights):
+        out = noisy.clone()
+        out.view(-1, flat.shape[1])[u] = apply_weights(weights, flat, rows, torch.empty(u.numel(), flat.shape[1]))
+        return out
+
+    exact = completed(interaction_unknown_weights(db.registered, gram, 3, 4, low_rank_above=10 ** 9)[1])
+    monkeypatch.setattr(completion, "LOW_RANK_EM_COMPONENTS", 100)  # of 300
+    low = completed(interaction_unknown_weights(db.registered, gram, 3, 4, low_rank_above=0)[1])
+    e_exact = completion_errors(exact, syn.truth, db.missing)["median"]
+    e_low = completion_errors(low, syn.truth, db.missing)["median"]
+    assert abs(e_low - e_exact) < 0.01 * e_exact
+    assert float((low - exact).norm(dim=-1)[db.missing].mean()) < 0.1 * e_exact
