@@ -10,6 +10,8 @@ from rmm_torch.relabel import (ConsistentIdentityEnergy, IdentityEnergy, Relabel
 from rmm_torch.scans import Scan
 from rmm_torch.synthetic import make_database
 
+from conftest import SFM, needs_sfm
+
 
 def low_rank_tensor(d2=12, d3=5, d1=60, seed=0):
     """Multilinear rank (3, d3) plus a mean: low identity rank, every expression distinct."""
@@ -509,3 +511,21 @@ def test_shrunk_misfit_covariance_rows_are_bounded_on_large_databases():
     # 0.75 quantile of 35 distinct norms)
     small = MisfitTable(offsets[:8], judged[:8], labels[:8], shrinkage=0.5, covariance_rows=40)
     assert small.residuals_without(0).shape[0] == 26
+
+
+@needs_sfm
+@pytest.mark.slow
+def test_thin_surrey_database_with_scans_restores_with_the_fixed_shrinkage():
+    """Surrey 12 x 6, harder variant, 10% missing + 5% corrupt (scans), 25% permuted, seed 1: the
+    choice of shrinkage by agreement (candidates [1, 0.5, 0.2, 0.1], the default before 2026-12-21)
+    took 1 in both passes (6 against 4 identities agreeing, then 10 against 8) and restored 1 of
+    the 3 permuted identities; 0.5 restores 2, and no correct identity changes either way."""
+    from rmm_torch.metrics import relabelling_outcome
+    from rmm_torch.synthetic import load_sfm
+
+    syn = make_database(load_sfm(SFM), 12, 6, missing_rate=0.1, corrupt_rate=0.05, permuted_rate=0.25, seed=1,
+                        performance_noise=0.25, spatial_variation=1.0)
+    result = RMMTrainer(RMMConfig(relabel=True, seed=1, runtime={"threads": 1})).fit(syn.database)
+    outcome = relabelling_outcome(result.permutation, syn.true_permutation, ~syn.database.missing)
+    assert all(rep.misfit_shrinkage == 0.5 for rep in result.relabelling if not rep.skipped)
+    assert outcome["restored"] >= 2 and outcome["correct_changed"] == 0

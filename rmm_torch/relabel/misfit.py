@@ -14,7 +14,8 @@ a per-person way of moving it), and the per-coordinate weights alone charge thos
 if they were label errors. The distance is then Mahalanobis under the others' residual covariance
 shrunk towards the per-coordinate weights, C = alpha c I + (1 - alpha) S in weighted coordinates
 (S from the other identities' residuals about their medians, c its mean variance): directions along
-which identities vary anyway count less. Which alpha, the data say (:func:`choose_shrinkage`).
+which identities vary anyway count less. The default is alpha = 0.5; given several candidates,
+the one the labels agree with best is taken (:func:`choose_shrinkage`).
 """
 from __future__ import annotations
 

@@ -113,13 +113,13 @@ class RelabelSettings:
             random subset), which keeps it O(d2 d3 misfit_coordinates) on large meshes.
         misfit_shrinkage: the misfit's shrinkage candidates (:mod:`.misfit`: 1 weights each
             coordinate by the identities' spread there, below 1 a Mahalanobis distance under the
-            identities' own ways of performing an expression). Each pass takes the candidate under
-            which the most identities' least-misfit labelling is their labelling at the start of
-            the pass (:func:`~.misfit.choose_shrinkage`); ``[1.0]`` is the rule as before
-            2026-12-17. Surrey-model 12x6 / 20x6 with expressions varying per identity in space,
-            the others at their input labels: 5 -> 8 of 9 and 13 -> 15 of 15 permuted identities
-            get their true labels as the least-misfit labelling (1.0 -> the chosen 0.5); the plain
-            generator chooses 1.0.
+            identities' own ways of performing an expression). With several, each pass takes the
+            candidate under which the most identities' least-misfit labelling is their labelling
+            at the start of the pass (:func:`~.misfit.choose_shrinkage`). Default ``[0.5]``: that
+            count is one or two identities either way at 12 identities, and the choice from
+            ``[1, 0.5, 0.2, 0.1]`` (the default until 2026-12-21) took 1 where 0.5 restores more;
+            over the 36 Surrey-model databases of ``scripts/bench_relabel_small.py`` 0.5 alone was
+            never worse (README). ``[1.0]`` is the rule before 2026-12-17.
         misfit_covariance_rows: the covariance of the shrunk misfit is estimated from at most this
             many residuals (a seeded subset), so each identity costs O(rows^2 (rows + k)).
     """
@@ -139,7 +139,7 @@ class RelabelSettings:
     misfit_drop: float = 0.3
     misfit_candidates: bool = True
     misfit_coordinates: int = 3000
-    misfit_shrinkage: List[float] = field(default_factory=lambda: [1.0, 0.5, 0.2, 0.1])
+    misfit_shrinkage: List[float] = field(default_factory=lambda: [0.5])
     misfit_covariance_rows: int = 400
 
     def validate(self) -> None:
