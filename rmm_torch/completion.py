@@ -657,6 +657,16 @@ class SelfValidator:
                                 sum(int(f.sum()) for f in self.folds) / len(self.folds),
                                 self.identities.numel() if subset else 0, name)
 
+    def identifiable_core(self) -> int:
+        """Interaction ranks (r2, r3) with r2 r3 below this are offered: per coordinate the rank-(r2,
+        r3) interaction has an r2 x r3 core, which the fold with the fewest kept shapes determines
+        only if it has more interaction residuals than that (its kept shapes less the additive fit's
+        d2 + d3 - 1 parameters). At or above it the hidden shapes are not determined: on Surrey 12 x 6
+        (10% missing) the ranks (11, 5) and (11, 4) validated at 7e5 and 2e5 mm."""
+        d2, d3 = self.registered.shape
+        kept = min(int((self.registered & ~hide).sum()) for hide in self.folds)
+        return kept - (d2 + d3 - 1)
+
     def _search(self, max_rank: int, score: str) -> Estimator:
         """Additive fit, then the two edges of the rank grid (full identity mode with r3 = 1..d3-1,
         full expression mode with r2 on a doubling grid), then a local coordinate search around
@@ -667,7 +677,15 @@ class SelfValidator:
         best_err = self.score(best, score)
         if d2 < 2 or d3 < 2:
             return best
+        limit = self.identifiable_core()
+
+        def determined(a, b):
+            return grid2[a] * grid3[b] < limit
+
         edge = [(len(grid2) - 1, b) for b in range(len(grid3))] + [(a, len(grid3) - 1) for a in range(len(grid2))]
+        edge = [ab for ab in edge if determined(*ab)]
+        if not edge:
+            return best
         n_obs = self.rows.numel()
         flops = 10.0 * len(self.folds) * len(edge) * (0.1 * n_obs) * n_obs ** 2
         scored = {(a, b): self.score(Estimator("interaction", (grid2[a], grid3[b])), score)
@@ -678,7 +696,7 @@ class SelfValidator:
             improved = False
             for da, db_ in ((-1, 0), (0, -1), (-1, -1), (1, 0), (0, 1)):
                 na, nb = a + da, b + db_
-                if 0 <= na < len(grid2) and 0 <= nb < len(grid3):
+                if 0 <= na < len(grid2) and 0 <= nb < len(grid3) and determined(na, nb):
                     e = self.score(Estimator("interaction", (grid2[na], grid3[nb])), score)
                     if e < err - 1e-9:
                         a, b, err, improved = na, nb, e, True

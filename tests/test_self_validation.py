@@ -122,3 +122,25 @@ def test_interaction_chosen_where_it_pays_on_the_harder_surrey_variant(seed):
     assert error(result.shapes) < 0.9 * additive
     true_median = completion_errors(result.shapes, truth, db.missing)["median"]
     assert 0.75 < result.validation.estimated_median_error / true_median < 1.25
+
+
+def test_ranks_whose_core_the_folds_cannot_determine_are_not_offered():
+    """Built-in 12 x 6, harder variant, 10% missing: the fold with the fewest kept shapes leaves 44
+    interaction residuals per coordinate, so ranks with r2 r3 >= 44 ((11, 4), (11, 5)) leave the
+    hidden shapes undetermined; offered, they validated at 1.6e4-2.6e6 mm. None is offered now, the
+    worst candidate stays within a few times the additive fit, and the choice is the same."""
+    for seed in (1, 2):
+        syn = make_database(None, 12, 6, missing_rate=0.1, seed=seed, performance_noise=0.25, spatial_variation=1.0)
+        validator = SelfValidator(syn.database, seed=seed)
+        limit = validator.identifiable_core()
+        assert limit == min(int((validator.registered & ~hide).sum()) for hide in validator.folds) - 17 == 44
+        report = validator.choose()
+        offered = [tuple(int(r) for r in name[len("interaction("):-1].split(","))
+                   for name in report.scores if name.startswith("interaction(")]
+        assert offered and all(r2 * r3 < limit for r2, r3 in offered)
+        assert max(report.scores.values()) < 10 * report.scores["additive"]
+        lifted = SelfValidator(syn.database, seed=seed)
+        lifted.identifiable_core = lambda: 10 ** 9  # the search as before
+        before = lifted.choose()
+        assert max(before.scores.values()) > 1e3 * before.scores["additive"]
+        assert before.chosen == report.chosen
