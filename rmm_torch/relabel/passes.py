@@ -118,8 +118,8 @@ class RelabelSettings:
             at the start of the pass (:func:`~.misfit.choose_shrinkage`). Default ``[0.5]``: that
             count is one or two identities either way at 12 identities, and the choice from
             ``[1, 0.5, 0.2, 0.1]`` (the default until 2026-12-21) took 1 where 0.5 restores more;
-            over the 36 Surrey-model databases of ``scripts/bench_relabel_small.py`` 0.5 alone was
-            never worse (README). ``[1.0]`` is the rule before 2026-12-17.
+            in none of the 12 cells of ``scripts/bench_relabel_small.py`` (3 Surrey-model databases
+            each) did 0.5 alone restore fewer or change more (README). ``[1.0]`` is the rule before 2026-12-17.
         misfit_covariance_rows: the covariance of the shrunk misfit is estimated from at most this
             many residuals (a seeded subset), so each identity costs O(rows^2 (rows + k)).
     """
