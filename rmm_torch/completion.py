@@ -134,8 +134,8 @@ def _additive_unknown_rows(registered: torch.Tensor, u: torch.Tensor) -> torch.T
 
 #: above this many registered shapes and from LOW_RANK_EM_UNKNOWN unknown slots, the interaction
 #: EM uses the Gram matrix's top eigenpairs (:func:`gram_factor`) for the unknown rows' products
-#: instead of the whole matrix. The factorisation, O(N_obs^2 k) once, costs about as much as 8 EM
-#: iterations with the whole matrix when U = k, so with fewer unknown slots it may not pay; at U = k
+#: instead of the whole matrix. The factorisation, O(N_obs^2 k) once, costs by flop count about as
+#: much as 8 EM iterations with the whole matrix when U = k, so with fewer unknown slots it may not pay; at U = k
 #: it did (scripts/bench_em.py, 200 x 20 x 3600, 400 unknown: 2.3-3.3 s against 3.9-10.2 s)
 LOW_RANK_EM_ABOVE = 3000
 LOW_RANK_EM_UNKNOWN = 400
