@@ -107,7 +107,7 @@ def test_low_rank_gram_em_agrees_with_the_whole_gram_matrix(monkeypatch):
     """The EM with the Gram matrix's top eigenpairs for the unknown rows' products (large databases)
     gives the whole matrix's weights where the Gram matrix has that rank; with a third of the
     eigenpairs and a full-rank noise tail (0.2 mm per coordinate) left out, a completion as accurate
-    (within 1%) and close to the whole matrix's (4% of its error apart on average)."""
+    (within 1%) and close to the whole matrix's (less than 10% of its error apart on average)."""
     import rmm_torch.completion as completion
     from rmm_torch.completion import (apply_weights, gram_factor, interaction_unknown_weights, registered_gram,
                                       registered_rows)

@@ -127,7 +127,8 @@ def test_interaction_chosen_where_it_pays_on_the_harder_surrey_variant(seed):
 def test_ranks_whose_core_the_folds_cannot_determine_are_not_offered():
     """Built-in 12 x 6, harder variant, 10% missing: the fold with the fewest kept shapes leaves 44
     interaction residuals per coordinate, so ranks with r2 r3 >= 44 ((11, 4), (11, 5)) leave the
-    hidden shapes undetermined; offered, they validated at 1.6e4-2.6e6 mm. None is offered now, the
+    hidden shapes undetermined; offered, (11, 5) validated at 2.8e4 / 2.6e6 mm and (11, 4) at 3.8e3 /
+    50 mm (seeds 1 / 2), against 2.3-2.5 mm for the additive fit. None is offered now, the
     worst candidate stays within a few times the additive fit, and the choice is the same."""
     for seed in (1, 2):
         syn = make_database(None, 12, 6, missing_rate=0.1, seed=seed, performance_noise=0.25, spatial_variation=1.0)
