@@ -12,6 +12,8 @@ from rmm_torch.scans import (DataTerm, PreparedScan, Similarity, fit_similarity,
                              point_to_plane_energy)
 from rmm_torch.synthetic import _random_rotation, builtin_face_model, make_database, simulate_scan
 
+from conftest import SFM, needs_sfm
+
 
 def dense_scan_of(vertices, faces, density=4.0, seed=0, motion=None):
     """A clean, densely resampled scan of a mesh (no noise, no occluder), optionally moved."""
@@ -275,7 +277,7 @@ def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(cap
     assert not result.scan_fits and result.history and "E_D_mean" in result.history[0]
     auto = RMMTrainer(RMMConfig(**cfg)).fit(syn.database)
     assert auto.scan_fit_choice["fit_method"] == "both" and "subspace" not in auto.scan_fit_choice["median_mm"]
-    assert auto.scan_fit_choice["chosen"] == "both" and auto.scan_fit_choice["model_prior_weight"] == 10.0
+    assert auto.scan_fit_choice["chosen"] == "both" and auto.scan_fit_choice["model_prior_weight"] == 1.0
     assert all(x is None for x in auto.scan_fit_choice["errors_mm"]["subspace"])
     assert set(auto.scan_fits) == set(syn.database.scans) and all("model" in r for r in auto.scan_fits.values())
 
@@ -393,3 +395,22 @@ def test_model_prior_weight_holds_the_model_fit_at_the_slots_own_coefficients():
         result = RMMTrainer(RMMConfig(scans={"fit_method": "model", "model_prior_weight": weight}, **cfg)).fit(syn.database)
         moved[weight] = np.mean([r["model"]["movement_mm"] for r in result.scan_fits.values()])
     assert moved[1e4] < 0.5 * moved[0.1]
+
+
+@needs_sfm
+@pytest.mark.slow
+def test_harder_surrey_corrupt_slots_reach_seventy_percent_of_ignoring_their_scans():
+    """Surrey 30 x 7, harder variant, 10% corrupt (seed 1), the benchmark's cell (README, "Corrupt
+    scans"): the corrupt slots' median valid-region error is at most 0.7 x the scan-free
+    completion's (#21). With the model fit's prior weight 10 (the default until 2026-12-21) it was
+    0.74 x (2.82 against 3.79 mm); at 1, 0.68 x."""
+    from rmm_torch.metrics import valid_region_mask, vertex_distances
+    from rmm_torch.synthetic import load_sfm
+
+    syn = make_database(load_sfm(SFM), 30, 7, corrupt_rate=0.1, seed=1, performance_noise=0.25, spatial_variation=1.0)
+    _, mask = valid_region_mask(syn.valid, 30, 7, syn.truth.shape[2])
+    median = {}
+    for name, cfg in (("ignored", dict(use_scans=False)), ("default", dict())):
+        shapes = RMMTrainer(RMMConfig(seed=1, runtime={"threads": 1}, **cfg)).fit(syn.database).shapes
+        median[name] = float(vertex_distances(shapes.reshape(syn.truth.shape), syn.truth)[mask].median())
+    assert median["default"] <= 0.7 * median["ignored"], median

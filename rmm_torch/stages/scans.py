@@ -65,11 +65,14 @@ class ScanSettings:
             variant (30 x 7, 25%: 2.23 against 3.34); its many coefficients follow the scan's noise
             where the subspace's few directions explain the faces.
         model_prior_weight: the model fit's prior weight (:func:`rmm_torch.fitting.fit_scan`'s
-            ``prior_weight``, the prior centred at the slot's own coefficients). Measured on the
-            harder Surrey-model variant, 30 x 7: 1 or 0.1 beat 10 on the corrupt slots (10%: 2.57
-            / 2.49 against 2.82 mm; 25%: 2.09 at 1 against 2.23), but offered to the self-validation
-            as candidates they tied with 10 on its probes (median log-ratios 0.006-0.015) and
-            quadrupled its cost, so 10 stays and is not chosen automatically.
+            ``prior_weight``, the prior centred at the slot's own coefficients). 1, the Bayesian
+            weight for the estimated noise (10 until 2026-12-21). Measured on the harder
+            Surrey-model variant, 30 x 7, seed 1 (README): the corrupt slots' median error at 1 /
+            5 / 10 / 25 / 50% corrupt 2.50 / 2.15 / 2.57 / 2.09 / 2.28 mm against 2.36 / 2.07 /
+            2.82 / 2.23 / 2.42 at 10; seed 2, 10%: 2.11 against 2.10; the example's real slot
+            0.906 against 0.907. Offered to the self-validation as further candidates, 0.1, 1 and
+            10 tied on its probes (median log-ratios 0.006-0.015) at four times its cost, so the
+            weight is not chosen automatically.
         surface: after the subspace fit (or from the completion where there is none), fit the
             slot's surface to the scan by a smooth displacement field that keeps the estimate's
             correspondence (:func:`rmm_torch.scans.fit_surface`: truncated point-to-plane, robust
@@ -116,7 +119,7 @@ class ScanSettings:
     fit_iterations: int = 10
     fit_method: str = "auto"
     auto_candidates: List[str] = field(default_factory=lambda: ["subspace", "both"])
-    model_prior_weight: float = 10.0
+    model_prior_weight: float = 1.0
     auto_probes: int = 6
     auto_max_shapes: int = 400
     surface: bool = False
