@@ -14,6 +14,10 @@ the ``--test`` others, every expression.
   by its pose against the truth placed by the simulated motion), for :func:`fit_scan`,
   :func:`fit_scan_nearest` (the plain alternating fit to nearest neighbours) and the registered fit
   of the same faces (default settings, error on the same region); normal / tangential split.
+- ``--oracle``: what a point-to-plane data term can say at best. The same valid regions fitted
+  with the *true* pairs (each vertex to its own true position along its true normal; no search, no
+  pose, no noise, from the registered fit), and with the 13 true landmark positions added as exact
+  3D terms (10 x a pair's weight). Error in the model's frame.
 
 The real example (``--example``): the model learned from its 4 x 3 database completed with the
 corrupt scan ignored, then fitted to that scan; error on the region the scan covers (its ground
@@ -41,6 +45,35 @@ def split(d: torch.Tensor, normals: torch.Tensor):
     return float(d.norm(dim=1).mean()), float(along.abs().mean()), float((d - along * normals).norm(dim=1).mean())
 
 
+def oracle_point_to_plane(model, start_id, start_exp, truth, normals, valid, landmark_ids=None,
+                          landmark_weight=0.0, noise=0.3, rounds=30):
+    """The point-to-plane fit with the *true* pairs: each valid vertex paired with its own true
+    position and true normal (no correspondence search, no pose, no scan noise), optionally with the
+    true landmark positions as 3D terms weighted ``landmark_weight`` x a pair. Alternating exact solves
+    of the two modes with the model's Gaussian prior (weight 1, ``noise`` mm), from ``start`` (the
+    registered fit). It bounds what any point-to-plane data term can say about the correspondence.
+    Returns the shape [n, 3] in the model's frame."""
+    mu_id, p_id, mu_exp, p_exp = model.coefficient_distribution()
+    dt = truth.dtype
+    w_id, w_exp = start_id[None].clone(), start_exp[None].clone()
+    rows_n, rows_y = normals, truth[valid]
+
+    def solve(fn, m, precision, mu):
+        base = fn(torch.zeros(1, m, dtype=dt))[0]
+        cols = fn(torch.eye(m, dtype=dt)) - base  # [m, n, 3]: the shape is linear in one mode
+        A = (cols[:, valid] * rows_n).sum(-1).T
+        b = ((rows_y - base[valid]) * rows_n).sum(-1)
+        if landmark_weight > 0:
+            A = torch.cat([A, landmark_weight * cols[:, landmark_ids].reshape(m, -1).T])
+            b = torch.cat([b, landmark_weight * (truth - base)[landmark_ids].reshape(-1)])
+        return torch.linalg.solve(A.T @ A / noise ** 2 + torch.diag(precision), A.T @ b / noise ** 2 + precision * mu)
+
+    for _ in range(rounds):
+        w_id = solve(lambda W: model(W, w_exp.expand(len(W), -1)), w_id.shape[1], p_id, mu_id)[None]
+        w_exp = solve(lambda W: model(w_id.expand(len(W), -1), W), w_exp.shape[1], p_exp, mu_exp)[None]
+    return model(w_id, w_exp)[0]
+
+
 def surrey(args, spatial_variation: float) -> None:
     src = load_sfm(args.sfm)
     X = torch.from_numpy(draw_tensor(src, args.train + args.test, 7, seed=args.seed,
@@ -61,6 +94,9 @@ def surrey(args, spatial_variation: float) -> None:
           f"{t_reg:.3f} s per face")
     rng = np.random.default_rng(args.seed + 17)
     rows = {"fit_scan": [], "nearest": [], "registered": []}
+    if args.oracle:
+        rows.update({"oracle: true pairs": [], "oracle: + exact landmarks": []})
+        landmark_ids = torch.as_tensor(src.landmark_indices)
     times = []
     for k in range(0, len(targets), args.scans_every):
         truth = targets[k]
@@ -76,9 +112,15 @@ def surrey(args, spatial_variation: float) -> None:
         rows["nearest"].append(split((near.posed()[0] - placed)[valid], normals))
         reg = motion.apply(default.shapes[k])
         rows["registered"].append(split((reg - placed)[valid], normals))
+        if args.oracle:  # in the model's frame: the true normals of the unmoved face
+            true_normals = torch.from_numpy(vertex_normals(truth.numpy(), src.faces))[valid]
+            for key, weight in (("oracle: true pairs", 0.0), ("oracle: + exact landmarks", 10.0)):
+                shape = oracle_point_to_plane(model, default.w_id[k], default.w_exp[k], truth, true_normals, valid,
+                                              landmark_ids, weight)
+                rows[key].append(split((shape - truth)[valid], true_normals))
     mean = {k: np.mean(v, axis=0) for k, v in rows.items()}
     for k, (total, n, t) in mean.items():
-        print(f"  scans, {k:>10}: {total:.3f} mm (normal {n:.3f}, tangential {t:.3f})")
+        print(f"  scans, {k:>26}: {total:.3f} mm (normal {n:.3f}, tangential {t:.3f})")
     reg = mean["registered"][0]
     print(f"  scans: fit_scan / registered {mean['fit_scan'][0] / reg:.2f} (target <= 1.25 + 0.15 mm / registered = "
           f"{1.25 + 0.15 / reg:.2f}); fit_scan vs nearest {100 * (1 - mean['fit_scan'][0] / mean['nearest'][0]):.0f}% "
@@ -119,6 +161,8 @@ def main():
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--scans-every", type=int, default=5)
     ap.add_argument("--spatial-variation", type=float, default=1.0, help="the harder variant's amount (0: skip it)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also the point-to-plane fit with the true pairs (and exact landmarks): the data term's bound")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     torch.set_num_threads(2)
