@@ -10,7 +10,9 @@ Nested settings can be given as objects or as dicts, which are merged onto the d
 from __future__ import annotations
 
 import dataclasses
+import numbers
 import os
+import typing
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -77,6 +79,42 @@ def auto_threads(default: int) -> int:
     return max(1, min(default, default - running))
 
 
+def _accepts(hint, value) -> bool:
+    """Whether ``value`` fits the type annotation ``hint`` (bool, int, float, str, lists, Optional;
+    anything else is not checked here)."""
+    origin = typing.get_origin(hint)
+    if origin is typing.Union:
+        return any(_accepts(h, value) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin in (list, tuple) or hint in (list, tuple):
+        return isinstance(value, (list, tuple))
+    return True
+
+
+def _check_type(cls, name: str, value, path: str):
+    """``value`` for field ``name`` of settings class ``cls``, or a TypeError naming ``path``: a
+    mistyped Python setting (``"yes"`` for a switch, ``"2"`` for a threshold) would otherwise fail
+    deep inside a stage, or run with a truthy string."""
+    hint = typing.get_type_hints(cls).get(name)
+    if hint is str and isinstance(value, torch.device):
+        return str(value)
+    if hint is None or _accepts(hint, value):
+        return float(value) if hint is float and not isinstance(value, float) else value
+    expected = getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+    article = "an" if expected[:1] in "aeiou" else "a"
+    raise TypeError(f"{path} must be {'true or false' if hint is bool else f'{article} {expected}'}, "
+                    f"got {type(value).__name__} {value!r}")
+
+
 def _merge(default, value, path: str):
     """``value`` (a settings object, a dict of overrides or None) merged onto ``default``."""
     if value is None:
@@ -91,7 +129,8 @@ def _merge(default, value, path: str):
         if key not in known:
             raise TypeError(f"{path} has no setting '{key}' (settings: {', '.join(known)})")
         current = getattr(default, key)
-        changes[key] = _merge(current, item, f"{path}.{key}") if dataclasses.is_dataclass(current) else item
+        changes[key] = (_merge(current, item, f"{path}.{key}") if dataclasses.is_dataclass(current)
+                        else _check_type(type(default), key, item, f"{path}.{key}"))
     return dataclasses.replace(default, **changes)
 
 
@@ -149,6 +188,8 @@ class RMMConfig:
             value = getattr(self, f.name)
             if isinstance(value, dict):
                 setattr(self, f.name, _merge(f.default_factory(), value, f.name))
+            elif not dataclasses.is_dataclass(value):
+                setattr(self, f.name, _check_type(type(self), f.name, value, f.name))
 
     @classmethod
     def paper(cls, **overrides) -> "RMMConfig":

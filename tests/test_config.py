@@ -112,3 +112,27 @@ def test_one_logger_receives_the_events():
     RMMTrainer(RMMConfig(outer_iterations=2, shape_wise={"refine_missing": True, "lbfgs": {"max_eval": 5}}),
                rec).fit(syn.database)
     assert rec.tags.count("energy/E_C") == 2 and "validation/estimated_median_error_mm" in rec.tags
+
+
+@pytest.mark.parametrize("settings, message", [
+    (dict(use_scans="no"), "use_scans must be true or false, got str 'no'"),
+    (dict(seed=1.5), "seed must be an int, got float 1.5"),
+    (dict(scans={"surface": "yes"}), "scans.surface must be true or false"),
+    (dict(correspondence={"threshold": "2"}), "correspondence.threshold must be a float, got str '2'"),
+    (dict(shape_wise={"lbfgs": {"max_eval": 2.5}}), "shape_wise.lbfgs.max_eval must be an int"),
+])
+def test_mistyped_python_settings_are_refused_naming_them(settings, message):
+    """A mistyped setting from Python (the CLI's schema types its own) is a TypeError naming it, not
+    a failure deep in a stage ('>' between str and float) nor a run with a truthy string."""
+    with pytest.raises(TypeError, match=message.replace(".", r"\.").replace("(", r"\(")):
+        RMMConfig(**settings)
+
+
+def test_well_typed_python_settings_are_kept():
+    import numpy as np
+    import torch
+
+    cfg = RMMConfig(seed=np.int64(3), device=torch.device("cpu"), correspondence={"threshold": 3},
+                    scans={"surface_noise": None}, estimate={"ranks": [2, 3]})
+    assert cfg.seed == 3 and cfg.device == "cpu" and cfg.scans.surface_noise is None
+    assert cfg.correspondence.threshold == 3.0 and isinstance(cfg.correspondence.threshold, float)
