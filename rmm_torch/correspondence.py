@@ -365,7 +365,14 @@ class CorrespondenceSettings:
     29 and 2. Why ``min_column`` = 30: from fewer shapes, a third of them drifted, the robust
     median is itself too uncertain; at 20 x 7 (20 per expression) per-expression errors moved fewer
     drifted shapes (plain, 2 mm: -19% against -44% with the database's; harder: +5% against 0%)
-    (README, "Vertex correspondence").
+    (README, "Vertex correspondence"). blend (off by default): a shape that moves slides only the
+    share 1 - P^2 / d^2 of the way to its prediction (:func:`rmm_torch.stages.correspondence.blend_share`,
+    d its tangential disagreement, P its expression's prediction error), the least-error
+    combination of its input and the prediction if their errors are independent. Measured (Surrey,
+    seed 1; README): better at 12 x 7 with half the shapes drifted (plain, 4 mm: -27% against -16%),
+    mixed at 20 x 7 (plain, 2 mm: -50% against -44% but the undrifted shapes move 0.103 mm instead
+    of 0.047; 4 mm: -64% against -69%), the same on the harder variant at 40 x 10 (-32%), so it
+    is not the default.
 
     Settings of ``paper`` (rmm-spec 6.2 / 6.3):
     w_reg: w_R of E_R^0 (original code 20, paper 0.5). sub_runs x sub_run_evals: L-BFGS sub-runs
@@ -406,6 +413,7 @@ class CorrespondenceSettings:
     suspect: float = 1.5
     error_scope: str = "expression"
     min_column: int = 30
+    blend: bool = False
 
     def validate(self) -> None:
         if self.criterion not in ("prediction", "paper"):

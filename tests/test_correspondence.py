@@ -363,3 +363,23 @@ def test_predictions_without_the_suspects_are_not_pulled_by_their_drift():
     assert err(clean) < 1e-6 < 0.05 < err(pulled)
     # the row of the slot among several hidden ones
     assert torch.allclose(predict_slot(validator, est, (1, 0), ((1, 2), (0, 3))), truth[1, 0], atol=1e-6)
+
+
+def test_blend_share_is_the_least_error_combination_of_input_and_prediction():
+    """Known answer: a shape's input is off by its drift a, its prediction by P, independently; their
+    disagreement is d = sqrt(a^2 + P^2). Sliding the share 1 - P^2 / d^2 of the way minimises the
+    expected error of the result (checked on random fields over a grid of shares); no drift, no
+    move; a large drift, nearly all the way."""
+    from rmm_torch.stages.correspondence import blend_share
+
+    gen = torch.Generator().manual_seed(0)
+    a, P = 4.0, 3.0
+    drift = a * torch.randn(20000, 3, generator=gen, dtype=torch.float64) / 3 ** 0.5
+    pred_err = P * torch.randn(20000, 3, generator=gen, dtype=torch.float64) / 3 ** 0.5
+    d = float((drift - pred_err).pow(2).sum(1).mean().sqrt())
+    share = blend_share(d, P)
+    assert abs(share - a ** 2 / (a ** 2 + P ** 2)) < 0.02
+    grid = torch.linspace(0, 1, 101, dtype=torch.float64)
+    errors = [float(((1 - s) * drift + s * pred_err).pow(2).sum(1).mean()) for s in grid]
+    assert abs(float(grid[int(np.argmin(errors))]) - share) <= 0.02
+    assert blend_share(P, P) == 0.0 and blend_share(0.5 * P, P) == 0.0 and blend_share(100 * P, P) > 0.999

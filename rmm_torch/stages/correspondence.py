@@ -96,6 +96,19 @@ def predict_slot(validator: SelfValidator, estimator, slot: Slot, suspects: Tupl
 LOWER_QUARTILE_TO_MEDIAN = 1.5
 
 
+def blend_share(disagreement: float, prediction_error: float) -> float:
+    """The share of the way from a shape to its prediction that it slides: 1 - (P / d)^2, for its
+    tangential disagreement d and the prediction's own tangential error P (0 where d <= P).
+
+    Two independent estimates of where the shape's vertices belong: its input, off by its drift a,
+    and the prediction, off by P; their disagreement is then d^2 = a^2 + P^2, and the combination
+    with the least expected error takes a^2 / (a^2 + P^2) = 1 - P^2 / d^2 of the prediction. Sliding
+    all the way leaves the prediction's error P; where the drift is of P's size, that is no gain."""
+    if not disagreement > prediction_error:
+        return 0.0
+    return 1.0 - (prediction_error / disagreement) ** 2
+
+
 def prediction_error(values: List[float], threshold: float) -> float:
     """The predictions' typical tangential error from the shapes' disagreements ``values``, robust to
     drifted shapes (which only add to theirs): the median without those above ``threshold`` x it (to
@@ -193,6 +206,9 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
                 continue
             if settings.suspect > 0 and suspects - {s}:
                 prediction = predict_slot(validator, estimator, s, tuple(sorted(suspects - {s})))
+            if settings.blend:
+                current = shapes[s].to(prediction.dtype)
+                prediction = current + blend_share(tangential, by_expression[s[1]]) * (prediction - current)
             if s not in states:
                 states[s] = RegisteredShape(problem.basis.fit(db.shapes[s]), problem.basis.tree, settings.neighbours)
             state = states[s]
