@@ -19,6 +19,13 @@ Reported per run, after aligning each result to its input's surface
   components) per mode, for the truth, the drifted input and the result;
 * time per shape visit (all registered shapes, every outer iteration) and per moved shape.
 
+``--bound`` runs no correction: per set it measures what registration to the prediction can reach at
+best. For each drifted shape, the tangential error (along the true shape's surface) of its
+prediction from all the other shapes, and from the undrifted ones only (an oracle's choice); a
+shape slid exactly onto its prediction keeps that error. And the least error of a blend of the
+input (off by its drift a) and the prediction (off by P), if the two were independent:
+a P / sqrt(a^2 + P^2) per shape.
+
 Also the cost of one spline evaluation of all n vertices with its gradient: the local evaluator
 (O(n K)) against the dense O(n^2) evaluation the original does. Writes ``correspondence.json`` and
 ``correspondence.md``. ``--sfm`` absent: the built-in face.
@@ -123,6 +130,39 @@ def run_one(source, d2: int, d3: int, drifted: float, drift_mm: float, variant: 
     return row
 
 
+def prediction_bound(source, d2: int, d3: int, drifted: float, drift_mm: float, variant: str, seed: int) -> dict:
+    """``--bound`` (module docstring): the drifted shapes' mean errors (mm) before, slid onto their
+    prediction (from all others / from the undrifted only) and blended at best."""
+    from rmm_torch.completion import SelfValidator
+    from rmm_torch.scans import vertex_normals
+    from rmm_torch.stages.correspondence import predict_slot
+
+    syn = make_database(source, d2, d3, drifted_rate=drifted, drift_mm=drift_mm, seed=seed,
+                        performance_noise=0.25 if variant == "plain" else 0.0,
+                        spatial_variation=1.0 if variant == "harder" else 0.0)
+    db = syn.database
+    validator = SelfValidator(db, 5, 0.05, seed, 0.05, score="rms")  # as the stage builds it
+    estimator = validator.choose().chosen
+    drifted_slots = [tuple(x) for x in syn.drifted.nonzero().tolist()]
+    rows = []
+    for slot in drifted_slots:
+        truth = syn.truth[slot].to(torch.float64)
+        normals = torch.from_numpy(vertex_normals(truth.numpy(), db.faces.numpy()))
+
+        def tangential(x):
+            d = x - truth
+            return float((d - (d * normals).sum(1, keepdim=True) * normals).norm(dim=1).mean())
+
+        a = float((db.shapes[slot].to(torch.float64) - truth).norm(dim=1).mean())
+        p_all = tangential(predict_slot(validator, estimator, slot))
+        p_clean = tangential(predict_slot(validator, estimator, slot, tuple(x for x in drifted_slots if x != slot)))
+        rows.append((a, p_all, p_clean, a * p_all / (a * a + p_all * p_all) ** 0.5))
+    m = np.mean(rows, axis=0)
+    return {"set": f"{d2}x{d3}", "drifted_share": drifted, "variant": variant, "estimator": str(estimator),
+            "error_before_mm": m[0], "onto_prediction_mm": m[1], "onto_clean_prediction_mm": m[2],
+            "best_blend_mm": m[3]}
+
+
 def run_example(folder: str, drifted: float, drift_mm: float, seed: int, overrides: dict = None) -> dict:
     """Real faces: the original tool's example with ``drifted`` of its registered shapes slid by a
     simulated drift (their input is the truth), corrected by the default criterion; and one outer
@@ -185,6 +225,7 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a correspondence setting for every run (e.g. threshold=2.5), repeatable")
     ap.add_argument("--out", default="bench_correspondence")
+    ap.add_argument("--bound", action="store_true", help="no correction: what registration to the prediction can reach")
     args = ap.parse_args(argv)
     overrides = {}
     for item in args.set:
@@ -217,6 +258,20 @@ def main(argv=None):
         size, share, drift, variant = item.split(":")
         d2, d3 = map(int, size.split("x"))
         jobs.append((d2, d3, float(share), float(drift), variant))
+    if args.bound:
+        rows = []
+        for d2, d3, share, drift, variant in jobs:
+            b = prediction_bound(source, d2, d3, share, drift, variant, args.seed)
+            rows.append(b)
+            change = {k: 100 * (b[k] / b["error_before_mm"] - 1)
+                      for k in ("onto_prediction_mm", "onto_clean_prediction_mm", "best_blend_mm")}
+            print(f"{b['set']} {100 * share:.0f}% drifted, {variant}, drift {b['error_before_mm']:.2f} mm, predictions by "
+                  f"{b['estimator']}: onto the prediction {b['onto_prediction_mm']:.2f} ({change['onto_prediction_mm']:+.0f}%), "
+                  f"onto the prediction from the undrifted only {b['onto_clean_prediction_mm']:.2f} "
+                  f"({change['onto_clean_prediction_mm']:+.0f}%), best blend if independent {b['best_blend_mm']:.2f} "
+                  f"({change['best_blend_mm']:+.0f}%)", flush=True)
+        (out / "correspondence_bound.json").write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1))
+        return
     rows = []
     lines = [f"# Vertex correspondence, {source.name}, seed {args.seed}", "",
              "| set | drifted | drift mean (mm) | generator | criterion | drifted error before -> after (mm) | change | "
