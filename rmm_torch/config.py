@@ -115,6 +115,17 @@ def _check_type(cls, name: str, value, path: str):
                     f"got {type(value).__name__} {value!r}")
 
 
+def _check_fields(settings, path: str) -> None:
+    """TypeError naming the first field of a settings object (nested ones too) that does not fit
+    its annotation (:func:`_check_type`)."""
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if dataclasses.is_dataclass(value):
+            _check_fields(value, f"{path}.{f.name}")
+        else:
+            _check_type(type(settings), f.name, value, f"{path}.{f.name}")
+
+
 def _merge(default, value, path: str):
     """``value`` (a settings object, a dict of overrides or None) merged onto ``default``."""
     if value is None:
@@ -188,7 +199,9 @@ class RMMConfig:
             value = getattr(self, f.name)
             if isinstance(value, dict):
                 setattr(self, f.name, _merge(f.default_factory(), value, f.name))
-            elif not dataclasses.is_dataclass(value):
+            elif dataclasses.is_dataclass(value):
+                _check_fields(value, f.name)
+            else:
                 setattr(self, f.name, _check_type(type(self), f.name, value, f.name))
 
     @classmethod

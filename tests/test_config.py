@@ -128,6 +128,17 @@ def test_mistyped_python_settings_are_refused_naming_them(settings, message):
         RMMConfig(**settings)
 
 
+def test_mistyped_settings_objects_are_refused_naming_them():
+    """The same for a settings object given as such (its fields, nested ones too)."""
+    from rmm_torch.optim import LBFGSSettings
+    from rmm_torch.stages.scans import ScanSettings
+
+    with pytest.raises(TypeError, match=r"scans\.surface must be true or false"):
+        RMMConfig(scans=ScanSettings(surface="yes"))
+    with pytest.raises(TypeError, match=r"shape_wise\.lbfgs\.max_eval must be an int"):
+        RMMConfig(shape_wise=ShapeWiseSettings(lbfgs=LBFGSSettings(max_eval=2.5)))
+
+
 def test_well_typed_python_settings_are_kept():
     import numpy as np
     import torch
