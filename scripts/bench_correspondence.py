@@ -136,12 +136,14 @@ def prediction_bound(source, d2: int, d3: int, drifted: float, drift_mm: float, 
     from rmm_torch.completion import SelfValidator
     from rmm_torch.scans import vertex_normals
     from rmm_torch.stages.correspondence import predict_slot
+    from rmm_torch.stages.initial import EstimateSettings
 
     syn = make_database(source, d2, d3, drifted_rate=drifted, drift_mm=drift_mm, seed=seed,
                         performance_noise=0.25 if variant == "plain" else 0.0,
                         spatial_variation=1.0 if variant == "harder" else 0.0)
     db = syn.database
-    validator = SelfValidator(db, 5, 0.05, seed, 0.05, score="rms")  # as the stage builds it
+    est = EstimateSettings()  # the validator as the stage builds it
+    validator = SelfValidator(db, est.validation_folds, est.validation_fraction, seed, est.validation_margin, score="rms")
     estimator = validator.choose().chosen
     drifted_slots = [tuple(x) for x in syn.drifted.nonzero().tolist()]
     rows = []

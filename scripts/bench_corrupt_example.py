@@ -56,13 +56,13 @@ METHODS = ("ignored", "default", "subspace", "scan_frame", "surface", "halrtc_mm
 ORACLES = ("oracle_registered", "oracle_pairs", "oracle_landmarks", "oracle_placement")
 
 
-def oracle(name, db, i, e, truth, normals, valid):
-    """A bound (module docstring): [n, 3] in the model's frame, from the true shape."""
+def oracle(name, completion, i, e, truth, normals, valid):
+    """A bound (module docstring): [n, 3] in the model's frame, from the true shape and
+    ``completion``, the trial database's result with the scan ignored."""
     from bench_fitting import oracle_point_to_plane
     from rmm_torch.fitting import fit_registered
     from rmm_torch.scans import fit_similarity
 
-    completion = RMMTrainer(RMMConfig(use_scans=False)).fit(db)
     if name == "oracle_placement":
         estimate = completion.shapes[i, e].to(truth.dtype)
         return fit_similarity(truth, estimate, scale=False).apply(truth)
@@ -129,8 +129,10 @@ def main():
         normals = torch.from_numpy(vertex_normals(truth.numpy(), db.faces.numpy()))
         trial, valid = with_simulated_scan(db, i, e, rng, **motion)
         row, whole = {}, {}
+        completion = (RMMTrainer(RMMConfig(use_scans=False)).fit(trial)
+                      if any(m in ORACLES for m in methods) else None)  # once for all the oracles
         for m in methods:
-            shape = (oracle(m, trial, i, e, truth, normals, valid) if m in ORACLES
+            shape = (oracle(m, completion, i, e, truth, normals, valid) if m in ORACLES
                      else reconstruct(m, trial, i, e, args.iterations))
             row[m] = error_parts(shape, truth, normals, valid)
             whole[m] = error_parts(shape, truth, normals, np.ones_like(valid))
