@@ -10,6 +10,7 @@ Nested settings can be given as objects or as dicts, which are merged onto the d
 from __future__ import annotations
 
 import dataclasses
+import functools
 import numbers
 import os
 import typing
@@ -100,11 +101,17 @@ def _accepts(hint, value) -> bool:
     return True
 
 
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls) -> dict:
+    """The settings class's field annotations, resolved once (they are strings here)."""
+    return typing.get_type_hints(cls)
+
+
 def _check_type(cls, name: str, value, path: str):
     """``value`` for field ``name`` of settings class ``cls``, or a TypeError naming ``path``: a
     mistyped Python setting (``"yes"`` for a switch, ``"2"`` for a threshold) would otherwise fail
     deep inside a stage, or run with a truthy string."""
-    hint = typing.get_type_hints(cls).get(name)
+    hint = _type_hints(cls).get(name)
     if hint is str and isinstance(value, torch.device):
         return str(value)
     if hint is None or _accepts(hint, value):

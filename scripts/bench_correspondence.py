@@ -85,11 +85,17 @@ def model_quality(shapes: torch.Tensor) -> dict:
     return out
 
 
+def drifted_database(source, d2: int, d3: int, drifted: float, drift_mm: float, variant: str, seed: int):
+    """The benchmark's database (module docstring): ``variant`` plain or harder, ``drifted`` of its
+    registered shapes slid by a field of up to ``drift_mm``."""
+    return make_database(source, d2, d3, drifted_rate=drifted, drift_mm=drift_mm, seed=seed,
+                         performance_noise=0.25 if variant == "plain" else 0.0,
+                         spatial_variation=1.0 if variant == "harder" else 0.0)
+
+
 def run_one(source, d2: int, d3: int, drifted: float, drift_mm: float, variant: str, criterion: str, seed: int,
             overrides: dict = None) -> dict:
-    syn = make_database(source, d2, d3, drifted_rate=drifted, drift_mm=drift_mm, seed=seed,
-                        performance_noise=0.25 if variant == "plain" else 0.0,
-                        spatial_variation=1.0 if variant == "harder" else 0.0)
+    syn = drifted_database(source, d2, d3, drifted, drift_mm, variant, seed)
     db = syn.database
     cfg = RMMConfig(vertex_correspondence=True, outer_iterations=2, seed=seed,
                     correspondence={"criterion": criterion, **(overrides or {})})
@@ -138,9 +144,7 @@ def prediction_bound(source, d2: int, d3: int, drifted: float, drift_mm: float, 
     from rmm_torch.stages.correspondence import predict_slot
     from rmm_torch.stages.initial import EstimateSettings
 
-    syn = make_database(source, d2, d3, drifted_rate=drifted, drift_mm=drift_mm, seed=seed,
-                        performance_noise=0.25 if variant == "plain" else 0.0,
-                        spatial_variation=1.0 if variant == "harder" else 0.0)
+    syn = drifted_database(source, d2, d3, drifted, drift_mm, variant, seed)
     db = syn.database
     est = EstimateSettings()  # the validator as the stage builds it
     validator = SelfValidator(db, est.validation_folds, est.validation_fraction, seed, est.validation_margin, score="rms")
