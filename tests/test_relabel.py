@@ -529,3 +529,25 @@ def test_thin_surrey_database_with_scans_restores_with_the_fixed_shrinkage():
     outcome = relabelling_outcome(result.permutation, syn.true_permutation, ~syn.database.missing)
     assert all(rep.misfit_shrinkage == 0.5 for rep in result.relabelling if not rep.skipped)
     assert outcome["restored"] >= 2 and outcome["correct_changed"] == 0
+
+
+@needs_sfm
+@pytest.mark.slow
+def test_identity_whose_stand_ins_hide_its_labels_is_restored_by_misfit_and_residual():
+    """Surrey 20 x 6, harder variant, 10% missing + 5% corrupt, 25% permuted, seed 1: identity 0
+    has inputs 0 and 2 missing. With stand-ins in its missing slots E_C ranks its true labelling
+    245th of the 720 (with its true missing shapes: 1st), while the expression misfit and the
+    registered shapes' residual both rank it first; E_C's evidence rule kept it wrong (4 of the
+    5 permuted identities restored, `missing_by_residual=False`). The least-misfit labelling now
+    stands on the misfit and the residual: 5 of 5, and no correct identity changes."""
+    from rmm_torch.metrics import relabelling_outcome
+    from rmm_torch.synthetic import load_sfm
+
+    syn = make_database(load_sfm(SFM), 20, 6, missing_rate=0.1, corrupt_rate=0.05, permuted_rate=0.25, seed=1,
+                        performance_noise=0.25, spatial_variation=1.0)
+    assert syn.database.missing[0].tolist() == [True, False, True, False, False, False]
+    result = RMMTrainer(RMMConfig(relabel=True, seed=1, runtime={"threads": 1})).fit(syn.database)
+    outcome = relabelling_outcome(result.permutation, syn.true_permutation, ~syn.database.missing)
+    assert outcome["permuted"] == 5 and outcome["restored"] == 5 and outcome["correct_changed"] == 0
+    assert 0 in result.relabelling[0].misfit_moves
+

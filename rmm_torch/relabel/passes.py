@@ -48,7 +48,11 @@ change that puts missing inputs at other positions than the input labels do need
 early pass can move on or back without paying it twice), and it must also lower the least-squares
 residual of the identity's registered shapes about that prediction: E_C alone barely tells a missing
 input from a registered one at a similar position, because a misplaced shape's error lies along the
-expression mode, which the log-determinant charges little.
+expression mode, which the log-determinant charges little. For the same reason E_C's gain is no
+evidence for the least-misfit labelling of an identity with missing inputs where it moves them
+(``missing_by_residual``): the stand-ins, the most compact shapes a position can hold, make E_C
+favour labellings that leave the identity's most idiosyncratic positions to them, so there the
+misfit's drop and a lower residual decide.
 """
 from __future__ import annotations
 
@@ -122,6 +126,12 @@ class RelabelSettings:
             each) did 0.5 alone restore fewer or change more (README). ``[1.0]`` is the rule before 2026-12-17.
         misfit_covariance_rows: the covariance of the shrunk misfit is estimated from at most this
             many residuals (a seeded subset), so each identity costs O(rows^2 (rows + k)).
+        missing_by_residual: a least-misfit labelling that puts missing inputs at other positions
+            than the pass's start does may stand on the misfit's drop and a lower residual of the
+            identity's registered shapes alone, without E_C's gain (consistent stand-ins only):
+            a stand-in is the most compact shape a position can hold, so E_C favours labellings
+            that leave the identity's most idiosyncratic positions to stand-ins. Surrey-model
+            20x6 harder, seed 1, 10% missing + 5% corrupt: 4 -> 5 of 5 restored (README).
     """
 
     levels: int = 10
@@ -141,6 +151,7 @@ class RelabelSettings:
     misfit_coordinates: int = 3000
     misfit_shrinkage: List[float] = field(default_factory=lambda: [0.5])
     misfit_covariance_rows: int = 400
+    missing_by_residual: bool = True
 
     def validate(self) -> None:
         if self.neighbours not in NEIGHBOURS:
@@ -296,6 +307,20 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         plain = IdentityEnergy(G4, current, i, delta, missing, zero)
         return (plain(base) + evidence(i, base)) - (plain(cand) + evidence(i, cand)) > margin
 
+    def fits_without_stand_ins(i, f, base, cand):
+        """For a least-misfit labelling that moves identity i's missing inputs, E_C's gain is no
+        evidence: a stand-in is the most compact shape a position can hold, so E_C prefers the
+        labellings that put the stand-ins where the identity's registered shapes are most its own
+        (Surrey-model 20x6 harder, seed 1, identity 0: with its true missing shapes E_C ranks the
+        true labelling first of 720, with stand-ins 245th). There the registered shapes' residual
+        about their prediction decides, beside the misfit's drop."""
+        if not settings.missing_by_residual or settings.stand_ins != "consistent":
+            return False
+        missing = ~has_data[i]
+        if np.array_equal(missing[cand], missing[base]) or not np.array_equal(cand[pins[i]], pins[i]):
+            return False
+        return f.residual(cand) < f.residual(base)
+
     rng = np.random.default_rng(seed)
     report = PassReport(perm.clone())
     if d3 < 2:
@@ -405,7 +430,8 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
                 f = energy(i)
                 evaluations += 2
                 if misfit.drop(start[i], cand) >= settings.misfit_drop and \
-                        supported(i, f, start[i], cand, f(start[i]), f(cand)):
+                        (supported(i, f, start[i], cand, f(start[i]), f(cand)) or
+                         fits_without_stand_ins(i, f, start[i], cand)):
                     current[i], moved = cand, True
                     table = misfit_table(current)
                     if i not in report.misfit_moves:
@@ -427,3 +453,4 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     report.evaluations = evaluations
     report.seconds = time.perf_counter() - t0
     return report
+
