@@ -551,3 +551,40 @@ def test_identity_whose_stand_ins_hide_its_labels_is_restored_by_misfit_and_resi
     assert outcome["permuted"] == 5 and outcome["restored"] == 5 and outcome["correct_changed"] == 0
     assert 0 in result.relabelling[0].misfit_moves
 
+
+def test_missing_inputs_are_put_in_a_fixed_order_over_the_positions_they_hold():
+    """Inputs without data are interchangeable (every energy is blind to their order), so their
+    order is settled, not left to floating-point ties: one whose own position is among those the
+    missing inputs hold keeps it, the others fill the rest in ascending order."""
+    from rmm_torch.relabel.passes import settle_missing
+
+    has_data = np.ones((4, 7), bool)
+    has_data[0, [0, 3]] = False
+    has_data[1, [1, 4]] = False
+    has_data[2, 5] = False
+    labels = np.array([[5, 3, 1, 0, 6, 4, 2],   # input 3 is at its own position's partner: swapped back
+                       [0, 2, 1, 3, 5, 6, 4],   # inputs 1, 4 at positions 2, 6: neither own, ascending
+                       [1, 0, 2, 3, 4, 6, 5],   # one missing input: nothing to order
+                       [6, 5, 4, 3, 2, 1, 0]])  # no missing input
+    settled = settle_missing(labels, has_data)
+    assert settled.tolist() == [[5, 0, 1, 3, 6, 4, 2], [0, 2, 1, 3, 5, 6, 4], labels[2].tolist(), labels[3].tolist()]
+    assert np.array_equal(settle_missing(settled, has_data), settled)
+    swapped = labels.copy()
+    swapped[1, [2, 6]] = [4, 1]
+    assert np.array_equal(settle_missing(swapped, has_data), settled)
+    # the registered inputs never move
+    for i, (row, out) in enumerate(zip(labels, settled)):
+        assert all(out[p] == row[p] for p in range(7) if has_data[i, row[p]])
+
+
+def test_a_pass_settles_the_order_of_missing_inputs():
+    """Start with identity 3's two missing inputs exchanged on a correctly labelled database: the
+    pass gives them back their own positions and moves nothing else."""
+    X = low_rank_tensor(d2=12, d3=5, seed=2)
+    d2, d3, _ = X.shape
+    registered = torch.ones(d2, d3, dtype=torch.bool)
+    registered[3, [1, 4]] = False
+    perm = torch.arange(d3).repeat(d2, 1)
+    perm[3] = torch.tensor([0, 4, 2, 3, 1])
+    report = relabel_pass(centred_gram(X), perm, d2, d3, seed=0, registered=registered)
+    assert torch.equal(report.permutation, torch.arange(d3).repeat(d2, 1))

@@ -438,6 +438,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
                         report.misfit_moves.append(i)
             if not moved:
                 break
+    current = settle_missing(current, has_data)
     for change in report.changes:
         # what the pass did to the identity, measured with every other identity at its final labels
         # (sweeps, threshold accepting and group moves together)
@@ -454,3 +455,24 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     report.seconds = time.perf_counter() - t0
     return report
 
+
+def settle_missing(labels: np.ndarray, has_data: np.ndarray) -> np.ndarray:
+    """``labels`` [d2, d3] with each identity's missing inputs (``has_data`` False) put in a fixed
+    order over the positions they hold: one whose own position is among them keeps it, the others
+    fill the rest in ascending order. Inputs without data are interchangeable, every energy and
+    rule here is blind to their order, so the searches leave it to floating-point ties (Surrey-model
+    50x7, 10% missing, 50% permuted: the same fit run three times in one process gave two orders,
+    completion errors against the truth 0.683 / 0.758 / 0.683 mm); this makes it a function of the
+    positions alone. Returns a new array."""
+    out = labels.copy()
+    for i in range(labels.shape[0]):
+        positions = np.flatnonzero(~has_data[i][labels[i]])
+        if positions.size < 2:
+            continue
+        inputs = set(labels[i][positions].tolist())
+        stay = [p for p in positions.tolist() if p in inputs]
+        free = [p for p in positions.tolist() if p not in inputs]
+        rest = sorted(inputs - set(stay))
+        out[i][stay] = stay
+        out[i][free] = rest
+    return out
