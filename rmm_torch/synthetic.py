@@ -134,7 +134,7 @@ def load_sfm(path, identity_modes: int = 63) -> FaceModelSource:
                            f"sfm:{path.name}")
 
 
-def _removable_mask(registered: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+def removable_mask(registered: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
     """Pick ``count`` registered slots to hide so every identity and expression keeps one."""
     reg = registered.copy()
     hidden = np.zeros_like(reg)
@@ -283,7 +283,7 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
     labelled = np.take_along_axis(truth, perm[:, :, None, None], axis=1)
     n_missing = int(round(missing_rate * identities * expressions))
     n_corrupt = int(round(corrupt_rate * identities * expressions))
-    unknown = _removable_mask(np.ones((identities, expressions), bool), n_missing + n_corrupt, rng)
+    unknown = removable_mask(np.ones((identities, expressions), bool), n_missing + n_corrupt, rng)
     flat = np.flatnonzero(unknown)
     corrupt = np.zeros_like(unknown)
     corrupt.flat[rng.permutation(flat)[:n_corrupt]] = True

@@ -12,18 +12,29 @@ no ground truth) chose, its true error and its own estimate of it, and two check
 rank beats the additive fit by 10%) implies "chose interaction", and the estimate lies within 25%
 of the true error (both the median per-vertex errors the self-validation estimates). ``--score``:
 what the self-validation ranks by (``estimate.validation_score``; default its default, ``typical``).
+
+Both checks judge one sample of missing shapes, and at 12 x 6 with 10% missing that is 7 shapes:
+the oracle's best of some 30 ranks beats the additive fit on them by luck as often as by merit,
+and their median error alone varies by +-30% with the sample. ``--resample K`` therefore also
+judges, where the default kept the additive fit or its estimate missed, the same faces with K other
+draws of as many missing shapes (the truth written back, :func:`rmm_torch.synthetic.removable_mask`):
+"pays" becomes the best rank's *mean* error over the draws beating the additive fit's mean by 10%,
+and the estimate is compared with the chosen estimator's median error over the draws (the
+median of the per-draw medians).
 """
 from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import replace
 
 import numpy as np
+import torch
 
 from rmm_torch import RMMConfig, RMMTrainer
-from rmm_torch.completion import Estimator, complete, rank_grid
+from rmm_torch.completion import Estimator, complete, rank_grid, registered_gram
 from rmm_torch.metrics import completion_errors
-from rmm_torch.synthetic import load_sfm, make_database
+from rmm_torch.synthetic import load_sfm, make_database, removable_mask
 
 CASES = "30x7@0.1,30x7@0.4,40x7@0.05,20x17@0.25,12x6@0.1,50x7@0.25"
 
@@ -44,11 +55,16 @@ def main():
     ap.add_argument("--cases", default=CASES)
     ap.add_argument("--seeds", default="1")
     ap.add_argument("--score", default=None, help="estimate.validation_score (default: the library's default)")
+    ap.add_argument("--resample", type=int, default=0,
+                    help="K > 0: where the default kept the additive fit or its estimate missed, judge K other "
+                         "draws of the missing shapes too (module docstring)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     source = load_sfm(args.sfm)
     print(f"{'case':>12} {'variant':>7} {'seed':>4} {'additive':>8} {'best rank':>16} {'default':>18} "
-          f"{'true':>6} {'est':>6} {'pays->chose':>11} {'est/true':>8}", flush=True)
+          f"{'true':>6} {'est':>6} {'pays->chose':>11} {'est/true':>8}"
+          + (f" | resampled: {'additive':>8} {'best rank':>16} {'pays->chose':>11} {'est/true':>8}"
+             if args.resample else ""), flush=True)
     for case in args.cases.split(","):
         size, rate = case.split("@")
         d2, d3 = (int(v) for v in size.split("x"))
@@ -68,11 +84,38 @@ def main():
                 true_median = completion_errors(result.shapes, truth, missing)["median"]
                 est = result.validation.estimated_median_error if result.validation else float("nan")
                 pays = scores[best_rank] < 0.9 * additive
-                ok = (not pays) or chosen.startswith("interaction")
-                print(f"{size + '@' + rate:>12} {variant:>7} {seed:>4} {additive:8.3f} "
-                      f"{str(best_rank):>8} {scores[best_rank]:7.3f} {chosen:>18} {true:6.3f} {est:6.3f} "
-                      f"{('yes' if pays else 'no') + '->' + ('ok' if ok else 'MISS'):>11} "
-                      f"{est / true_median:8.2f}", flush=True)
+                interaction = chosen.startswith("interaction")
+                ok = (not pays) or interaction
+                line = (f"{size + '@' + rate:>12} {variant:>7} {seed:>4} {additive:8.3f} "
+                        f"{str(best_rank):>8} {scores[best_rank]:7.3f} {chosen:>18} {true:6.3f} {est:6.3f} "
+                        f"{('yes' if pays else 'no') + '->' + ('ok' if ok else 'MISS'):>11} "
+                        f"{est / true_median:8.2f}")
+                if args.resample and result.validation and (not interaction or abs(est / true_median - 1) > 0.25):
+                    line += " | " + resampled(syn, result.validation.chosen, est, args.resample, seed, interaction)
+                print(line, flush=True)
+
+
+def resampled(syn, chosen: Estimator, estimate: float, draws: int, seed: int, interaction: bool) -> str:
+    """The checks over ``draws`` other draws of as many missing shapes from the same faces."""
+    d2, d3 = syn.database.registered.shape
+    count = int(syn.database.missing.sum())
+    rng = np.random.default_rng(seed + 104729)
+    additive, ranks, medians = [], {r: [] for r in grid(d2, d3)}, []
+    for _ in range(draws):
+        missing = torch.from_numpy(removable_mask(np.ones((d2, d3), bool), count, rng))
+        db = replace(syn.database, shapes=syn.truth.clone(), registered=~missing, scans={})
+        gram = registered_gram(db)[1]
+        additive.append(shape_error(complete(db, Estimator("additive"), gram), syn.truth, missing))
+        for r in ranks:
+            ranks[r].append(shape_error(complete(db, Estimator("interaction", r), gram), syn.truth, missing))
+        medians.append(completion_errors(complete(db, chosen, gram), syn.truth, missing)["median"])
+    mean_additive = float(np.mean(additive))
+    best = min(ranks, key=lambda r: np.mean(ranks[r]))
+    pays = np.mean(ranks[best]) < 0.9 * mean_additive
+    ok = (not pays) or interaction
+    return (f"{mean_additive:8.3f} {str(best):>8} {np.mean(ranks[best]):7.3f} "
+            f"{('yes' if pays else 'no') + '->' + ('ok' if ok else 'MISS'):>11} "
+            f"{estimate / float(np.median(medians)):8.2f}")
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ from rmm_torch import FaceDatabase
 from rmm_torch.completion import SelfValidator, complete, validation_identities
 from rmm_torch.model import MultilinearModel
 from rmm_torch.stages.initial import EstimateSettings
-from rmm_torch.synthetic import _removable_mask, builtin_face_model, draw_tensor
+from rmm_torch.synthetic import removable_mask, builtin_face_model, draw_tensor
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
 _LIBC = ctypes.CDLL("libc.so.6")
@@ -105,7 +105,7 @@ def run_one(args) -> dict:
     n = source.mean.shape[0]
     shapes = draw_tensor(source, d2, d3, seed=0, performance_noise=0.25, spatial_variation=args.spatial, dtype=dtype)
     rng = np.random.default_rng(7919)
-    unknown = _removable_mask(np.ones((d2, d3), bool), int(round(args.missing * d2 * d3)), rng)
+    unknown = removable_mask(np.ones((d2, d3), bool), int(round(args.missing * d2 * d3)), rng)
     truth = torch.from_numpy(shapes[unknown].copy())  # the hidden shapes only, not a second tensor
     shapes[unknown] = np.nan
     tensor_gb = shapes.nbytes / 2 ** 30
