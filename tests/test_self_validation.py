@@ -124,6 +124,45 @@ def test_interaction_chosen_where_it_pays_on_the_harder_surrey_variant(seed):
     assert 0.75 < result.validation.estimated_median_error / true_median < 1.25
 
 
+
+@needs_sfm
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [2, 3])
+def test_where_the_additive_fit_is_kept_no_rank_beats_it_over_other_draws_of_the_missing_shapes(seed):
+    """Surrey model, 12 x 6, harder variant, 10% missing, seeds 2 and 3: on the 7 given missing
+    shapes the oracle's best rank beats the additive fit by 22-27%, and the default keeps the
+    additive fit. Those are 7 shapes: over 10 other draws of as many missing shapes from the same
+    faces (the truth written back) no rank of the grid beats the additive fit's mean error by 10%,
+    and the default's estimate lies within 25% of the additive fit's median error over the draws
+    (README, item 6; ``scripts/bench_completion_choice.py --resample``)."""
+    from dataclasses import replace
+
+    from rmm_torch.completion import rank_grid, registered_gram
+    from rmm_torch.synthetic import load_sfm, removable_mask
+
+    syn = make_database(load_sfm(SFM), 12, 6, missing_rate=0.1, seed=seed, performance_noise=0.25,
+                        spatial_variation=1.0)
+    result = RMMTrainer(RMMConfig(seed=seed, runtime={"threads": 1})).fit(syn.database)
+    assert result.validation is not None and str(result.validation.chosen) == "additive"
+    grid2, grid3 = rank_grid(12, 6)
+    ranks = [(r2, r3) for r2 in grid2 for r3 in grid3]
+    rng = np.random.default_rng(seed + 104729)
+    additive, interaction, medians = [], {r: [] for r in ranks}, []
+    for _ in range(10):
+        missing = torch.from_numpy(removable_mask(np.ones((12, 6), bool), int(syn.database.missing.sum()), rng))
+        db = replace(syn.database, shapes=syn.truth.clone(), registered=~missing)
+        gram = registered_gram(db)[1]
+        shapes = complete(db, Estimator("additive"), gram)
+        errors = completion_errors(shapes, syn.truth, missing)
+        additive.append(float(np.median(errors["per_shape_mean"])))
+        medians.append(errors["median"])
+        for r in ranks:
+            shapes = complete(db, Estimator("interaction", r), gram)
+            interaction[r].append(float(np.median(completion_errors(shapes, syn.truth, missing)["per_shape_mean"])))
+    best = min(np.mean(v) for v in interaction.values())
+    assert best > 0.9 * np.mean(additive)
+    assert 0.75 < result.validation.estimated_median_error / float(np.median(medians)) < 1.25
+
 def test_ranks_whose_core_the_folds_cannot_determine_are_not_offered():
     """Built-in 12 x 6, harder variant, 10% missing: the fold with the fewest kept shapes leaves 44
     interaction residuals per coordinate, so ranks with r2 r3 >= 44 ((11, 4), (11, 5)) leave the
