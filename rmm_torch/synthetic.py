@@ -149,6 +149,19 @@ def removable_mask(registered: np.ndarray, count: int, rng: np.random.Generator)
     return hidden
 
 
+
+def redrawn_missing(syn: "SyntheticDatabase", draws: int, seed: int = 0):
+    """Yield ``draws`` pairs (database, missing bool [d2, d3]): the same faces (``syn.truth``,
+    labels as given, no scans) with another seeded draw of as many missing shapes as ``syn`` has
+    (:func:`removable_mask`). One draw's missing shapes are a small sample at small sizes (7 at
+    12 x 6 with 10% missing); what an estimator does over the draws is what it does on these faces."""
+    d2, d3 = syn.database.registered.shape
+    count = int(syn.database.missing.sum())
+    rng = np.random.default_rng(seed)
+    for _ in range(draws):
+        missing = torch.from_numpy(removable_mask(np.ones((d2, d3), bool), count, rng))
+        yield dataclasses.replace(syn.database, shapes=syn.truth.clone(), registered=~missing, scans={}), missing
+
 def _bumps(points: np.ndarray, rng: np.random.Generator, count: int, width_share: float = 0.2) -> np.ndarray:
     """[count, n] smooth Gaussian bumps over the surface ``points`` [n, 3], centred at random
     vertices, of width ``width_share`` x the face's diameter."""

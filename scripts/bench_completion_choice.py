@@ -14,10 +14,10 @@ of the true error (both the median per-vertex errors the self-validation estimat
 what the self-validation ranks by (``estimate.validation_score``; default its default, ``typical``).
 
 Both checks judge one sample of missing shapes, and at 12 x 6 with 10% missing that is 7 shapes:
-the oracle's best of some 30 ranks beats the additive fit on them by luck as often as by merit,
+the oracle's best of the grid's 35 ranks beats the additive fit on them by luck as often as by merit,
 and their median error alone varies by +-30% with the sample. ``--resample K`` therefore also
 judges, where the default kept the additive fit or its estimate missed, the same faces with K other
-draws of as many missing shapes (the truth written back, :func:`rmm_torch.synthetic.removable_mask`):
+draws of as many missing shapes (the truth written back, :func:`rmm_torch.synthetic.redrawn_missing`):
 "pays" becomes the best rank's *mean* error over the draws beating the additive fit's mean by 10%,
 and the estimate is compared with the chosen estimator's median error over the draws (the
 median of the per-draw medians).
@@ -26,15 +26,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-from dataclasses import replace
 
 import numpy as np
-import torch
 
 from rmm_torch import RMMConfig, RMMTrainer
 from rmm_torch.completion import Estimator, complete, rank_grid, registered_gram
 from rmm_torch.metrics import completion_errors
-from rmm_torch.synthetic import load_sfm, make_database, removable_mask
+from rmm_torch.synthetic import load_sfm, make_database, redrawn_missing
 
 CASES = "30x7@0.1,30x7@0.4,40x7@0.05,20x17@0.25,12x6@0.1,50x7@0.25"
 
@@ -97,13 +95,8 @@ def main():
 
 def resampled(syn, chosen: Estimator, estimate: float, draws: int, seed: int, interaction: bool) -> str:
     """The checks over ``draws`` other draws of as many missing shapes from the same faces."""
-    d2, d3 = syn.database.registered.shape
-    count = int(syn.database.missing.sum())
-    rng = np.random.default_rng(seed + 104729)
-    additive, ranks, medians = [], {r: [] for r in grid(d2, d3)}, []
-    for _ in range(draws):
-        missing = torch.from_numpy(removable_mask(np.ones((d2, d3), bool), count, rng))
-        db = replace(syn.database, shapes=syn.truth.clone(), registered=~missing, scans={})
+    additive, ranks, medians = [], {r: [] for r in grid(*syn.database.registered.shape)}, []
+    for db, missing in redrawn_missing(syn, draws, seed + 104729):
         gram = registered_gram(db)[1]
         additive.append(shape_error(complete(db, Estimator("additive"), gram), syn.truth, missing))
         for r in ranks:

@@ -135,10 +135,8 @@ def test_where_the_additive_fit_is_kept_no_rank_beats_it_over_other_draws_of_the
     faces (the truth written back) no rank of the grid beats the additive fit's mean error by 10%,
     and the default's estimate lies within 25% of the additive fit's median error over the draws
     (README, item 6; ``scripts/bench_completion_choice.py --resample``)."""
-    from dataclasses import replace
-
     from rmm_torch.completion import rank_grid, registered_gram
-    from rmm_torch.synthetic import load_sfm, removable_mask
+    from rmm_torch.synthetic import load_sfm, redrawn_missing
 
     syn = make_database(load_sfm(SFM), 12, 6, missing_rate=0.1, seed=seed, performance_noise=0.25,
                         spatial_variation=1.0)
@@ -146,11 +144,8 @@ def test_where_the_additive_fit_is_kept_no_rank_beats_it_over_other_draws_of_the
     assert result.validation is not None and str(result.validation.chosen) == "additive"
     grid2, grid3 = rank_grid(12, 6)
     ranks = [(r2, r3) for r2 in grid2 for r3 in grid3]
-    rng = np.random.default_rng(seed + 104729)
     additive, interaction, medians = [], {r: [] for r in ranks}, []
-    for _ in range(10):
-        missing = torch.from_numpy(removable_mask(np.ones((12, 6), bool), int(syn.database.missing.sum()), rng))
-        db = replace(syn.database, shapes=syn.truth.clone(), registered=~missing)
+    for db, missing in redrawn_missing(syn, 10, seed + 104729):
         gram = registered_gram(db)[1]
         shapes = complete(db, Estimator("additive"), gram)
         errors = completion_errors(shapes, syn.truth, missing)
