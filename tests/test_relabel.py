@@ -588,3 +588,47 @@ def test_a_pass_settles_the_order_of_missing_inputs():
     perm[3] = torch.tensor([0, 4, 2, 3, 1])
     report = relabel_pass(centred_gram(X), perm, d2, d3, seed=0, registered=registered)
     assert torch.equal(report.permutation, torch.arange(d3).repeat(d2, 1))
+
+
+def test_a_relabelling_shared_by_every_identity_is_anchored_to_the_input_labels():
+    """E_C and the misfit are blind to one relabelling of the positions applied to every
+    identity; of those equivalent labellings the pass keeps the one that leaves the most inputs at
+    their input labels (pinned ones first), so a consistent global exchange is undone."""
+    from rmm_torch.relabel.passes import anchor_to_inputs
+
+    judged = np.ones((12, 6), bool)
+    labels = np.tile(np.array([0, 5, 2, 3, 4, 1]), (12, 1))  # Exp2 and Exp6 exchanged everywhere
+    labels[3] = [1, 0, 2, 3, 4, 5]  # one identity with its own error
+    anchored = anchor_to_inputs(labels, judged)
+    assert anchored[[0, 1, 2, 4]].tolist() == [list(range(6))] * 4
+    assert anchored[3].tolist() == [1, 5, 2, 3, 4, 0]  # the same relabelling applied to it
+    X = low_rank_tensor(d2=12, d3=6, seed=1)
+    G = centred_gram(X)
+    assert labelled_compactness(G, torch.from_numpy(anchored), 12, 6) == \
+        pytest.approx(labelled_compactness(G, torch.from_numpy(labels), 12, 6), abs=1e-9)
+    # a tie keeps the positions; a pinned input outweighs every other
+    half = np.tile(np.arange(6), (4, 1))
+    half[:2, [1, 5]] = half[:2, [5, 1]]
+    assert np.array_equal(anchor_to_inputs(half, np.ones((4, 6), bool)), half)
+    pinned = np.zeros((4, 6), bool)
+    pinned[0, 1] = True
+    half[2:, [1, 5]] = half[2:, [5, 1]]
+    half[0] = np.arange(6)
+    assert anchor_to_inputs(half, np.ones((4, 6), bool))[0].tolist() == [0, 5, 2, 3, 4, 1]  # the majority
+    assert anchor_to_inputs(half, np.ones((4, 6), bool), pinned)[0].tolist() == list(range(6))
+
+
+@needs_sfm
+@pytest.mark.slow
+def test_surrey_database_relabelled_up_to_a_global_exchange_keeps_its_input_labels():
+    """Surrey 12 x 6, 25% permuted, seed 5 (a seed the relabelling was not developed on): a group
+    move exchanged Exp2 and Exp6 in 7 identities and every identity ended with them exchanged
+    (0 of 3 restored, 9 of 9 correct identities changed); anchored to the input labels, 3 of 3 and
+    none."""
+    from rmm_torch.metrics import relabelling_outcome
+    from rmm_torch.synthetic import load_sfm
+
+    syn = make_database(load_sfm(SFM), 12, 6, permuted_rate=0.25, seed=5, performance_noise=0.25)
+    result = RMMTrainer(RMMConfig(relabel=True, seed=5, runtime={"threads": 1})).fit(syn.database)
+    outcome = relabelling_outcome(result.permutation, syn.true_permutation)
+    assert outcome["restored"] == 3 and outcome["correct_changed"] == 0

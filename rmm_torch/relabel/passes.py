@@ -53,6 +53,11 @@ evidence for the least-misfit labelling of an identity with missing inputs where
 (``missing_by_residual``): the stand-ins, the most compact shapes a position can hold, make E_C
 favour labellings that leave the identity's most idiosyncratic positions to them, so there the
 misfit's drop and a lower residual decide.
+
+**One relabelling shared by every identity** changes none of these energies, so a pass ends in the
+input labels up to one (:func:`anchor_to_inputs`): of those equivalent labellings it keeps the one
+that leaves the most inputs at their input labels, and each identity's missing inputs in a fixed
+order over the positions they hold (:func:`settle_missing`).
 """
 from __future__ import annotations
 
@@ -438,7 +443,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
                         report.misfit_moves.append(i)
             if not moved:
                 break
-    current = settle_missing(current, has_data)
+    current = settle_missing(anchor_to_inputs(current, has_data, pinned_np), has_data)
     for change in report.changes:
         # what the pass did to the identity, measured with every other identity at its final labels
         # (sweeps, threshold accepting and group moves together)
@@ -454,6 +459,30 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     report.evaluations = evaluations
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def anchor_to_inputs(labels: np.ndarray, judged: np.ndarray, pinned: Optional[np.ndarray] = None) -> np.ndarray:
+    """``labels`` [d2, d3] under the one relabelling of the positions, applied to every identity,
+    that leaves the most ``judged`` inputs at their input labels (``pinned`` ones first; ties keep
+    the positions). E_C, the misfit and the stand-ins are all blind to such a relabelling, so a pass
+    can end in the input labels up to one (Surrey-model 12x6, 25% permuted, seed 5: a group move
+    exchanged Exp2 and Exp6 in 7 identities, the others followed, and every identity ended with them
+    exchanged: 0 of 3 restored, 9 of 9 correct identities changed); the input labels' majority is
+    the only evidence of which one is meant. An assignment problem of size d3. Returns a new array."""
+    from scipy.optimize import linear_sum_assignment
+
+    d2, d3 = labels.shape
+    weight = judged.astype(float)
+    if pinned is not None:
+        weight = weight + pinned * float(d2 * d3 + 1)
+    rows = np.arange(d2)[:, None]
+    score = np.zeros((d3, d3))  # score[u, f]: weight of the inputs u that sit at position f
+    np.add.at(score, (labels, np.broadcast_to(np.arange(d3), labels.shape)), weight[rows, labels])
+    score += np.eye(d3) * (0.5 / d3)  # a tie keeps the positions (the bonus sums to < 1 input)
+    inputs, positions = linear_sum_assignment(score, maximize=True)
+    order = np.empty(d3, dtype=np.int64)
+    order[inputs] = positions  # position order[u] becomes position u
+    return labels[:, order].copy()
 
 
 def settle_missing(labels: np.ndarray, has_data: np.ndarray) -> np.ndarray:
