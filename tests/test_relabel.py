@@ -632,3 +632,27 @@ def test_surrey_database_relabelled_up_to_a_global_exchange_keeps_its_input_labe
     result = RMMTrainer(RMMConfig(relabel=True, seed=5, runtime={"threads": 1})).fit(syn.database)
     outcome = relabelling_outcome(result.permutation, syn.true_permutation)
     assert outcome["restored"] == 3 and outcome["correct_changed"] == 0
+
+
+@needs_sfm
+@pytest.mark.slow
+def test_a_large_misfit_drop_restores_an_identity_against_e_c():
+    """Surrey 20 x 6, harder variant, fully registered, 25% permuted, held-out seed 6: identity 2's
+    true labelling is its least-misfit one (a drop of 0.67 against its input labels), but E_C
+    prefers the wrong input labels by 0.011 (56-113x the evidence margin), so the misfit move
+    needing E_C's gain left it (4 of 5 restored). With ``misfit_override`` the misfit decides
+    there: 5 of 5, and no correct identity changes."""
+    from rmm_torch.metrics import relabelling_outcome
+    from rmm_torch.synthetic import load_sfm
+
+    syn = make_database(load_sfm(SFM), 20, 6, permuted_rate=0.25, seed=6, performance_noise=0.25,
+                        spatial_variation=1.0)
+    result = RMMTrainer(RMMConfig(relabel=True, seed=6, runtime={"threads": 1})).fit(syn.database)
+    outcome = relabelling_outcome(result.permutation, syn.true_permutation)
+    assert outcome["restored"] == 5 and outcome["correct_changed"] == 0
+    assert 2 in result.relabelling[0].misfit_moves
+
+
+def test_bad_misfit_override_is_refused():
+    with pytest.raises(ValueError, match="misfit_override"):
+        RelabelSettings(misfit_override=1.5).validate()

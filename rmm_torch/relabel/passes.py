@@ -35,7 +35,8 @@ at their final labels; a Mahalanobis distance where identities perform expressio
 (``PassReport.left_alone``): E_C prefers it, but the identity's shapes give no independent sign of
 a label error. Then, in rounds until none moves, each identity is offered its least-misfit labelling
 (an assignment problem), taken where it clears the misfit rule and E_C's evidence rule against the
-pass's start (``misfit_candidates``, ``PassReport.misfit_moves``): where E_C's own search lands on a
+pass's start, or where its misfit drop reaches ``misfit_override`` whatever E_C says
+(``misfit_candidates``, ``PassReport.misfit_moves``): where E_C's own search lands on a
 wrong labelling of a mislabelled identity, or a group move relabels most identities at once, the
 misfit's labelling is more often right (harder variant, 20x6, seeds 1-3: 6 -> 13 of 15 restored).
 
@@ -137,6 +138,10 @@ class RelabelSettings:
             a stand-in is the most compact shape a position can hold, so E_C favours labellings
             that leave the identity's most idiosyncratic positions to stand-ins. Surrey-model
             20x6 harder, seed 1, 10% missing + 5% corrupt: 4 -> 5 of 5 restored (README).
+        misfit_override: a least-misfit labelling whose misfit drop against the pass's start
+            reaches this stands without E_C's gain (0: never). E_C's preference at small sizes is
+            no better evidence than the misfit's (Surrey-model 20x6 harder, held-out seed 6: E_C
+            kept an identity's wrong input labels whose true labelling dropped its misfit by 0.67).
     """
 
     levels: int = 10
@@ -157,6 +162,7 @@ class RelabelSettings:
     misfit_shrinkage: List[float] = field(default_factory=lambda: [0.5])
     misfit_covariance_rows: int = 400
     missing_by_residual: bool = True
+    misfit_override: float = 0.5
 
     def validate(self) -> None:
         if self.neighbours not in NEIGHBOURS:
@@ -177,6 +183,8 @@ class RelabelSettings:
         if not numbers or not shrinkage or not all(0 < a <= 1 for a in shrinkage):
             raise ValueError(f"relabel misfit_shrinkage must be a non-empty list of numbers in (0, 1], "
                              f"got {shrinkage!r}")
+        if not 0 <= self.misfit_override <= 1:
+            raise ValueError(f"relabel misfit_override must be in [0, 1], got {self.misfit_override}")
         if self.misfit_covariance_rows < 2:
             raise ValueError(f"relabel misfit_covariance_rows must be >= 2, got {self.misfit_covariance_rows}")
 
@@ -326,6 +334,19 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             return False
         return f.residual(cand) < f.residual(base)
 
+    def misfit_decides(i, f, base, cand, drop):
+        """A least-misfit labelling whose misfit drop reaches ``misfit_override`` stands without
+        E_C's gain (pins kept; moved missing inputs still need the lower residual): at small sizes
+        E_C's preference is as often wrong as right (Surrey-model 20x6 harder, seed 6, identity 2,
+        fully registered: E_C preferred its wrong input labels by 0.011, 56-113x the margin, while
+        its true labelling was its least-misfit one, a drop of 0.67)."""
+        if not settings.misfit_override or drop < settings.misfit_override:
+            return False
+        if not np.array_equal(cand[pins[i]], pins[i]):
+            return False
+        missing = ~has_data[i]
+        return np.array_equal(missing[cand], missing[base]) or f.residual(cand) < f.residual(base)
+
     rng = np.random.default_rng(seed)
     report = PassReport(perm.clone())
     if d3 < 2:
@@ -434,9 +455,11 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
                     continue
                 f = energy(i)
                 evaluations += 2
-                if misfit.drop(start[i], cand) >= settings.misfit_drop and \
+                drop = misfit.drop(start[i], cand)
+                if drop >= settings.misfit_drop and \
                         (supported(i, f, start[i], cand, f(start[i]), f(cand)) or
-                         fits_without_stand_ins(i, f, start[i], cand)):
+                         fits_without_stand_ins(i, f, start[i], cand) or
+                         misfit_decides(i, f, start[i], cand, drop)):
                     current[i], moved = cand, True
                     table = misfit_table(current)
                     if i not in report.misfit_moves:
