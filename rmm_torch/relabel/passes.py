@@ -320,32 +320,30 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         plain = IdentityEnergy(G4, current, i, delta, missing, zero)
         return (plain(base) + evidence(i, base)) - (plain(cand) + evidence(i, cand)) > margin
 
-    def fits_without_stand_ins(i, f, base, cand):
-        """For a least-misfit labelling that moves identity i's missing inputs, E_C's gain is no
-        evidence: a stand-in is the most compact shape a position can hold, so E_C prefers the
-        labellings that put the stand-ins where the identity's registered shapes are most its own
-        (Surrey-model 20x6 harder, seed 1, identity 0: with its true missing shapes E_C ranks the
-        true labelling first of 720, with stand-ins 245th). There the registered shapes' residual
-        about their prediction decides, beside the misfit's drop."""
-        if not settings.missing_by_residual or settings.stand_ins != "consistent":
-            return False
-        missing = ~has_data[i]
-        if np.array_equal(missing[cand], missing[base]) or not np.array_equal(cand[pins[i]], pins[i]):
-            return False
-        return f.residual(cand) < f.residual(base)
-
-    def misfit_decides(i, f, base, cand, drop):
-        """A least-misfit labelling whose misfit drop reaches ``misfit_override`` stands without
-        E_C's gain (pins kept; moved missing inputs still need the lower residual): at small sizes
-        E_C's preference is as often wrong as right (Surrey-model 20x6 harder, seed 6, identity 2,
-        fully registered: E_C preferred its wrong input labels by 0.011, 56-113x the margin, while
-        its true labelling was its least-misfit one, a drop of 0.67)."""
-        if not settings.misfit_override or drop < settings.misfit_override:
-            return False
+    def misfit_move_stands(i, f, base, cand, drop):
+        """The least-misfit labelling ``cand`` (misfit drop ``drop`` against ``base``, at least
+        ``misfit_drop``) replaces identity i's labels where E_C's evidence rule supports it; pins
+        always hold. Without E_C's gain it stands where it moves missing inputs and their registered
+        shapes' residual drops (``missing_by_residual``): a stand-in is the most compact shape a
+        position can hold, so E_C prefers the labellings that put the stand-ins where the
+        identity's registered shapes are most its own (Surrey-model 20x6 harder, seed 1, identity
+        0: with its true missing shapes E_C ranks the true labelling first of 720, with stand-ins
+        245th); or where the drop reaches ``misfit_override`` (moved missing inputs still need the
+        lower residual): at small sizes E_C can prefer wrong labels where the misfit is clear (Surrey-model
+        20x6 harder, seed 6, identity 2, fully registered: E_C preferred its wrong input labels by
+        0.011, 56-113x the margin, while its true labelling was its least-misfit one, a drop of 0.67)."""
+        if supported(i, f, base, cand, f(base), f(cand)):
+            return True
         if not np.array_equal(cand[pins[i]], pins[i]):
             return False
+        decides = bool(settings.misfit_override) and drop >= settings.misfit_override
         missing = ~has_data[i]
-        return np.array_equal(missing[cand], missing[base]) or f.residual(cand) < f.residual(base)
+        if np.array_equal(missing[cand], missing[base]):
+            return decides
+        # the residual needs the consistent stand-ins' least-squares fit
+        if settings.stand_ins != "consistent" or not f.residual(cand) < f.residual(base):
+            return False
+        return settings.missing_by_residual or decides
 
     rng = np.random.default_rng(seed)
     report = PassReport(perm.clone())
@@ -456,10 +454,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
                 f = energy(i)
                 evaluations += 2
                 drop = misfit.drop(start[i], cand)
-                if drop >= settings.misfit_drop and \
-                        (supported(i, f, start[i], cand, f(start[i]), f(cand)) or
-                         fits_without_stand_ins(i, f, start[i], cand) or
-                         misfit_decides(i, f, start[i], cand, drop)):
+                if drop >= settings.misfit_drop and misfit_move_stands(i, f, start[i], cand, drop):
                     current[i], moved = cand, True
                     table = misfit_table(current)
                     if i not in report.misfit_moves:
