@@ -139,9 +139,9 @@ class RelabelSettings:
             that leave the identity's most idiosyncratic positions to stand-ins. Surrey-model
             20x6 harder, seed 1, 10% missing + 5% corrupt: 4 -> 5 of 5 restored (README).
         misfit_override: a least-misfit labelling whose misfit drop against the pass's start
-            reaches this stands without E_C's gain (0: never). E_C's preference at small sizes is
-            no better evidence than the misfit's (Surrey-model 20x6 harder, held-out seed 6: E_C
-            kept an identity's wrong input labels whose true labelling dropped its misfit by 0.67).
+            reaches this stands without E_C's gain (0: never). At small sizes E_C can prefer wrong
+            labels where the misfit is clear (Surrey-model 20x6 harder, held-out seed 6: E_C kept an
+            identity's wrong input labels whose true labelling dropped its misfit by 0.67).
     """
 
     levels: int = 10
