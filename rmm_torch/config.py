@@ -19,11 +19,11 @@ from typing import Optional
 
 import torch
 
-from .correspondence import CorrespondenceSettings
-from .relabel import RelabelSettings
-from .stages.initial import ESTIMATORS, EstimateSettings
-from .stages.scans import ScanSettings
-from .stages.shapewise import ShapeWiseSettings
+from .completion.stage import ESTIMATORS, EstimateSettings
+from .correspondence.settings import CorrespondenceSettings
+from .relabel.settings import RelabelSettings
+from .scans.stage import ScanSettings
+from .shapewise import ShapeWiseSettings
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 

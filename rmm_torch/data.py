@@ -13,6 +13,7 @@ from typing import Optional
 import torch
 
 from .database import FaceDatabase
+from .io.reference_layout import load_reference_layout
 
 KINDS = ("synthetic", "sfm", "reference_layout")
 
@@ -95,8 +96,8 @@ def load_data(settings: DataSettings, dtype: str = "float64") -> LoadedData:
     """Read or draw the database ``settings`` describe (validated first), shapes in ``dtype``."""
     settings.validate()
     if settings.kind == "reference_layout":
-        db = FaceDatabase.from_reference_layout(settings.root, settings.collection, settings.corrupt_collection or None,
-                                                settings.landmarks or None, settings.texcoords or None, dtype=dtype)
+        db = load_reference_layout(settings.root, settings.collection, settings.corrupt_collection or None,
+                                   settings.landmarks or None, settings.texcoords or None, dtype=dtype)
         return LoadedData(db)
     from .synthetic import builtin_face_model, load_sfm, make_database
 

@@ -6,7 +6,8 @@ A slot ``(i, e)`` holds identity ``i`` in expression ``e``. It is either
 * **corrupt**: only an unregistered scan (``scans[(i, e)]``) exists;
 * **missing**: nothing exists.
 
-Values of ``shapes`` in unregistered slots are never read by any algorithm.
+Values of ``shapes`` in unregistered slots are never read by any algorithm. Readers and writers of
+the file formats are in :mod:`rmm_torch.io` (:func:`rmm_torch.io.load_database`).
 """
 from __future__ import annotations
 
@@ -266,38 +267,6 @@ class FaceDatabase:
             log.warning("%s: faces are %.3g units across; rmm_torch expects millimetres (a face is about "
                         "150-300 mm across). Constants such as the 5 mm truncation assume mm.", self.source, extent)
 
-    # ------------------------------------------------------------------ readers / writers (rmm_torch.io)
-    @classmethod
-    def from_reference_layout(cls, folder, collection="FileCollection.txt", corrupt_collection="CorrFileCollection.txt",
-                              landmarks="LmksAll_Indices.txt", texcoords="TextureCoordinates.txt",
-                              dtype: str = "float64", threads: Optional[int] = None) -> "FaceDatabase":
-        """Read the original tool's folder layout (see :mod:`rmm_torch.io.reference_layout`);
-        shapes in ``dtype``, meshes read by ``threads`` parallel threads."""
-        from .io.reference_layout import load_reference_layout
-
-        return load_reference_layout(folder, collection, corrupt_collection, landmarks, texcoords,
-                                     dtype=dtype, threads=threads)
-
-    @classmethod
-    def from_manifest(cls, path, landmark_indices=None, texcoords=None) -> "FaceDatabase":
-        """Read a CSV manifest (see :mod:`rmm_torch.io.manifest`)."""
-        from .io.manifest import load_manifest
-
-        return load_manifest(path, landmark_indices, texcoords)
-
-    @classmethod
-    def from_npz(cls, path) -> "FaceDatabase":
-        """Load a database saved with :meth:`save_npz`."""
-        from .io.manifest import load_npz
-
-        return load_npz(path)
-
-    def save_npz(self, path) -> None:
-        """Save the whole database (shapes, masks, scans, names) as ``.npz``."""
-        from .io.manifest import save_npz
-
-        save_npz(self, path)
-
     # ------------------------------------------------------------------ conversions
     def to(self, dtype=torch.float64) -> "FaceDatabase":
         """The database with its shapes in ``dtype`` (float64 or float32; itself when it already is)."""
@@ -317,7 +286,6 @@ class FaceDatabase:
         shapes[~registered] = float("nan")
         return replace(self, shapes=shapes, registered=registered, scans=dict(self.scans),
                        source=source or self.source)
-
 
     def relabelled(self, permutation: torch.Tensor) -> "FaceDatabase":
         """The database with identity i's expressions reordered: slot (i, e) of the result is input

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from .model import sorted_eigh, streamed_mode_covariances
+from .streaming import tensor_gram
 
 
 def vertex_distances(estimate: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -82,7 +83,8 @@ def correspondence_errors(estimate: torch.Tensor, inputs: torch.Tensor, truth: t
     surface (:func:`surface_distance`).
     """
     from .database import Scan
-    from .scans import PreparedScan, Similarity, fit_similarity, icp
+    from .geometry import Similarity, fit_similarity
+    from .scans.alignment import PreparedScan, icp
 
     out = {"before": [], "after": [], "moved": []}
     if faces is not None:
@@ -121,14 +123,6 @@ def components_for(curve: Sequence[float], share: float = 0.9) -> int:
     return len(curve)
 
 
-def _centred_gram(shapes: torch.Tensor) -> torch.Tensor:
-    """Centred Gram matrix [N, N] float64 of a complete tensor [d2, d3, n, 3], streamed."""
-    from .completion import centred_gram
-
-    d2, d3 = shapes.shape[:2]
-    return centred_gram(shapes.reshape(d2 * d3, -1), torch.arange(d2 * d3))[1]
-
-
 def _mode_basis(K4: torch.Tensor, mode: int, keep_i: torch.Tensor, keep_e: torch.Tensor):
     """Eigenvectors of the mode covariance of the sub-tensor (keep_i x keep_e) from its Gram."""
     sub = K4[keep_i][:, keep_e][:, :, keep_i][:, :, :, keep_e]
@@ -151,7 +145,7 @@ def generalization_curve(shapes: torch.Tensor, mode: str = "identity", component
     the centred Gram matrix, so no geometry per fold is built.
     """
     d2, d3, n, _ = shapes.shape
-    G = _centred_gram(shapes)
+    G = tensor_gram(shapes)
     d_mode, d_other = (d2, d3) if mode == "identity" else (d3, d2)
     ks = list(components) if components is not None else list(range(1, d_mode))
     kmax = max(ks)
@@ -202,7 +196,7 @@ def specificity_curve(shapes: torch.Tensor, mode: str = "identity", components: 
     averaged over samples. Distances are exact and computed in coefficient space.
     """
     d2, d3, n, _ = shapes.shape
-    G = _centred_gram(shapes)
+    G = tensor_gram(shapes)
     K4 = G.view(d2, d3, d2, d3)
     full2, full3 = torch.ones(d2, dtype=torch.bool), torch.ones(d3, dtype=torch.bool)
     _, U2 = _mode_basis(K4, 2, full2, full3)

@@ -6,6 +6,7 @@ plain iterable when bars are off.
 """
 from __future__ import annotations
 
+import logging
 from typing import Iterable, Optional, TypeVar
 
 T = TypeVar("T")
@@ -36,3 +37,13 @@ def bar(iterable: Iterable[T], total: Optional[int] = None, desc: str = "", unit
     from tqdm.auto import tqdm
 
     return tqdm(iterable, total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True)
+
+
+#: seconds above which a timed step is logged at INFO rather than DEBUG
+LONG_SECONDS = 5.0
+
+
+def log_timing(logger: logging.Logger, message: str, *args) -> None:
+    """Log a step's time (its last argument, seconds) at INFO when it took more than LONG_SECONDS,
+    else at DEBUG."""
+    logger.log(logging.INFO if args[-1] > LONG_SECONDS else logging.DEBUG, message, *args)

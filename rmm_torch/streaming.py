@@ -63,6 +63,14 @@ def centred_gram(flat: torch.Tensor, rows: torch.Tensor, offset: Optional[torch.
     return mean, gram
 
 
+def tensor_gram(data: torch.Tensor) -> torch.Tensor:
+    """G [N, N] float64 of every slot of a complete tensor [d2, d3, ...] (slot k = i * d3 + e), centred
+    by the mean over all N = d2 d3 shapes: :func:`centred_gram` of all rows (float32 data too: the
+    log-determinants that relabelling compares need the float64 Gram matrix)."""
+    d2, d3 = data.shape[:2]
+    return centred_gram(data.reshape(d2 * d3, -1), torch.arange(d2 * d3, device=data.device))[1]
+
+
 def centred_matvec(flat: torch.Tensor, offset: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
     """[R] float64: (``flat`` [R, d1] - ``offset`` [d1]) @ ``vector`` [d1] (float64), no centred
     copy of ``flat``. float64 data: one mat-vec and <offset, vector> taken off; float32 data:

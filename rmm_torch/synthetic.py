@@ -5,20 +5,25 @@
 * :func:`load_sfm`: the Surrey Face Model (``sfm_face_3448.npz``, path given by the user).
 * :func:`make_database`: draws d2 identities x d3 expressions from either model, with
   identity-dependent expressions, then removes / corrupts / permutes slots at given rates.
-* :func:`simulate_scan`: a corrupt scan of a known shape (resampled, occluded, noisy, misaligned).
+* :func:`simulate_scan`: a corrupt scan of a known shape (resampled, occluded, noisy, misaligned);
+  :func:`with_simulated_scan`: a registered slot turned into a corrupt one with such a scan.
+* :func:`simulate_drift`: registered shapes whose vertices slid over their surface (:func:`drift_field`).
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Optional, Tuple
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from .database import LANDMARK_NAMES, FaceDatabase, Scan
 from .errors import DataError
+from .geometry import Similarity, boundary_loops
 
 
 @dataclass
@@ -321,14 +326,36 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
                              torch.from_numpy(drifted))
 
 
+def drift_field(texcoords: np.ndarray, rng: np.random.Generator, amplitude: float, fixed: np.ndarray,
+                bumps: int = 6, width: float = 0.15, falloff: float = 0.08) -> np.ndarray:
+    """A smooth random 2D displacement field [n, 2] in texture units: ``bumps`` Gaussian bumps of
+    random direction and width ``width``, scaled so the largest displacement is ``amplitude``, and
+    faded to zero within ``falloff`` (texture units) of the ``fixed`` vertices (bool [n], e.g. the
+    mesh boundary), so drifted vertices stay inside the surface."""
+    p = texcoords
+    lo, hi = p.min(0), p.max(0)
+    field = np.zeros_like(p)
+    for _ in range(bumps):
+        c = lo + rng.random(2) * (hi - lo)
+        angle = rng.random() * 2 * math.pi
+        g = np.exp(-((p - c) ** 2).sum(1) / (2 * width ** 2))
+        field += g[:, None] * np.array([math.cos(angle), math.sin(angle)]) * rng.uniform(0.5, 1.0)
+    if fixed.any():
+        dist = cKDTree(p[fixed]).query(p)[0]
+        x = np.clip(dist / falloff, 0, 1)
+        field *= (x * x * (3 - 2 * x))[:, None]
+    peak = np.linalg.norm(field, axis=1).max()
+    return field * (amplitude / peak if peak > 0 else 0.0)
+
+
 def simulate_drift(shapes: np.ndarray, texcoords: np.ndarray, faces: np.ndarray, rng: np.random.Generator,
                    drift_mm: float = 3.0) -> np.ndarray:
     """Shapes [S, n, 3] whose vertices slid over their own surface: vertex k moves to
     Phi(p_k + delta_k), Phi the shape's thin-plate spline over the texture coordinates p and delta a
-    smooth random field (:func:`rmm_torch.correspondence.drift_field`) scaled so the largest
+    smooth random field (:func:`drift_field`) scaled so the largest
     3D displacement is about ``drift_mm``, zero at the mesh boundaries. Same surface, wrong
     correspondence."""
-    from .correspondence import SplineBasis, boundary_loops, drift_field, mm_per_texture_unit
+    from .correspondence.spline import SplineBasis, mm_per_texture_unit
 
     p = torch.from_numpy(np.asarray(texcoords, dtype=np.float64))
     basis = SplineBasis(p)
@@ -367,10 +394,8 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
     occluded. Returns (Scan, valid [n] bool: template vertices not occluded and within
     max(2 mm, median template edge) of clean scan data, where the scan can be trusted); with
     ``return_motion`` also the rigid motion applied, shape frame -> scan frame, as a
-    :class:`rmm_torch.scans.Similarity` (what a scan fit's pose should find).
+    :class:`rmm_torch.geometry.Similarity` (what a scan fit's pose should find).
     """
-    from scipy.spatial import cKDTree
-
     v = np.asarray(shape, np.float64)
     f = np.asarray(faces, np.int64)
     tri = v[f]
@@ -420,8 +445,6 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
     valid = (~inside(v)) & (d < max(2.0, float(np.median(edges))))
     scan = Scan(torch.from_numpy(move(out)), None, torch.from_numpy(landmarks), name)
     if return_motion:
-        from .scans import Similarity
-
         motion = Similarity(1.0, torch.from_numpy(R), torch.from_numpy(centre_v - R @ centre_v + t))
         return scan, valid, motion
     return scan, valid

@@ -27,18 +27,21 @@ from typing import Dict, List, Optional, Tuple
 import torch
 
 from . import checkpoint, progress
-from .completion import Estimator, ValidationReport
+from .completion.estimators import Estimator
+from .completion.stage import initial_estimate
+from .completion.validation import ValidationReport
+from .correspondence.stage import CorrespondenceReport, register_to_predictions
+from .data_tensor import DataTensor
 from .config import RMMConfig, RuntimeSettings, auto_threads
 from .database import FaceDatabase, to_input_order
 from .logger import RunLogger
 from .model import MultilinearModel
-from .relabel import PassReport
-from .scans import Similarity
-from .stages.correspondence import CorrespondenceReport, register_to_predictions
-from .stages.initial import initial_estimate
-from .stages.relabelling import relabel
-from .stages.scans import ScanState, choose_fit_method, fit_scans, prepare_scans
-from .stages.shapewise import DataTensor, ShapeWisePass
+from .relabel.passes import PassReport
+from .geometry import Similarity
+from .relabel.stage import relabel
+from .scans.choice import choose_fit_method
+from .scans.stage import ScanState, fit_scans, prepare_scans
+from .shapewise import ShapeWisePass
 
 log = logging.getLogger(__name__)
 

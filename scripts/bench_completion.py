@@ -29,7 +29,8 @@ from pathlib import Path
 
 import torch
 
-from rmm_torch import RMMConfig, RMMTrainer, baselines
+from rmm_torch import RMMConfig, RMMTrainer
+from rmm_torch.completion import baselines
 from rmm_torch.metrics import completion_errors
 from rmm_torch.synthetic import load_sfm, make_database
 

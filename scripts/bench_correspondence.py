@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rmm_torch.io import load_database
 from rmm_torch import RMMConfig, RMMTrainer
 from rmm_torch.correspondence import LocalSpline, SplineBasis
 from rmm_torch.metrics import compactness_curve, components_for, correspondence_errors, generalization_curve, surface_distance
@@ -140,9 +141,9 @@ def prediction_bound(source, d2: int, d3: int, drifted: float, drift_mm: float, 
     """``--bound`` (module docstring): the drifted shapes' mean errors (mm) before, slid onto their
     prediction (from all others / from the undrifted only) and blended at best."""
     from rmm_torch.completion import SelfValidator
-    from rmm_torch.scans import vertex_normals
-    from rmm_torch.stages.correspondence import predict_slot
-    from rmm_torch.stages.initial import EstimateSettings
+    from rmm_torch.geometry import vertex_normals
+    from rmm_torch.correspondence import predict_slot
+    from rmm_torch.completion.stage import EstimateSettings
 
     syn = drifted_database(source, d2, d3, drifted, drift_mm, variant, seed)
     db = syn.database
@@ -173,10 +174,9 @@ def run_example(folder: str, drifted: float, drift_mm: float, seed: int, overrid
     """Real faces: the original tool's example with ``drifted`` of its registered shapes slid by a
     simulated drift (their input is the truth), corrected by the default criterion; and one outer
     iteration of each criterion on the example as it is, timed."""
-    from rmm_torch import FaceDatabase
     from rmm_torch.synthetic import simulate_drift
 
-    db = FaceDatabase.from_reference_layout(folder)
+    db = load_database(folder)
     slots = db.registered.nonzero().tolist()
     rng = np.random.default_rng(seed)
     chosen = [slots[k] for k in rng.choice(len(slots), size=max(1, round(drifted * len(slots))), replace=False)]

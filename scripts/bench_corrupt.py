@@ -36,7 +36,9 @@ from pathlib import Path
 
 import torch
 
-from rmm_torch import RMMConfig, RMMTrainer, baselines
+from rmm_torch import RMMConfig, RMMTrainer
+from rmm_torch.completion import baselines
+from rmm_torch.scans.baseline import halrtc_mm
 from rmm_torch.metrics import valid_region_mask, vertex_distances
 from rmm_torch.synthetic import load_sfm, make_database
 
@@ -68,7 +70,7 @@ def run(name, db, seed, iterations):
     elif name == "ignored":
         shapes = RMMTrainer(RMMConfig(use_scans=False, seed=seed)).fit(db).shapes
     elif name == "halrtc_mm":
-        shapes = baselines.halrtc_mm(db)
+        shapes = halrtc_mm(db)
     elif name == "default":
         shapes = RMMTrainer(RMMConfig(seed=seed, outer_iterations=iterations)).fit(db).shapes
     elif name == "subspace":

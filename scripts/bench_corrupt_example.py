@@ -46,8 +46,10 @@ import logging
 import numpy as np
 import torch
 
-from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer, baselines
-from rmm_torch.scans import vertex_normals
+from rmm_torch.io import load_database
+from rmm_torch import RMMConfig, RMMTrainer
+from rmm_torch.scans.baseline import halrtc_mm
+from rmm_torch.geometry import vertex_normals
 from rmm_torch.synthetic import with_simulated_scan
 
 from bench_corrupt import override_config
@@ -61,7 +63,7 @@ def oracle(name, completion, i, e, truth, normals, valid):
     ``completion``, the trial database's result with the scan ignored."""
     from bench_fitting import oracle_point_to_plane
     from rmm_torch.fitting import fit_registered
-    from rmm_torch.scans import fit_similarity
+    from rmm_torch.geometry import fit_similarity
 
     if name == "oracle_placement":
         estimate = completion.shapes[i, e].to(truth.dtype)
@@ -82,7 +84,7 @@ def reconstruct(name, db, i, e, iterations):
     if overridden is not None:
         return RMMTrainer(overridden).fit(db).shapes[i, e]
     if name == "halrtc_mm":
-        return baselines.halrtc_mm(db)[i, e]
+        return halrtc_mm(db)[i, e]
     if name == "fit_scan":
         from rmm_torch.fitting import fit_scan
 
@@ -118,7 +120,7 @@ def main():
     ap.add_argument("--whole-face", action="store_true", help="also the median error over all vertices")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
-    db = FaceDatabase.from_reference_layout(args.root)
+    db = load_database(args.root)
     methods = args.methods.split(",")
     rng = np.random.default_rng(args.seed)
     rows, wholes = [], []

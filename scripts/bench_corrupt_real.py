@@ -19,8 +19,9 @@ import sys
 import numpy as np
 import torch
 
-from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer
-from rmm_torch.scans import vertex_normals
+from rmm_torch.io import load_database
+from rmm_torch import RMMConfig, RMMTrainer
+from rmm_torch.geometry import vertex_normals
 
 CONFIGS = {
     "ignored": dict(use_scans=False),
@@ -67,7 +68,7 @@ def main():
     ap.add_argument("--methods", default=",".join(CONFIGS))
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
-    db = FaceDatabase.from_reference_layout(args.root)
+    db = load_database(args.root)
     (slot, scan), = db.scans.items()
     completion = RMMTrainer(RMMConfig(use_scans=False)).fit(db).shapes[slot]
     ids = monotone_map(scan.vertices.numpy(), completion.numpy())

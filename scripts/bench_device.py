@@ -15,7 +15,8 @@ import time
 
 import torch
 
-from rmm_torch import RMMConfig, RMMTrainer, baselines
+from rmm_torch import RMMConfig, RMMTrainer
+from rmm_torch.completion import baselines
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
 from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
 

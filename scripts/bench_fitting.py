@@ -34,9 +34,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rmm_torch import FaceDatabase, MultilinearModel, RMMConfig, RMMTrainer
+from rmm_torch.io import load_database
+from rmm_torch import MultilinearModel, RMMConfig, RMMTrainer
 from rmm_torch.fitting import fit_registered, fit_scan, fit_scan_nearest
-from rmm_torch.scans import vertex_normals
+from rmm_torch.geometry import vertex_normals
 from rmm_torch.synthetic import draw_tensor, load_sfm, simulate_scan
 
 
@@ -132,7 +133,7 @@ def example(args) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_corrupt_real import monotone_map
 
-    db = FaceDatabase.from_reference_layout(args.example)
+    db = load_database(args.example)
     (slot, scan), = db.scans.items()
     ignored = RMMTrainer(RMMConfig(use_scans=False)).fit(db)
     ids = monotone_map(scan.vertices.numpy(), ignored.shapes[slot].numpy())

@@ -31,7 +31,9 @@ from rmm_torch import RMMConfig, RMMTrainer
 from rmm_torch.energies import compactness
 from rmm_torch.metrics import completion_errors, components_for, compactness_curve, generalization_curve, \
     specificity_curve
-from rmm_torch.relabel import IdentityEnergy, centred_gram, restored_fraction
+from rmm_torch.relabel import IdentityEnergy
+from rmm_torch.streaming import tensor_gram as centred_gram
+from rmm_torch.metrics import restored_fraction
 from rmm_torch.synthetic import load_sfm, make_database
 
 

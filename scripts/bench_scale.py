@@ -53,7 +53,7 @@ import torch
 from rmm_torch import FaceDatabase
 from rmm_torch.completion import SelfValidator, complete, validation_identities
 from rmm_torch.model import MultilinearModel
-from rmm_torch.stages.initial import EstimateSettings
+from rmm_torch.completion.stage import EstimateSettings
 from rmm_torch.synthetic import removable_mask, builtin_face_model, draw_tensor
 
 PAGE = os.sysconf("SC_PAGE_SIZE")

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from rmm_torch.io import load_database
 from rmm_torch import DataError, FaceDatabase, Scan
 from rmm_torch.io import read_mesh, write_reference_layout
 from rmm_torch.synthetic import make_database
@@ -146,7 +147,7 @@ def test_broken_layout_gets_named_error(layout, breaker):
     root, db = layout
     culprit = breaker(root, db)
     with pytest.raises(DataError) as err:
-        FaceDatabase.from_reference_layout(root)
+        load_database(root)
     assert culprit in str(err.value)
 
 

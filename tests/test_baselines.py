@@ -1,6 +1,7 @@
 import torch
 
-from rmm_torch import FaceDatabase, baselines
+from rmm_torch import FaceDatabase
+from rmm_torch.completion import baselines
 from rmm_torch.metrics import completion_errors
 from rmm_torch.synthetic import make_database
 
@@ -61,7 +62,7 @@ def _dense_interaction_weights(registered, gram, ranks, max_outer=20, tol=1e-7):
     """Deliberately dense reference of the EM (N x N kron matrices), as the code first had it."""
     import math
 
-    from rmm_torch.baselines import additive_weights
+    from rmm_torch.completion.baselines import additive_weights
     from rmm_torch.model import sorted_eigh
 
     d2, d3 = registered.shape
@@ -108,7 +109,7 @@ def test_low_rank_gram_em_agrees_with_the_whole_gram_matrix(monkeypatch):
     gives the whole matrix's weights where the Gram matrix has that rank; with a third of the
     eigenpairs and a full-rank noise tail (0.2 mm per coordinate) left out, a completion as accurate
     (within 1%) and close to the whole matrix's (less than 10% of its error apart on average)."""
-    import rmm_torch.completion as completion
+    import rmm_torch.completion.interaction as completion
     from rmm_torch.completion import (apply_weights, gram_factor, interaction_unknown_weights, registered_gram,
                                       registered_rows)
     from rmm_torch.metrics import completion_errors

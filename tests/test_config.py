@@ -11,7 +11,7 @@ from rmm_torch import RMMConfig, RMMTrainer, RunLogger
 from rmm_torch.cli.train import CONF_DIR, settings_of
 from rmm_torch.data import DataSettings
 from rmm_torch.errors import DataError
-from rmm_torch.stages.shapewise import ShapeWiseSettings
+from rmm_torch.shapewise import ShapeWiseSettings
 from rmm_torch.synthetic import make_database
 
 
@@ -131,7 +131,7 @@ def test_mistyped_python_settings_are_refused_naming_them(settings, message):
 def test_mistyped_settings_objects_are_refused_naming_them():
     """The same for a settings object given as such (its fields, nested ones too)."""
     from rmm_torch.optim import LBFGSSettings
-    from rmm_torch.stages.scans import ScanSettings
+    from rmm_torch.scans.stage import ScanSettings
 
     with pytest.raises(TypeError, match=r"scans\.surface must be true or false"):
         RMMConfig(scans=ScanSettings(surface="yes"))

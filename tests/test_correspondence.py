@@ -8,9 +8,9 @@ import torch
 
 from rmm_torch import DataError, RMMConfig, RMMTrainer
 from rmm_torch.correspondence import (CorrespondenceProblem, CorrespondenceSettings, LocalSpline, RegisteredShape,
-                                      Reparametrisation, SplineBasis, boundary_loops, interior_basis,
-                                      optimise_correspondence,
+                                      Reparametrisation, SplineBasis, interior_basis, optimise_correspondence,
                                       register_to_prediction, tangential_disagreement)
+from rmm_torch.geometry import boundary_loops
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
 from rmm_torch.metrics import correspondence_errors
 from rmm_torch.synthetic import builtin_face_model, make_database
@@ -212,8 +212,8 @@ def test_default_criterion_moves_nothing_without_drift_or_when_moves_are_too_lon
     """Undrifted shapes disagree with their predictions only by the predictions' error: nothing
     moves. A drifted shape whose registration would move it farther than max_move x its gap is
     left as it is and named."""
-    from rmm_torch.stages.correspondence import register_to_predictions
-    from rmm_torch.stages.initial import EstimateSettings
+    from rmm_torch.correspondence.stage import register_to_predictions
+    from rmm_torch.completion.stage import EstimateSettings
 
     syn = make_database(builtin_face_model(), 10, 5, seed=3)
     with caplog.at_level(logging.INFO):
@@ -318,7 +318,7 @@ def test_prediction_error_per_expression():
     to ~3 mm, expression 2 has too few shapes and takes the database's error. A shape of expression
     1 at 5 mm is within twice its expression's error, though above twice the database's."""
     from rmm_torch.correspondence import CorrespondenceSettings
-    from rmm_torch.stages.correspondence import expression_errors, prediction_error
+    from rmm_torch.correspondence import expression_errors, prediction_error
 
     rng = np.random.default_rng(0)
     disagreement = {(i, 0): float(v) for i, v in enumerate(rng.uniform(0.9, 1.1, 8))}
@@ -345,7 +345,7 @@ def test_predictions_without_the_suspects_are_not_pulled_by_their_drift():
     other drifted shape hidden, a drifted shape's prediction is the truth (the data are exactly
     low-rank), so both come back closer than when each is registered to a prediction the other pulls."""
     from rmm_torch.completion import Estimator, SelfValidator
-    from rmm_torch.stages.correspondence import predict_slot
+    from rmm_torch.correspondence import predict_slot
     from rmm_torch.synthetic import simulate_drift
 
     db, truth = _low_rank_drifted(4.0)
@@ -370,7 +370,7 @@ def test_blend_share_is_the_least_error_combination_of_input_and_prediction():
     disagreement is d = sqrt(a^2 + P^2). Sliding the share 1 - P^2 / d^2 of the way minimises the
     expected error of the result (checked on random fields over a grid of shares); no drift, no
     move; a large drift, nearly all the way."""
-    from rmm_torch.stages.correspondence import blend_share
+    from rmm_torch.correspondence import blend_share
 
     gen = torch.Generator().manual_seed(0)
     a, P = 4.0, 3.0

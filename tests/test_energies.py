@@ -1,8 +1,8 @@
 import numpy as np
 import torch
 
-from rmm_torch.energies import (GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness,
-                                mesh_boundary_vertices, smoothness)
+from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator, compactness, smoothness
+from rmm_torch.geometry import mesh_boundary_vertices
 from rmm_torch.synthetic import builtin_face_model
 
 

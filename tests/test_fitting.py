@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from rmm_torch.io import load_database
 from rmm_torch import DataError, MultilinearModel, Scan
 from rmm_torch.fitting import fit_registered, fit_scan, fit_scan_nearest, retarget, transfer_expression
-from rmm_torch.scans import Similarity
+from rmm_torch.geometry import Similarity
 from rmm_torch.synthetic import _random_rotation, builtin_face_model, draw_tensor, simulate_scan
 
 from conftest import EXAMPLE, needs_example
@@ -272,9 +273,9 @@ def test_rmm_fit_bad_input_is_one_line_and_exit_2(tmp_path, faces_and_model):
 @needs_example
 def test_rmm_fit_on_the_real_example_scan(tmp_path):
     """The example's corrupt scan, fitted with a model learned from the example (scan ignored)."""
-    from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer
+    from rmm_torch import RMMConfig, RMMTrainer
 
-    db = FaceDatabase.from_reference_layout(EXAMPLE)
+    db = load_database(EXAMPLE)
     RMMTrainer(RMMConfig(use_scans=False)).fit(db).model.save(tmp_path / "model.npz")
     r = _rmm_fit(tmp_path / "model.npz", EXAMPLE / "Id_4_Exp2_Corr.off", "--landmarks", EXAMPLE / "Id_4_Exp2_Corr.tlmk",
                  "--out", tmp_path / "fit", cwd=tmp_path)

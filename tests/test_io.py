@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from rmm_torch import FaceDatabase
+from rmm_torch.io import load_database, save_npz
 from rmm_torch.io import atomic_directory, write_reference_layout
 
 from conftest import EXAMPLE, needs_example
@@ -10,7 +10,7 @@ from conftest import EXAMPLE, needs_example
 
 @needs_example
 def test_reference_example_reads_exactly():
-    db = FaceDatabase.from_reference_layout(EXAMPLE)
+    db = load_database(EXAMPLE)
     assert tuple(db.shapes.shape) == (4, 3, 5996, 3)
     unregistered = {db.names[i][e] for i, e in (~db.registered).nonzero().tolist()}
     assert unregistered == {"Id_1_Exp2.off", "Id_2_Exp3.off", "Id_4_Exp2.off"}
@@ -37,7 +37,7 @@ def _layout(tmp_path, small_db, crlf=False):
 def test_layout_round_trip_with_crlf_and_missing(tmp_path, small_db):
     root = _layout(tmp_path, small_db, crlf=True)
     (root / small_db.database.names[1][2]).unlink()
-    db = FaceDatabase.from_reference_layout(root)
+    db = load_database(root)
     assert not db.registered[1, 2] and int(db.registered.sum()) == 23
     assert torch.allclose(db.shapes[db.registered], small_db.truth[db.registered], atol=1e-6)
 
@@ -46,8 +46,8 @@ def test_layout_reads_in_parallel_into_float32_and_names_the_first_bad_file(tmp_
     from rmm_torch.errors import DataError
 
     root = _layout(tmp_path, small_db)
-    serial = FaceDatabase.from_reference_layout(root, threads=1)
-    parallel = FaceDatabase.from_reference_layout(root, threads=4, dtype="float32")
+    serial = load_database(root, threads=1)
+    parallel = load_database(root, threads=4, dtype="float32")
     assert parallel.shapes.dtype == torch.float32 and torch.equal(parallel.registered, serial.registered)
     assert torch.equal(parallel.shapes, serial.shapes.float())
     names = small_db.database.names
@@ -55,9 +55,9 @@ def test_layout_reads_in_parallel_into_float32_and_names_the_first_bad_file(tmp_
         text = (root / names[i][e]).read_text().splitlines()
         (root / names[i][e]).write_text("\n".join(text[:-3]) + "\n")
     with pytest.raises(DataError, match=names[3][1]):
-        FaceDatabase.from_reference_layout(root, threads=4)
+        load_database(root, threads=4)
     with pytest.raises(ValueError, match="float32"):
-        FaceDatabase.from_reference_layout(root, dtype="float16")
+        load_database(root, dtype="float16")
 
 
 def test_atomic_directory_leaves_nothing_on_error(tmp_path):
@@ -100,9 +100,9 @@ def test_manifest_and_npz_round_trip(tmp_path, small_db):
                 write_mesh(tmp_path / f"s{i}_{e}.obj", db.shapes[i, e].numpy(), db.faces.numpy())
                 rows.append(f"p{i},x{e},s{i}_{e}.obj,,")
     (tmp_path / "m.csv").write_text("\n".join(rows) + "\n")
-    got = FaceDatabase.from_manifest(tmp_path / "m.csv")
+    got = load_database(tmp_path / "m.csv")
     assert torch.equal(got.registered, db.registered)
     assert torch.allclose(got.shapes[got.registered], db.shapes[db.registered])
-    got.save_npz(tmp_path / "db.npz")
-    again = FaceDatabase.from_npz(tmp_path / "db.npz")
+    save_npz(got, tmp_path / "db.npz")
+    again = load_database(tmp_path / "db.npz")
     assert torch.equal(again.shapes[again.registered], got.shapes[got.registered]) and again.names == got.names

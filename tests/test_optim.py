@@ -4,10 +4,10 @@ import pytest
 import torch
 
 from rmm_torch import RMMConfig, RMMTrainer
-from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator, \
-    compactness
+from rmm_torch.energies import (GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator,
+                                compactness)
 from rmm_torch.optim import FunctionTerm, LBFGSSettings, Objective, lbfgs_minimise
-from rmm_torch.stages.shapewise import DataTensor
+from rmm_torch.data_tensor import DataTensor
 from rmm_torch.synthetic import builtin_face_model, make_database
 
 
@@ -70,7 +70,7 @@ def test_data_tensor_parameters_are_the_tensor():
     is differentiable in the parameters; a dtype change keeps the parameters views."""
     syn = make_database(None, 5, 4, missing_rate=0.2, seed=1)
     db = syn.database
-    from rmm_torch.baselines import additive
+    from rmm_torch.completion.baselines import additive
 
     data = DataTensor(additive(db).reshape(5, 4, -1), db.registered, db.corrupt)
     assert len(list(data.parameters())) == int((~db.registered).sum())

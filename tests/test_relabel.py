@@ -4,10 +4,11 @@ import torch
 
 from rmm_torch import FaceDatabase, RMMConfig, RMMTrainer
 from rmm_torch.energies import compactness
-from rmm_torch.relabel import (ConsistentIdentityEnergy, IdentityEnergy, RelabelSettings, centred_gram, group_moves,
-                               labelled_compactness, relabel_pass,
-                               restored_fraction, virtual_shapes)
-from rmm_torch.scans import Scan
+from rmm_torch.relabel import (ConsistentIdentityEnergy, IdentityEnergy, RelabelSettings, group_moves,
+                               labelled_compactness, relabel_pass, virtual_shapes)
+from rmm_torch.streaming import tensor_gram as centred_gram
+from rmm_torch.metrics import restored_fraction
+from rmm_torch.database import Scan
 from rmm_torch.synthetic import make_database
 
 from conftest import SFM, needs_sfm
@@ -349,8 +350,8 @@ def test_relabel_stage_works_on_the_estimate_in_place_and_leaves_it_as_it_was():
     with the same values (stand-ins, not fits, at the corrupt slots); with a change it becomes the
     new labelling's estimate, and the input database is untouched."""
     from rmm_torch.logger import RunLogger
-    from rmm_torch.stages.initial import EstimateSettings, initial_estimate
-    from rmm_torch.stages.relabelling import relabel
+    from rmm_torch.completion.stage import EstimateSettings, initial_estimate
+    from rmm_torch.relabel.stage import relabel
 
     syn = make_database(None, 10, 5, corrupt_rate=0.06, seed=3)
     db = syn.database

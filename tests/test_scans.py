@@ -6,10 +6,13 @@ import pytest
 import torch
 
 import rmm_torch
-from rmm_torch import DataError, RMMConfig, RMMTrainer, Scan, baselines
+from rmm_torch import DataError, RMMConfig, RMMTrainer, Scan
+from rmm_torch.completion import baselines
+from rmm_torch.scans.baseline import halrtc_mm
 from rmm_torch.metrics import valid_region_errors
-from rmm_torch.scans import (DataTerm, PreparedScan, Similarity, fit_similarity, icp, landmark_alignment,
-                             point_to_plane_energy)
+from rmm_torch.energies import DataTerm, point_to_plane_energy
+from rmm_torch.scans import PreparedScan, icp, landmark_alignment
+from rmm_torch.geometry import Similarity, fit_similarity
 from rmm_torch.synthetic import _random_rotation, builtin_face_model, make_database, simulate_scan
 
 from conftest import SFM, needs_sfm
@@ -151,7 +154,7 @@ def test_halrtc_mm_fits_the_scans_surface_and_keeps_the_rest():
     syn = make_database(None, 8, 4, corrupt_rate=0.1, seed=6, missing_rate=0.05)
     db = syn.database
     plain = baselines.halrtc(db)
-    fitted = baselines.halrtc_mm(db)
+    fitted = halrtc_mm(db)
     assert torch.equal(fitted[db.registered], db.shapes[db.registered])
     missing = ~db.registered & ~db.corrupt
     assert missing.any() and torch.equal(fitted[missing], plain[missing])
@@ -164,7 +167,7 @@ def test_halrtc_mm_fits_the_scans_surface_and_keeps_the_rest():
         assert np.median(d_fit) < 0.95 * np.median(d_plain)
     no_landmarks = dataclasses.replace(db, landmark_indices=None)
     with pytest.raises(DataError, match="landmark indices"):
-        baselines.halrtc_mm(no_landmarks)
+        halrtc_mm(no_landmarks)
 
 
 def test_scan_without_overlap_warns_and_falls_back(caplog):
@@ -191,7 +194,7 @@ def test_rigid_scan_alignment_keeps_unit_scale():
 
 
 def test_residual_subspace_finds_a_planted_interaction_direction():
-    from rmm_torch.completion import residual_subspace
+    from rmm_torch.scans import residual_subspace
     from rmm_torch.database import FaceDatabase
 
     g = torch.Generator().manual_seed(4)
@@ -283,7 +286,8 @@ def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(cap
 
 
 def test_surface_fit_brings_a_smooth_normal_offset_onto_the_scan_and_keeps_the_correspondence():
-    from rmm_torch.scans import fit_surface, smooth_basis, vertex_normals
+    from rmm_torch.scans import fit_surface, smooth_basis
+    from rmm_torch.geometry import vertex_normals
 
     src = builtin_face_model()
     base = torch.from_numpy(src.mean)
@@ -349,7 +353,8 @@ def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces
     model fit is 10x worse there: README); the run then equals one with that method named, the
     probes are spread over distinct identities, the choice is seeded, and the database's own
     corrupt scans are never read by it."""
-    from rmm_torch.stages.scans import ScanSettings, choose_fit_method
+    from rmm_torch.scans.stage import ScanSettings
+    from rmm_torch.scans.choice import choose_fit_method
 
     syn = make_database(None, 10, 5, corrupt_rate=0.1, seed=2, performance_noise=0.25)
     db = syn.database

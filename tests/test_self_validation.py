@@ -57,7 +57,7 @@ def test_unknown_scores_are_refused():
         SelfValidator(db, score="median")
     with pytest.raises(ValueError, match="score must be one of"):
         SelfValidator(db).choose(score="mean")
-    from rmm_torch.stages.initial import EstimateSettings
+    from rmm_torch.completion.stage import EstimateSettings
     with pytest.raises(ValueError, match="estimate.validation_score"):
         EstimateSettings(validation_score="best").validate("auto")
 
@@ -66,7 +66,7 @@ def test_relabelling_starts_from_the_rms_choice_and_the_result_uses_the_typical_
     """With relabelling, the estimate it starts from is chosen by the RMS error; with no label
     changed, the result's estimator is the typical error's choice on the same validation (no second
     one); without relabelling, the typical error's choice directly."""
-    import rmm_torch.stages.initial as initial
+    import rmm_torch.completion.stage as initial
 
     syn = make_database(None, 10, 5, missing_rate=0.15, seed=2, performance_noise=0.25)
     db = syn.database

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from rmm_torch import FaceDatabase, streaming
-from rmm_torch.completion import (Estimator, SelfValidator, centred_gram, complete, registered_gram,
-                                  validation_identities)
+from rmm_torch.completion import Estimator, SelfValidator, complete, registered_gram, validation_identities
+from rmm_torch.streaming import centred_gram
 from rmm_torch.model import MultilinearModel, mode_covariances
 from rmm_torch.synthetic import make_database
 

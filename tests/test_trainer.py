@@ -1,6 +1,6 @@
 import torch
 
-from rmm_torch import baselines
+from rmm_torch.completion import baselines
 from rmm_torch.completion import Estimator, SelfValidator, complete
 from rmm_torch.metrics import completion_errors
 from rmm_torch.synthetic import make_database

@@ -141,7 +141,7 @@ def log_meshes(logger, result, db, truth, count: int = 3) -> None:
     import matplotlib
     import numpy as np
 
-    from .. import baselines
+    from ..completion import baselines
 
     estimate = result.in_input_order()
     unknown = (~db.registered).nonzero().tolist()[:count]

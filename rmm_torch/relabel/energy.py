@@ -15,17 +15,8 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ..baselines import additive_design
-
-
-def centred_gram(data: torch.Tensor) -> torch.Tensor:
-    """G [N, N] float64 of the shapes [d2, d3, d1] centred by the mean over all N = d2 d3 (slot
-    i*d3 + e), streamed over coordinates (no centred copy of the data; float32 data too: the
-    log-determinants that relabelling compares need the float64 Gram matrix)."""
-    from ..completion import centred_gram as streamed
-
-    d2, d3, d1 = data.shape
-    return streamed(data.reshape(d2 * d3, d1), torch.arange(d2 * d3, device=data.device))[1]
+from ..completion.baselines import additive_design
+from ..energies.compactness import DELTA, compactness_from_covariances, logdet_spd_numpy
 
 
 def labelled_covariances(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int):
@@ -35,19 +26,10 @@ def labelled_covariances(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: in
     return torch.einsum("aebe->ab", G) / d3, torch.einsum("aiaj->ij", G) / d2
 
 
-def labelled_compactness(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, delta: float = 0.01) -> float:
-    """E_C (paper eq. 4) of labelling ``perm`` from the centred Gram matrix."""
-    D2, D3 = labelled_covariances(gram, perm, d2, d3)
-    eye2 = torch.eye(d2, dtype=D2.dtype, device=D2.device)
-    eye3 = torch.eye(d3, dtype=D3.dtype, device=D3.device)
-    return float(torch.logdet(D2 + delta * eye2) / d2 + torch.logdet(D3 + delta * eye3) / d3)
-
-
-def _logdet(matrix: np.ndarray) -> float:
-    try:
-        return 2.0 * float(np.log(np.diagonal(np.linalg.cholesky(matrix))).sum())
-    except np.linalg.LinAlgError:
-        return float(np.linalg.slogdet(matrix)[1])
+def labelled_compactness(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, delta: float = DELTA) -> float:
+    """E_C (paper eq. 4) of labelling ``perm`` from the centred Gram matrix (the whole database: the
+    reference :class:`IdentityEnergy` is checked against)."""
+    return float(compactness_from_covariances(*labelled_covariances(gram, perm, d2, d3), delta, delta))
 
 
 class IdentityEnergy:
@@ -69,7 +51,7 @@ class IdentityEnergy:
             every input slot, VV [d3, d3] among themselves), centred; needed with ``missing``.
     """
 
-    def __init__(self, G4: np.ndarray, perm: np.ndarray, i: int, delta: float = 0.01,
+    def __init__(self, G4: np.ndarray, perm: np.ndarray, i: int, delta: float = DELTA,
                  missing: Optional[np.ndarray] = None, virtual=None):
         d2, d3 = perm.shape
         self.i, self.d2, self.d3, self.delta = i, d2, d3, delta
@@ -95,7 +77,7 @@ class IdentityEnergy:
         self.H, self.own = H, own
         self.row = D2[i].copy()
         self.K = np.linalg.inv(D2)
-        self.logdet2 = _logdet(D2)
+        self.logdet2 = logdet_spd_numpy(D2)
         self.D2 = D2
 
     def _index(self, sigma: np.ndarray) -> np.ndarray:
@@ -125,8 +107,8 @@ class IdentityEnergy:
             D2 = self.D2.copy()
             D2[self.i, :] += delta
             D2[:, self.i] += delta
-            logdet2 = _logdet(D2)
-        return logdet2 / self.d2 + _logdet(self.D3_rest + self.own[np.ix_(k, k)] / self.d2) / self.d3
+            logdet2 = logdet_spd_numpy(D2)
+        return logdet2 / self.d2 + logdet_spd_numpy(self.D3_rest + self.own[np.ix_(k, k)] / self.d2) / self.d3
 
     def matching_cost_at(self, sigma: np.ndarray) -> np.ndarray:
         """:meth:`matching_cost` for a search starting at ``sigma`` (the stand-ins here do not

@@ -3,14 +3,12 @@ descent, threshold accepting (paper Algorithm 2) and group moves over many ident
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 
 from .energy import IdentityEnergy
-
-if TYPE_CHECKING:
-    from .passes import RelabelSettings
+from .settings import RelabelSettings
 
 
 def assignment_candidates(energy: IdentityEnergy, start: np.ndarray, steps: int = 10):

@@ -14,10 +14,10 @@ from typing import Callable, Dict, List, Optional
 
 import torch
 
-from .. import baselines
-from ..completion import (VALIDATION_SCORES, Estimator, SelfValidator, ValidationReport, complete,
-                          validation_identities)
 from ..database import FaceDatabase
+from . import baselines
+from .estimators import Estimator, complete
+from .validation import VALIDATION_SCORES, SelfValidator, ValidationReport, validation_identities
 
 log = logging.getLogger(__name__)
 

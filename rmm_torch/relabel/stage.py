@@ -12,11 +12,13 @@ from typing import Dict, List, Optional, Tuple
 
 import torch
 
+from ..completion.stage import InitialEstimate
 from ..database import FaceDatabase
 from ..errors import DataError
 from ..logger import RunLogger
-from ..relabel import PassReport, RelabelSettings, centred_gram, relabel_pass
-from .initial import InitialEstimate
+from ..streaming import tensor_gram
+from .passes import PassReport, relabel_pass
+from .settings import RelabelSettings
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +68,7 @@ def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettin
         try:
             for slot, fitted in scanned.items():
                 inputs[slot] = fitted.to(inputs.dtype)
-            gram = centred_gram(inputs.reshape(d2, d3, -1))
+            gram = tensor_gram(inputs)
             rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
                                registered=db.registered | judged, interaction_rank=estimate.interaction_rank,
                                pinned=db.corrupt & ~judged, shapes=inputs.reshape(d2, d3, -1))

@@ -1,18 +1,20 @@
-"""RMM energies as pure tensor functions (float64), and the O(d1 (d2 + d3)) single-shape E_C.
+"""E_C, multilinear compactness (paper eq. 4): (1/d2) ln det(D2 + delta I) + (1/d3) ln det(D3 + delta I)
+of the mode covariances of the centred data tensor.
 
-Conventions: a data tensor is [d2, d3, d1] with d1 = 3n coordinates ordered x1, y1, z1, x2, ...
-(``shapes.reshape(d2, d3, -1)`` of a [d2, d3, n, 3] tensor).
+- :func:`compactness`: of a whole tensor [d2, d3, d1], differentiable (O(d1 N (d2 + d3)));
+- :class:`GramCache`: the inner products of the current shapes, updated shape by shape (O(d1 N));
+- :class:`ShapeCompactness`: E_C as a function of one shape, the others fixed, with its analytic
+  gradient (O(d1 (d2 + d3)) per evaluation, the shape-wise pass's hot path).
 """
 from __future__ import annotations
 
 from typing import Optional, Tuple
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 
-from .model import mode_covariances
-from .streaming import centred_gram, centred_matvec, column_blocks
+from ..model import mode_covariances
+from ..streaming import centred_gram, centred_matvec, column_blocks
 
 DELTA = 0.01  #: delta_2 = delta_3 of paper eq. 4
 
@@ -23,6 +25,15 @@ def logdet_spd(matrix: torch.Tensor) -> torch.Tensor:
     if int(info) == 0:
         return 2.0 * torch.log(torch.diagonal(chol)).sum()
     return torch.linalg.slogdet(matrix)[1]
+
+
+def logdet_spd_numpy(matrix: np.ndarray) -> float:
+    """:func:`logdet_spd` of a numpy matrix (the relabelling's small matrices, where numpy's per-call
+    overhead is several times lower than torch's)."""
+    try:
+        return 2.0 * float(np.log(np.diagonal(np.linalg.cholesky(matrix))).sum())
+    except np.linalg.LinAlgError:
+        return float(np.linalg.slogdet(matrix)[1])
 
 
 def compactness_from_covariances(D2: torch.Tensor, D3: torch.Tensor, delta2: float = DELTA,
@@ -322,127 +333,3 @@ class ShapeCompactness:
         # a fresh tensor: the buffers are reused by the next evaluation
         grad = torch.mv(self._V_extT, g_p.mul_(self._grad_scale))
         return value, grad.view(y.shape).to(y.dtype)
-
-
-# ---------------------------------------------------------------------------------- smoothness
-def boundary_edges(faces) -> np.ndarray:
-    """[m, 2] the mesh-boundary edges (used by exactly one triangle), vertex ids sorted per edge."""
-    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
-    return uniq[counts == 1]
-
-
-def mesh_boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
-    """bool [n]: endpoints of edges used by exactly one triangle."""
-    mask = np.zeros(n, dtype=bool)
-    mask[boundary_edges(faces).ravel()] = True
-    return mask
-
-
-def vertex_adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """Binary symmetric 1-ring adjacency [n, n] (scipy CSR)."""
-    faces = np.asarray(faces)
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    adj.data[:] = 1.0
-    return adj
-
-
-def bilaplacian_operator(faces, n: int, dtype=torch.float64, device=None) -> torch.Tensor:
-    """Uniform bi-Laplacian U^2 (paper eq. 7) as a sparse [n, n] torch tensor.
-
-    U(p) = mean of the 1-ring minus p; U^2 = U U. Rows of mesh-boundary vertices, of their 1-ring
-    neighbours and of isolated vertices are zero (no term of their own), as in the original tool;
-    those vertices still move through their neighbours' stencils.
-    """
-    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
-    adj = vertex_adjacency(faces, n)
-    deg = np.asarray(adj.sum(1)).ravel()
-    inv = np.divide(1.0, deg, out=np.zeros(n), where=deg > 0)
-    U = sp.diags(inv) @ adj - sp.identity(n)
-    U2 = (U @ U).tocsr()
-    boundary = mesh_boundary_vertices(faces, n)
-    excluded = boundary | (adj @ boundary.astype(float) > 0) | (deg == 0)
-    U2 = (sp.diags((~excluded).astype(float)) @ U2).tocoo()
-    U2.eliminate_zeros()
-    idx = torch.from_numpy(np.vstack([U2.row, U2.col]).astype(np.int64))
-    return torch.sparse_coo_tensor(idx, torch.from_numpy(U2.data), (n, n), dtype=dtype, device=device,
-                                   check_invariants=False).coalesce()
-
-
-def _int32_csr(matrix: torch.Tensor) -> torch.Tensor:
-    """CSR copy of a sparse [n, n] tensor with int32 indices (20-25% faster products than int64 here)."""
-    csr = matrix.to_sparse_csr()
-    if max(csr.shape) >= 2 ** 31 or csr.values().numel() >= 2 ** 31:  # indices would not fit
-        return csr
-    return torch.sparse_csr_tensor(csr.crow_indices().to(torch.int32), csr.col_indices().to(torch.int32),
-                                   csr.values(), csr.shape)
-
-
-class Smoothness:
-    """E_R^mu with value and analytic gradient (the L-BFGS hot path); built once per mesh.
-
-    E = |L v - t|^2 / n with t = mu L v~ (the reference's bi-Laplacian), dE/dv = 2 L^T (L v - t) / n;
-    L and 2 L^T / n are kept as CSR (two sparse products per evaluation).
-    """
-
-    def __init__(self, operator: torch.Tensor):
-        import warnings
-
-        self.n = operator.shape[0]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
-            self.L = _int32_csr(operator)
-            self.LT_scaled = _int32_csr(operator.t().coalesce() * (2.0 / self.n))
-
-    def value_and_grad(self, vertices: torch.Tensor, target: Optional[torch.Tensor] = None,
-                       add_to: Optional[torch.Tensor] = None, weight: float = 1.0) -> Tuple[float, torch.Tensor]:
-        """(E, dE/dv) at ``vertices`` ([n, 3] or [3n]); ``target`` [n, 3] (None: zero).
-
-        With ``add_to`` (a gradient of vertices' shape) the second result is
-        ``add_to + weight * dE/dv``, a new tensor made by the same sparse call (one call fewer
-        per evaluation for the caller that sums energies).
-        """
-        if vertices.requires_grad:  # no graph: the gradient is closed-form
-            vertices = vertices.detach()
-        v = vertices.reshape(-1, 3)
-        if target is not None and target.requires_grad:
-            target = target.detach()
-        r = self.L @ v if target is None else torch.addmm(target, self.L, v, beta=-1.0)
-        flat = r.view(-1)
-        value = float(torch.dot(flat, flat)) / self.n
-        if add_to is None:
-            return value, (self.LT_scaled @ r).view(vertices.shape)
-        return value, torch.addmm(add_to.view(-1, 3), self.LT_scaled, r, alpha=weight).view(vertices.shape)
-
-
-class SmoothnessTerm:
-    """E_R with its reference's bi-Laplacian ``target`` [n, 3] bound, as an energy term
-    (:class:`rmm_torch.optim.Objective`): ``value_and_grad(v)``, and ``accumulate(v, grad, w)``, which
-    adds w dE/dv to ``grad`` in the sparse product itself."""
-
-    def __init__(self, smoothness: Smoothness, target: Optional[torch.Tensor] = None):
-        self.smoothness, self.target = smoothness, target
-
-    def value_and_grad(self, vertices: torch.Tensor) -> Tuple[float, torch.Tensor]:
-        return self.smoothness.value_and_grad(vertices, self.target)
-
-    def accumulate(self, vertices: torch.Tensor, grad: torch.Tensor, weight: float) -> Tuple[float, torch.Tensor]:
-        return self.smoothness.value_and_grad(vertices, self.target, add_to=grad, weight=weight)
-
-
-def smoothness(vertices: torch.Tensor, operator: torch.Tensor, reference_laplacian: torch.Tensor = None,
-               mu: float = 1.0) -> torch.Tensor:
-    """E_R^mu = (1/n) sum_k |U^2(v_k) - mu U^2(v~_k)|^2 (paper eq. 6), without the weight w_R.
-
-    Args:
-        vertices: [n, 3] (or [3n]); operator: sparse [n, n] from :func:`bilaplacian_operator`;
-        reference_laplacian: [n, 3] = operator @ reference shape (needed when mu != 0).
-    """
-    v = vertices.reshape(-1, 3)
-    lap = torch.sparse.mm(operator, v)
-    if mu != 0:
-        lap = lap - mu * reference_laplacian
-    return (lap * lap).sum() / v.shape[0]

@@ -32,19 +32,19 @@ moved shape (``scripts/bench_correspondence.py``).
 from __future__ import annotations
 
 import logging
-import statistics
 import time
 from dataclasses import dataclass, field, replace
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 
-from ..completion import SelfValidator
-from ..correspondence import (CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, interior_basis,
-                              keep_on_the_surface, register_to_prediction, tangential_disagreement,
-                              unfaithful_vertices)
+from ..completion.stage import EstimateSettings
+from ..completion.validation import SelfValidator
 from ..database import FaceDatabase
-from .initial import EstimateSettings
+from .problem import CorrespondenceProblem, RegisteredShape
+from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface, predict_slot,
+                         prediction_error, register_to_prediction, tangential_disagreement, unfaithful_vertices)
+from .settings import CorrespondenceSettings
 
 log = logging.getLogger(__name__)
 
@@ -76,69 +76,6 @@ class CorrespondenceReport:
                                 "rejected": [db.slot_name(*s) for s in it["rejected"]]} for it in self.iterations],
                 "moved_mm": {db.slot_name(*s): m for s, m in self.moved.items()},
                 "tangential_disagreement_mm": {db.slot_name(*s): d for s, d in self.disagreement.items()}}
-
-
-def predict_slot(validator: SelfValidator, estimator, slot: Slot, suspects: Tuple[Slot, ...] = ()
-                 ) -> torch.Tensor:
-    """[n, 3] the slot predicted from the other registered shapes but the ``suspects``."""
-    hide = torch.zeros_like(validator.registered)
-    for s in suspects:
-        hide[s] = True
-    hide[slot] = True
-    row = int(hide[:slot[0]].sum() + hide[slot[0], :slot[1]].sum())  # the slot's row among the hidden
-    return (validator.predict_hidden(estimator, hide)[row] + validator.mean).view(-1, 3)
-
-
-#: median / lower quartile of the undrifted shapes' tangential disagreements, measured (seed 1):
-#: 1.30 / 1.50 on the harder Surrey-model generator (20 x 7 / 12 x 7, no drift), 1.4 beside 30%
-#: drifted shapes (Surrey 20 x 7), 1.45 / 1.88 on the built-in face (10 x 5 / 20 x 7), 1.9-2.9 on
-#: exactly low-rank plain Surrey sets, whose disagreements are ~0.04 mm (below the edge floor)
-LOWER_QUARTILE_TO_MEDIAN = 1.5
-
-
-def blend_share(disagreement: float, prediction_error: float) -> float:
-    """The share of the way from a shape to its prediction that it slides: 1 - (P / d)^2, for its
-    tangential disagreement d and the prediction's own tangential error P (0 where d <= P).
-
-    Two independent estimates of where the shape's vertices belong: its input, off by its drift a,
-    and the prediction, off by P; their disagreement is then d^2 = a^2 + P^2, and the combination
-    with the least expected error takes a^2 / (a^2 + P^2) = 1 - P^2 / d^2 of the prediction. Sliding
-    all the way leaves the prediction's error P; where the drift is of P's size, that is no gain."""
-    if not disagreement > prediction_error:
-        return 0.0
-    return 1.0 - (prediction_error / disagreement) ** 2
-
-
-def prediction_error(values: List[float], threshold: float) -> float:
-    """The predictions' typical tangential error from the shapes' disagreements ``values``, robust to
-    drifted shapes (which only add to theirs): the median without those above ``threshold`` x it (to
-    a fixed point), and at most :data:`LOWER_QUARTILE_TO_MEDIAN` x the lower quartile, which still
-    holds when half the shapes drifted (a trimmed median does not: 12 x 7 with 50% drifted, 2.6 mm
-    against about 1.5 mm)."""
-    kept = sorted(values)
-    while True:
-        m = statistics.median(kept)
-        inside = [v for v in kept if v <= threshold * m]
-        if len(inside) == len(kept) or not inside:
-            break
-        kept = inside
-    quartile = statistics.quantiles(values, n=4, method="inclusive")[0] if len(values) > 1 else values[0]
-    return min(m, LOWER_QUARTILE_TO_MEDIAN * quartile)
-
-
-def expression_errors(disagreement: Dict[Slot, float], moved, error: float, settings: CorrespondenceSettings,
-                      num_expressions: int) -> List[float]:
-    """[d3] the predictions' tangential error per expression: :func:`prediction_error` over the
-    expression's registered shapes not in ``moved``, where there are at least ``settings.min_column``
-    of them; ``error`` (the database's) elsewhere, and everywhere with ``error_scope = "database"``."""
-    out = [error] * num_expressions
-    if settings.error_scope == "database":
-        return out
-    for e in range(num_expressions):
-        column = [d for s, d in disagreement.items() if s[1] == e and s not in moved]
-        if len(column) >= settings.min_column:
-            out[e] = prediction_error(column, settings.threshold)
-    return out
 
 
 def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, estimate: EstimateSettings,

@@ -15,8 +15,8 @@ from typing import Sequence
 
 import torch
 
-from .database import FaceDatabase
-from .errors import DataError
+from ..database import FaceDatabase
+from ..errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -238,60 +238,3 @@ def halrtc(db: FaceDatabase, alpha=(0.0, 0.5, 0.5), rho: float = 1e-2, rho_growt
     out = ((X * scale) @ basis.T + mean).reshape(d2, d3, n, 3)
     out[known] = db.shapes[known]
     return out
-
-
-# ---------------------------------------------------------------------------------- HaLRTC + MM
-def halrtc_mm(db: FaceDatabase, variance: float = 0.95, alternations: int = 8, rounds: int = 3,
-              rho: float = 5.0, scale: bool = False, **halrtc_options) -> torch.Tensor:
-    """HaLRTC+MM (paper section 5.2): the corrupt slots completed with a multilinear model fitted
-    to their scans.
-
-    1. :func:`halrtc` with the corrupt slots treated as missing;
-    2. a :class:`~rmm_torch.model.MultilinearModel` of that tensor keeping ``variance`` of each
-       mode's variance;
-    3. per corrupt slot (i, e) with a scan: start at the slot's own training coefficients
-       (U_id[i], U_exp[e]: the model's version of HaLRTC's estimate, a better start than the mean
-       face, measured), a rigid (``scale``: similarity) alignment of its landmarks to the scan's,
-       then ``alternations`` rounds of fitting the identity
-       coefficients with the expression fixed and the expression coefficients with the identity
-       fixed (the model is linear in each), each a MAP fit (:func:`rmm_torch.scans.fit_subspace`:
-       ``rounds`` of ICP + truncated nearest neighbours, point-to-point in the first half of the
-       alternations and point-to-plane after, which pulls the mean face in from several mm and
-       then fits the surface; the scan's landmarks as a term; Gaussian prior = the training
-       coefficients' mean and spread).
-
-    Returns:
-        [d2, d3, n, 3]: registered slots unchanged, missing slots from HaLRTC, corrupt slots the fits.
-    Raises:
-        DataError: a corrupt slot's scan has fewer than 3 landmarks, or the database has no
-            template landmark indices.
-    """
-    from .model import MultilinearModel
-    from .scans import PreparedScan, fit_subspace, landmark_alignment
-
-    completed = halrtc(db, **halrtc_options)
-    if not db.scans:
-        return completed
-    if db.landmark_indices is None:
-        raise DataError(f"{db.source}: halrtc_mm needs template landmark indices to align the scans")
-    model = MultilinearModel.from_tensor(completed, db.faces, variance=variance)
-    mean_id, std_id, mean_exp, std_exp = model.coefficient_distribution()
-    core = model.core
-    for (i, e), scan in sorted(db.scans.items()):
-        prepared = PreparedScan(scan)
-        w_id, w_exp = model.U_id[i].clone(), model.U_exp[e].clone()
-        start = model(w_id, w_exp)
-        transform = landmark_alignment(prepared, start[db.landmark_indices], db.slot_name(i, e), scale)
-        for a in range(alternations):
-            options = dict(tangential_weight=1.0 if 2 * a < alternations else 0.0,
-                           landmark_indices=db.landmark_indices)
-            basis = torch.einsum("pqvc,q->pvc", core, w_exp)  # shape = mean + w_id . basis
-            fit = fit_subspace(prepared, model.mean + torch.einsum("pvc,p->vc", basis, mean_id), basis,
-                               std_id ** 2, transform, rounds, rho, **options)
-            w_id, transform = mean_id + fit.coefficients, fit.transform
-            basis = torch.einsum("pqvc,p->qvc", core, w_id)
-            fit = fit_subspace(prepared, model.mean + torch.einsum("qvc,q->vc", basis, mean_exp), basis,
-                               std_exp ** 2, transform, rounds, rho, **options)
-            w_exp, transform = mean_exp + fit.coefficients, fit.transform
-        completed[i, e] = fit.shape.to(completed.dtype)
-    return completed

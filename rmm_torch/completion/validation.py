@@ -1,0 +1,306 @@
+"""Self-validation: seeded folds hide random registered shapes (every identity and expression keeps
+one), complete them from the rest, and measure the error against what was hidden; it never reads
+the hidden values while completing them. It ranks the estimators and estimates the chosen one's
+completion error, with no ground truth.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+
+from .. import progress
+from ..database import FaceDatabase
+from ..streaming import centred_gram, column_blocks
+from .estimators import Estimator, apply_weights
+
+def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float = 0.05, seed: int = 0
+                     ) -> List[torch.Tensor]:
+    """Seeded folds of registered slots to hide (bool [d2, d3] each).
+
+    Each fold hides about ``fraction`` of all slots (at least one), drawn so that every identity
+    and expression keeps a registered shape; folds are disjoint while slots remain.
+    """
+    registered = registered.to(torch.bool)
+    d2, d3 = registered.shape
+    gen = torch.Generator().manual_seed(seed)
+    size = max(1, int(round(fraction * d2 * d3)))
+    pool = [tuple(x) for x in registered.nonzero().tolist()]
+    pool = [pool[k] for k in torch.randperm(len(pool), generator=gen).tolist()]
+    out = []
+    used = set()
+    for _ in range(folds):
+        hide = torch.zeros_like(registered)
+        keep = registered.clone()
+        for slot in pool:
+            if hide.sum() >= size:
+                break
+            i, e = slot
+            if slot in used or keep[i].sum() <= 1 or keep[:, e].sum() <= 1:
+                continue
+            hide[i, e], keep[i, e] = True, False
+            used.add(slot)
+        if not hide.any():
+            break
+        out.append(hide)
+    return out
+
+
+def validation_identities(registered: torch.Tensor, max_shapes: int, seed: int = 0) -> Optional[torch.Tensor]:
+    """The identities self-validation runs on: None (all) when the database has at most
+    ``max_shapes`` slots; otherwise a seeded random subset of max(3, max_shapes // d3) identities
+    (sorted), grown until every expression has a registered shape in it.
+
+    Why a subset: the validation's EM costs O(|hidden + missing| N_obs^2) per fold, rank and
+    iteration, cubic in N = d2 d3, while what it decides (two ranks) needs a few thousand shapes,
+    not all of them; the chosen ranks then apply to the whole database (README, Scale).
+    """
+    registered = registered.to(torch.bool)
+    d2, d3 = registered.shape
+    if d2 * d3 <= max_shapes or d2 <= 3:
+        return None
+    size = max(3, max_shapes // d3)
+    # its own stream (offset from the folds' seed), so the subset does not follow the fold draws
+    order = torch.randperm(d2, generator=torch.Generator().manual_seed(seed + 65537)).tolist()
+    chosen = order[:size]
+    covered = registered[chosen].any(0)
+    for i in order[size:]:
+        if covered.all():
+            break
+        if (registered[i] & ~covered).any():
+            chosen.append(i)
+            covered |= registered[i]
+    return torch.tensor(sorted(chosen), dtype=torch.long)
+
+
+def rank_grid(d2: int, d3: int, max_rank: int = 24) -> Tuple[List[int], List[int]]:
+    """The interaction ranks self-validation searches: r2 on a doubling grid up to ``max_rank``
+    (and d2 - 1), r3 = 1 .. d3 - 1."""
+    grid2 = sorted({r for r in [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64] if r < d2 - 1 and r <= max_rank} | {d2 - 1})
+    return grid2, list(range(1, d3))
+
+
+#: what the self-validation can rank estimators by (SelfValidator.score)
+VALIDATION_SCORES = ("typical", "rms")
+
+
+#: the share of hidden shapes, best predicted first, whose errors make the typical error
+TYPICAL_SHARE = 0.75
+
+
+@dataclass
+class ValidationReport:
+    """What self-validation measured."""
+
+    chosen: Estimator
+    estimated_median_error: float  # mm, median per-vertex error of the chosen estimator on hidden shapes
+    estimated_mean_error: float
+    scores: Dict[str, float] = field(default_factory=dict)  # per candidate: its score (mm, SelfValidator.score)
+    folds: int = 0
+    hidden_per_fold: float = 0.0
+    identities: int = 0  # identities it ran on (0: all of them)
+    score: str = "typical"  # what the candidates were ranked by
+
+    def as_dict(self) -> dict:
+        return {"chosen": str(self.chosen), "estimated_median_error_mm": self.estimated_median_error,
+                "estimated_mean_error_mm": self.estimated_mean_error, "candidate_score_mm": self.scores,
+                "folds": self.folds, "hidden_per_fold": self.hidden_per_fold,
+                "identities_validated": self.identities or "all", "score": self.score}
+
+
+class SelfValidator:
+    """k-fold hide-and-complete validation of linear estimators on one database."""
+
+    def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0, margin: float = 0.05,
+                 identities: Optional[torch.Tensor] = None, score: str = "typical"):
+        """``identities``: long [S] the identities to validate on (all their expressions), e.g. a
+        subset of a large database (:func:`validation_identities`); default all. Slots (i, e)
+        in ``hide`` masks, ``registered`` and ``obs_index`` are then positions in that subset.
+        ``score``: what estimators are ranked by, ``"typical"`` or ``"rms"`` (:meth:`score`)."""
+        if score not in VALIDATION_SCORES:
+            raise ValueError(f"self-validation score must be one of {VALIDATION_SCORES}, got {score!r}")
+        self.db = db
+        self.margin = margin
+        self.score_name = score
+        d2, d3, n, _ = db.shapes.shape
+        self.n = n
+        self.identities = (torch.arange(d2) if identities is None
+                           else torch.as_tensor(identities, dtype=torch.long).reshape(-1))
+        self.registered = db.registered[self.identities]
+        slots = self.registered.nonzero()
+        # no copy of the data: the shapes stay in db (replace writes there), the Gram matrix is streamed
+        self.flat = db.shapes.reshape(d2 * d3, -1)
+        self.rows = self.identities[slots[:, 0]] * d3 + slots[:, 1]
+        self.mean, self.gram = centred_gram(self.flat, self.rows)  # mean: the offset of every prediction
+        self.obs_index = torch.full(tuple(self.registered.shape), -1, dtype=torch.long)
+        self.obs_index[self.registered] = torch.arange(slots.shape[0])
+        self.folds = validation_folds(self.registered, folds, fraction, seed)
+        self._cache: Dict[Tuple[str, Estimator], float] = {}  # (score name, estimator) -> score
+        self._errors: Dict[Estimator, torch.Tensor] = {}  # per-hidden-shape errors
+
+    def _fold_weights(self, est: Estimator, hide: torch.Tensor):
+        keep = self.registered & ~hide
+        kept_idx = self.obs_index[keep]
+        u, Wu = est.unknown_weights(keep, self.gram[kept_idx][:, kept_idx])
+        position = torch.full((keep.numel(),), -1, dtype=torch.long)
+        position[u] = torch.arange(u.numel())
+        return Wu[position[hide.reshape(-1).nonzero().squeeze(1)]], kept_idx, self.obs_index[hide]
+
+    def hidden_errors(self, est: Estimator) -> torch.Tensor:
+        """[H] float64 each hidden shape's RMS per-vertex error (mm) under ``est``, fold by fold,
+        from Gram blocks: |W x_kept - x_hidden|^2 = W G_kk W' - 2 W G_kh + G_hh, no coordinates."""
+        if est in self._errors:
+            return self._errors[est]
+        per = []
+        for hide in self.folds:
+            Wh, kept_idx, hid_idx = self._fold_weights(est, hide)
+            Gkk = self.gram[kept_idx][:, kept_idx]
+            Gkh = self.gram[kept_idx][:, hid_idx]
+            sq = torch.einsum("ha,ab,hb->h", Wh, Gkk, Wh) - 2 * torch.einsum("ha,ah->h", Wh, Gkh) \
+                + torch.diagonal(self.gram)[hid_idx]
+            per.append((sq.clamp_min(0) / self.n).sqrt())
+        errors = torch.cat(per) if per else torch.zeros(0, dtype=torch.float64)
+        self._errors[est] = errors
+        return errors
+
+    def rms_error(self, est: Estimator) -> float:
+        """Root-mean-square per-vertex error (mm) over all hidden shapes."""
+        errors = self.hidden_errors(est)
+        return math.sqrt(float((errors ** 2).mean())) if errors.numel() else 0.0
+
+    def typical_error(self, est: Estimator) -> float:
+        """Mean RMS per-vertex error (mm) of the three quarters of hidden shapes ``est`` predicts
+        best: the typical shape's error, without the quarter that decides an RMS (below)."""
+        errors = self.hidden_errors(est).sort().values
+        keep = max(1, math.ceil(TYPICAL_SHARE * errors.numel()))
+        return float(errors[:keep].mean()) if errors.numel() else 0.0
+
+    def score(self, est: Estimator, score: Optional[str] = None) -> float:
+        """What :meth:`choose` ranks by (mm): :meth:`typical_error` (``score="typical"``) or
+        :meth:`rms_error` (``"rms"``). A few shapes that every estimator predicts badly (an
+        unusual face, an idiosyncratic expression) dominate an RMS and hide an interaction's gain on
+        the others: Surrey-model 20 x 17, harder variant, 25% missing, seeds 1-3, the RMS chose ranks
+        at 0.99 / 1.68 / 1.87 mm, the typical error 0.70 / 0.79 / 0.68 (the best rank: 0.70 / 0.79 /
+        0.68). The RMS is for stages that compare *every* shape with its prediction.
+        ``score``: the validator's own (``score=`` at construction) by default."""
+        name = score or self.score_name
+        if (name, est) not in self._cache:
+            self._cache[name, est] = self.rms_error(est) if name == "rms" else self.typical_error(est)
+        return self._cache[name, est]
+
+    def centred(self, positions: torch.Tensor) -> torch.Tensor:
+        """[R, d1] float64 registered shapes number ``positions`` (long [R], registered order) minus ``mean``."""
+        return self.flat[self.rows[positions]].to(torch.float64) - self.mean
+
+    def replace(self, i: int, e: int, shape: torch.Tensor) -> None:
+        """Put ``shape`` [n, 3] into registered slot (i, e) of the validator's database (in place)
+        and its row and column of the Gram matrix, O(N d1) instead of a new O(N^2 d1) Gram matrix.
+        The offset ``mean`` is kept; the estimators are shift-equivariant (their weights sum to one
+        per slot), so the predictions equal those of a validator built afresh (tested)."""
+        position = (self.identities == i).nonzero()
+        r = int(self.obs_index[int(position[0, 0]), e]) if position.numel() else -1
+        if r < 0:
+            raise ValueError(f"slot ({i}, {e}) is not a registered slot of this validator")
+        row_index = int(self.rows[r])
+        self.flat[row_index] = shape.reshape(-1).to(self.flat.dtype)
+        x = self.flat[row_index].to(torch.float64) - self.mean
+        row = torch.zeros(self.rows.numel(), dtype=torch.float64)
+        for cols in column_blocks(self.rows.numel(), self.flat.shape[1]):
+            row += (self.flat[self.rows, cols].to(torch.float64) - self.mean[cols]) @ x[cols]
+        self.gram[r, :] = row
+        self.gram[:, r] = row
+        self._cache.clear()
+        self._errors.clear()
+
+    def predict_hidden(self, est: Estimator, hide: torch.Tensor) -> torch.Tensor:
+        """[H, d1] float64 the registered shapes in ``hide`` (bool [d2, d3], slot order) completed by
+        ``est`` from the other registered shapes, centred by ``mean`` (add it for coordinates)."""
+        Wh, kept_idx, _ = self._fold_weights(est, hide)
+        return apply_weights(Wh, self.flat, self.rows[kept_idx],
+                             torch.empty(Wh.shape[0], self.flat.shape[1], dtype=torch.float64), self.mean)
+
+    def vertex_errors(self, est: Estimator) -> torch.Tensor:
+        """Per-vertex distances (mm) of all hidden shapes completed by ``est`` [H, n]."""
+        out = []
+        for hide in self.folds:
+            pred = self.predict_hidden(est, hide)
+            out.append((pred - self.centred(self.obs_index[hide])).view(pred.shape[0], -1, 3).norm(dim=-1))
+        return torch.cat(out) if out else torch.zeros(0, self.n)
+
+    def choose(self, candidates: Optional[Sequence[Estimator]] = None, max_rank: int = 24,
+               score: Optional[str] = None) -> ValidationReport:
+        """Pick the estimator with the lowest validated :meth:`score` (``score``: which one; the
+        validator's own by default; a second choice by another score reuses the folds' errors).
+
+        Without explicit candidates: the additive fit, then a coordinate search over interaction
+        ranks (r3 = 1..d3-1, r2 on a doubling grid up to ``max_rank``), stopping along a direction
+        once the validated error rises.
+        """
+        name = score or self.score_name
+        if name not in VALIDATION_SCORES:
+            raise ValueError(f"self-validation score must be one of {VALIDATION_SCORES}, got {name!r}")
+        if not self.folds:
+            est = Estimator("additive")
+            return ValidationReport(est, float("nan"), float("nan"), {}, 0, 0.0, score=name)
+        if candidates is None:
+            best = self._search(max_rank, name)
+        else:
+            best = min(candidates, key=lambda est: self.score(est, name))
+        dist = self.vertex_errors(best)
+        scores = {str(k): v for (n, k), v in sorted(self._cache.items(), key=lambda kv: kv[1]) if n == name}
+        subset = self.identities.numel() < self.db.num_identities
+        if subset and best.kind == "interaction" and best.ranks[0] >= self.identities.numel() - 1:
+            best = Estimator("interaction", (self.db.num_identities - 1,) + tuple(best.ranks[1:]))  # full mode
+        return ValidationReport(best, float(dist.median()), float(dist.mean()), scores, len(self.folds),
+                                sum(int(f.sum()) for f in self.folds) / len(self.folds),
+                                self.identities.numel() if subset else 0, name)
+
+    def identifiable_core(self) -> int:
+        """Interaction ranks (r2, r3) with r2 r3 below this are offered: per coordinate the rank-(r2,
+        r3) interaction has an r2 x r3 core, which the fold with the fewest kept shapes determines
+        only if it has more interaction residuals than that (its kept shapes less the additive fit's
+        d2 + d3 - 1 parameters). At or above it the hidden shapes are not determined: on Surrey 12 x 6
+        (10% missing) the ranks (11, 5) and (11, 4) validated at 7e5 and 2e5 mm."""
+        d2, d3 = self.registered.shape
+        kept = min(int((self.registered & ~hide).sum()) for hide in self.folds)
+        return kept - (d2 + d3 - 1)
+
+    def _search(self, max_rank: int, score: str) -> Estimator:
+        """Additive fit, then the two edges of the rank grid (full identity mode with r3 = 1..d3-1,
+        full expression mode with r2 on a doubling grid), then a local coordinate search around
+        the best of those."""
+        d2, d3 = self.registered.shape
+        grid2, grid3 = rank_grid(d2, d3, max_rank)
+        best = Estimator("interaction", (0, 0))
+        best_err = self.score(best, score)
+        if d2 < 2 or d3 < 2:
+            return best
+        limit = self.identifiable_core()
+
+        def determined(a, b):
+            return grid2[a] * grid3[b] < limit
+
+        edge = [(len(grid2) - 1, b) for b in range(len(grid3))] + [(a, len(grid3) - 1) for a in range(len(grid2))]
+        edge = [ab for ab in edge if determined(*ab)]
+        if not edge:
+            return best
+        n_obs = self.rows.numel()
+        flops = 10.0 * len(self.folds) * len(edge) * (0.1 * n_obs) * n_obs ** 2
+        scored = {(a, b): self.score(Estimator("interaction", (grid2[a], grid3[b])), score)
+                  for a, b in progress.bar(edge, desc="self-validation", unit="ranks", flops=flops)}
+        (a, b), err = min(scored.items(), key=lambda kv: kv[1])
+        improved = True
+        while improved:
+            improved = False
+            for da, db_ in ((-1, 0), (0, -1), (-1, -1), (1, 0), (0, 1)):
+                na, nb = a + da, b + db_
+                if 0 <= na < len(grid2) and 0 <= nb < len(grid3) and determined(na, nb):
+                    e = self.score(Estimator("interaction", (grid2[na], grid3[nb])), score)
+                    if e < err - 1e-9:
+                        a, b, err, improved = na, nb, e, True
+                        break
+        # The interaction must clear a margin over the additive fit: with few folds the validated
+        # errors are noisy, and the simpler model is the safer choice on a near tie.
+        return Estimator("interaction", (grid2[a], grid3[b])) if err < (1 - self.margin) * best_err else best

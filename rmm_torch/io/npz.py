@@ -1,0 +1,58 @@
+"""A whole database (shapes, masks, scans, names) as one ``.npz`` file."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..database import FaceDatabase, Scan
+from ..errors import DataError
+from .atomic import atomic_write
+
+
+def save_npz(db: FaceDatabase, path) -> None:
+    """Save a database as ``.npz`` (keys: shapes, registered, faces, names, optional landmark_indices,
+    texcoords, outer_boundary, inner_boundary, and per scan ``scan_{i}_{e}_vertices|faces|landmarks``)."""
+    arrays = {"shapes": db.shapes.numpy(), "registered": db.registered.numpy(), "faces": db.faces.numpy(),
+              "names": np.array(db.names, dtype=object).astype(str)}
+    if db.landmark_indices is not None:
+        arrays["landmark_indices"] = db.landmark_indices.numpy()
+    if db.texcoords is not None:
+        arrays["texcoords"] = db.texcoords.numpy()
+    for attr in ("outer_boundary", "inner_boundary"):
+        if getattr(db, attr) is not None:
+            arrays[attr] = getattr(db, attr).numpy()
+    for (i, e), s in db.scans.items():
+        arrays[f"scan_{i}_{e}_vertices"] = s.vertices.numpy()
+        if s.faces is not None:
+            arrays[f"scan_{i}_{e}_faces"] = s.faces.numpy()
+        if s.landmarks is not None:
+            arrays[f"scan_{i}_{e}_landmarks"] = s.landmarks.numpy()
+    with atomic_write(path) as fh:
+        np.savez_compressed(fh, **arrays)
+
+
+def load_npz(path) -> FaceDatabase:
+    """Load a database written by :func:`save_npz`."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file does not exist")
+    try:
+        z = np.load(path, allow_pickle=False)
+        arr = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise DataError(f"{path}: not a readable .npz file ({exc})") from None
+    for key in ("shapes", "registered", "faces"):
+        if key not in arr:
+            raise DataError(f"{path}: key '{key}' is absent")
+    scans = {}
+    for k in arr:
+        if k.startswith("scan_") and k.endswith("_vertices"):
+            _, i, e, _ = k.split("_")
+            pre = f"scan_{i}_{e}_"
+            scans[(int(i), int(e))] = Scan(arr[k], arr.get(pre + "faces"), arr.get(pre + "landmarks"),
+                                           name=f"{path.name}:{pre[:-1]}")
+    names = arr["names"].tolist() if "names" in arr else None
+    return FaceDatabase(arr["shapes"], arr["registered"], arr["faces"], scans, arr.get("landmark_indices"),
+                        arr.get("texcoords"), names, source=str(path), outer_boundary=arr.get("outer_boundary"),
+                        inner_boundary=arr.get("inner_boundary"))

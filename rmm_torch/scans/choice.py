@@ -1,0 +1,126 @@
+"""Which scan fit pays on a database (``scans.fit_method: auto``): self-validation on simulated scans
+of its own registered shapes."""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+
+from ..completion.estimators import Estimator, complete, registered_gram
+from ..completion.validation import validation_identities
+from ..database import FaceDatabase
+from ..errors import DataError
+from ..synthetic import with_simulated_scan
+from .stage import ScanSettings, Slot, fit_slot, fit_tools, prepare_scans
+
+log = logging.getLogger(__name__)
+
+
+def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings: ScanSettings, seed: int
+                      ) -> dict:
+    """Self-validation of the scan fit (``scans.fit_method: auto``): which of
+    ``settings.auto_candidates`` reconstructs *this database's* faces best from scans of them.
+
+    Up to ``auto_probes`` registered shapes (seeded, spread over identities and expressions; on a
+    seeded subset of at most ``auto_max_shapes`` slots, whole identities) are each hidden in turn,
+    completed by ``estimator`` (the initial estimate's, not chosen again; None: additive) from the
+    other registered shapes, given a scan simulated from the hidden shape
+    (:func:`rmm_torch.synthetic.simulate_scan`: resampled, occluded, noisy, spiked, moved) and
+    fitted by each candidate; the database's own corrupt scans are not read. Each probe's error is
+    the median valid-region error; the candidate with the lowest median over the probes of
+    log(its error / the best candidate's error on that probe) wins (paired: the probes' own
+    difficulty varies 5x), the first candidate on a tie. A candidate that cannot fit (no residual
+    subspace for ``subspace``) gets None errors and is not chosen. The same rule as the
+    completion's estimator choice, on scans: which fit pays depends on the faces (README, Corrupt
+    scans).
+
+    Returns ``{"chosen": candidate, "fit_method": the same, "model_prior_weight": the settings',
+    "errors_mm": {candidate: [per probe]}, "median_mm": {candidate: x},
+    "median_log_ratio_to_best": {candidate: x}, "probes": [slot names], "seconds": s}``; with no
+    usable probe, the first candidate and empty errors.
+    """
+
+    t0 = time.perf_counter()
+    options = {m: dataclasses.replace(settings, fit_method=m) for m in settings.auto_candidates}
+    candidates = list(options)
+    ids = validation_identities(db.registered, settings.auto_max_shapes, seed)
+    sub = dataclasses.replace(db, scans={}) if ids is None else dataclasses.replace(
+        db, shapes=db.shapes[ids], registered=db.registered[ids], scans={},
+        names=None if db.names is None else [db.names[i] for i in ids.tolist()])
+    estimator = estimator or Estimator("additive")
+    gen = torch.Generator().manual_seed(seed + 7919)
+    order = [tuple(s) for s in sub.registered.nonzero().tolist()]
+    order = [order[k] for k in torch.randperm(len(order), generator=gen).tolist()]
+    usable = [(i, e) for i, e in order if sub.registered[i].sum() > 1 and sub.registered[:, e].sum() > 1]
+    probes: List[Slot] = []
+    for rule in (lambda i, e: i not in {p[0] for p in probes} and e not in {p[1] for p in probes},
+                 lambda i, e: i not in {p[0] for p in probes}, lambda i, e: True):
+        for i, e in usable:  # spread: distinct identities and expressions first
+            if len(probes) < settings.auto_probes and (i, e) not in probes and rule(i, e):
+                probes.append((i, e))
+    rng = np.random.default_rng(seed + 31337)
+    errors: Dict[str, List[float]] = {m: [] for m in candidates}
+    names = []
+    for i, e in probes:
+        trial, valid = with_simulated_scan(sub, i, e, rng)
+        mean, gram = registered_gram(trial)  # once for the completion and the residual subspace
+        estimate = complete(trial, estimator, gram)
+        try:
+            state = prepare_scans(trial, estimate, settings, quiet=True)
+        except DataError:  # too few landmarks left by the simulated occluder
+            continue
+        if (i, e) not in state.scans or not valid.any():
+            continue
+        truth, valid = sub.shapes[i, e].to(torch.float64), torch.from_numpy(valid)
+        row, tools_of = {}, {}
+        for name, s_m in options.items():
+            if s_m.fit_method not in tools_of:
+                uses_gram = s_m.fit_method != "model" and gram is not None
+                tools_of[s_m.fit_method] = fit_tools(trial, estimate, s_m, quiet=True,
+                                                     centred=(mean, gram) if uses_gram else None)
+                if uses_gram:
+                    gram = None  # consumed
+            tools = tools_of[s_m.fit_method]
+            if tools.empty:  # e.g. no residual subspace: this candidate cannot fit here
+                row[name] = None
+                continue
+            shape, _, _ = fit_slot(trial, estimate[i, e], i, e, state.scans[(i, e)], state.transforms[(i, e)], s_m, tools)
+            row[name] = float((shape - truth).norm(dim=1)[valid].median())
+        del tools_of
+        for m, v in row.items():
+            errors[m].append(v)
+        names.append(sub.slot_name(i, e))
+    def result(chosen, **extra):
+        return {"chosen": chosen, "fit_method": options[chosen].fit_method,
+                "model_prior_weight": options[chosen].model_prior_weight, "errors_mm": errors, **extra,
+                "probes": names, "seconds": time.perf_counter() - t0}
+
+    if not names:
+        log.warning("%s: no registered shape could serve the scan fit's self-validation; scans.fit_method %s",
+                    db.source, candidates[0])
+        return result(candidates[0], median_mm={})
+    medians = {m: float(np.median([x for x in v if x is not None])) for m, v in errors.items()
+               if any(x is not None for x in v)}
+    if not medians:
+        log.warning("%s: no scan fit candidate could fit the self-validation's scans; scans.fit_method %s",
+                    db.source, candidates[0])
+        return result(candidates[0], median_mm={})
+    # paired: each probe's error relative to the best candidate on that probe (probes differ by
+    # 5x in difficulty, which would swamp a comparison of plain medians)
+    usable = [m for m in candidates if m in medians]
+    table = np.array([[errors[m][p] if errors[m][p] is not None else np.inf for m in usable]
+                      for p in range(len(names))])
+    table = table[np.isfinite(table.min(1))]
+    regret = {m: float(np.median(np.log(np.maximum(table[:, k], 1e-9) / np.maximum(table.min(1), 1e-9))))
+              for k, m in enumerate(usable)}
+    chosen = min(usable, key=lambda m: (regret[m], candidates.index(m)))
+    out = result(chosen, median_mm=medians, median_log_ratio_to_best=regret)
+    log.info("%s: scan fit chosen by self-validation on %d simulated scans of registered shapes: %s (median "
+             "error %s; %.1f s)", db.source, len(names), chosen,
+             ", ".join(f"{m} {medians[m]:.3f} mm" if m in medians else f"{m} unusable" for m in candidates),
+             out["seconds"])
+    return out

@@ -1,0 +1,188 @@
+"""The surface fit of a corrupt slot: a non-rigid fit of its estimate to the scan's surface by a
+smooth displacement field that keeps the estimate's correspondence, and the scan noise estimate
+that stops it.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.sparse.linalg import eigsh
+
+from ..energies.data_term import RHO
+from ..geometry import Similarity, vertex_adjacency, vertex_normals
+from .alignment import PreparedScan, landmark_residuals
+
+
+_SMOOTH_BASES: dict = {}
+
+
+def smooth_basis(faces, n: int, components: int = 200) -> Tuple[np.ndarray, np.ndarray]:
+    """(basis [n, K], eigenvalues [K]): the K smoothest eigenvectors of the template's graph
+    Laplacian (random-walk normalised; columns scaled to mean square 1, so a unit coefficient moves
+    vertices by about 1 mm), the basis of :func:`fit_surface`'s displacement field.
+
+    Cost: one shift-invert Lanczos run (about 4 s at n = 5996, K = 200; 1.3 s at K = 100), cached
+    per mesh. Raises ``ValueError`` on a mesh with fewer than 4 vertices.
+    """
+    faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
+    if n < 4:
+        raise ValueError(f"a smooth basis needs at least 4 vertices, got {n}")
+    key = (hashlib.sha1(np.ascontiguousarray(faces, dtype=np.int64).tobytes()).hexdigest(), n, components)
+    if key not in _SMOOTH_BASES:
+        adj = vertex_adjacency(faces, n)
+        deg = np.asarray(adj.sum(1)).ravel()
+        inv_sqrt = 1.0 / np.sqrt(np.maximum(deg, 1.0))
+        L = sp.identity(n) - sp.diags(inv_sqrt) @ adj @ sp.diags(inv_sqrt)
+        k = min(components, n - 2)
+        # shift-invert just below 0: the smallest eigenvalues, fast and deterministic (fixed v0)
+        vals, vecs = eigsh(L.tocsc(), k=k, sigma=-1e-3, which="LM", v0=np.full(n, 1.0 / np.sqrt(n)))
+        order = np.argsort(vals)
+        vals, vecs = np.clip(vals[order], 0.0, None), vecs[:, order]
+        basis = inv_sqrt[:, None] * vecs
+        basis *= np.sqrt(n) / np.linalg.norm(basis, axis=0, keepdims=True)
+        if len(_SMOOTH_BASES) > 8:
+            _SMOOTH_BASES.clear()
+        _SMOOTH_BASES[key] = (basis, vals)
+    return _SMOOTH_BASES[key]
+
+
+@dataclass
+class SurfaceFit:
+    """Result of :func:`fit_surface`: the fitted ``shape`` [n, 3] in *scan* coordinates, the
+    ``inlier_share`` of template vertices paired with the scan in the last round, the data noise
+    ``sigma`` (mm), the landmark residuals [L] (mm, NaN where absent), the median distance of
+    the paired vertices to their nearest scan vertex ``scan_distance`` (mm) and the mean
+    ``movement`` (mm) from the start."""
+
+    shape: torch.Tensor
+    inlier_share: float
+    sigma: float
+    landmark_residuals: torch.Tensor
+    scan_distance: float
+    movement: float
+
+
+def fit_surface(scan: PreparedScan, start: torch.Tensor, faces: torch.Tensor, transform: Similarity,
+                basis: Tuple[np.ndarray, np.ndarray], landmark_indices: Optional[torch.Tensor] = None,
+                stiffness: Tuple[float, ...] = (1.0, 0.1, 0.01), rounds: int = 3, rho: float = RHO,
+                landmark_sigma: float = 1.0, tangential: float = 1.0, normal_agreement: float = 0.5,
+                noise: Optional[float] = None) -> SurfaceFit:
+    """Non-rigid fit of ``start`` [n, 3] (model coordinates, placed on the scan by ``transform``)
+    to the scan's surface by a smooth displacement field U = Phi C (Phi [n, K], C [K, 3]):
+
+        E(C) = sum_k w_k (m_k . (y_k - q_k))^2 / sigma^2                 surface, point-to-plane
+             + sum_l v_l |y_l - p_l|^2 / landmark_sigma^2                landmarks
+             + a n sum_j lambda_j^2 |C_j|^2                              bending (stiffness a)
+             + tangential sum_v |P_v U_v|^2                              keep the correspondence
+
+    y = T(start) + U in scan coordinates, q_k / m_k the nearest scan vertex and its normal (pairs
+    farther than ``rho`` or whose normals differ by more than acos(``normal_agreement``) dropped:
+    occluders, holes, the scan's border), w_k, v_l Cauchy weights at 3 sigma (spikes, wrong
+    landmarks), sigma re-estimated robustly each round, P_v = I - n_v n_v^T the projector onto the
+    start's tangent plane at vertex v. The last term is the prior where the scan says nothing
+    along the surface: point-to-plane data fix the normal part of each vertex only, and without it
+    the fit slides the correspondence (measured on real faces: tangential error 0.94 -> 1.62 mm
+    at weight 0.01, kept at 0.93 at 1). The stiffness is lowered step by step (optimal-step
+    non-rigid ICP, Amberg et al. 2007), ``rounds`` correspondence updates per step, each an exact
+    solve of the 3K x 3K normal equations.
+
+    Discrepancy principle: with ``noise`` (mm; e.g. :func:`scan_noise`), the stiffness is lowered
+    only while the fit's robust point-to-plane residual stays above it; the level whose fit
+    explains the scan better than its noise does is undone (a start that already does so is
+    returned unchanged). Without it, the fit of a sparse scan follows its sampling (measured on the
+    built-in 576-vertex face: 0.03 -> 0.43 mm). K is also capped at m / 20 for a scan of m points.
+
+    Cost per round: one kd-tree query O(n log m) plus O(n K^2): about 0.3 s at n = 5996, K = 200,
+    so 6 s per slot for the stage's 9 stiffness levels x 2 rounds when the noise rule does not stop it.
+    """
+    start = start.detach().to("cpu", torch.float64).reshape(-1, 3)
+    n = start.shape[0]
+    Phi, lam = basis
+    K = max(1, min(Phi.shape[1], scan.vertices.shape[0] // 20))
+    Phi, lam = Phi[:, :K], lam[:K]
+    y0 = transform.apply(start).numpy()
+    normals = vertex_normals(start.numpy(), faces.cpu().numpy()) @ transform.R.numpy().T
+    lm_ids = lm_pos = None
+    if landmark_indices is not None and scan.landmarks is not None:
+        present = torch.isfinite(scan.landmarks).all(1)
+        if bool(present.any()):
+            lm_ids = landmark_indices[present].numpy()
+            lm_pos = scan.landmarks[present].numpy()
+    # coefficient order: index 3 j + a is coordinate a of basis function j (C.reshape(-1))
+    tangent_plane = np.kron(Phi.T @ Phi, np.eye(3))
+    normal_part = (Phi[:, :, None] * normals[:, None, :]).reshape(n, 3 * K)
+    tangent_plane -= normal_part.T @ normal_part
+    bending = np.diag(np.repeat(lam ** 2, 3) * n)
+    sv, sn = scan.vertices.numpy(), scan.normals.numpy()
+
+    def pairs(C):
+        """Residuals, weights and report numbers of the current field C."""
+        y = y0 + Phi @ C
+        d, idx = scan.tree.query(y, k=1)
+        q, m = sv[idx], sn[idx]
+        r = ((y - q) * m).sum(1)
+        keep = (d <= rho) & (np.abs((normals * m).sum(1)) >= normal_agreement)
+        if not keep.any():
+            return None
+        sigma = max(1.4826 * float(np.median(np.abs(r[keep]))), 0.05)
+        return y, q, m, r, keep, sigma, float(keep.mean()), float(np.median(d[keep]))
+
+    C = C_before = np.zeros((K, 3))
+    state = pairs(C)
+    for a in stiffness:
+        if state is None:
+            break
+        if noise is not None and state[5] < noise:  # the previous level fits better than the noise allows
+            C = C_before
+            state = pairs(C)
+            break
+        C_before = C
+        for _ in range(rounds):
+            if state is None:
+                break
+            y, q, m, r, keep, sigma, _, _ = state
+            w = keep / (1.0 + (r / (3.0 * sigma)) ** 2) / sigma ** 2
+            J = (m[:, None, :] * Phi[:, :, None]).reshape(n, 3 * K)  # r = J C + r0
+            r0 = ((y0 - q) * m).sum(1)
+            H = J.T @ (w[:, None] * J) + a * bending + tangential * tangent_plane
+            g = J.T @ (w * r0)
+            if lm_ids is not None:
+                res = np.linalg.norm(y[lm_ids] - lm_pos, axis=1)
+                v = 1.0 / (1.0 + (res / (3.0 * landmark_sigma)) ** 2) / landmark_sigma ** 2
+                Pl = Phi[lm_ids]
+                H += np.kron(Pl.T @ (v[:, None] * Pl), np.eye(3))
+                g += (Pl.T @ (v[:, None] * (y0[lm_ids] - lm_pos))).reshape(-1)
+            C = np.linalg.solve(H, -g).reshape(K, 3)
+            state = pairs(C)
+    else:
+        if noise is not None and state is not None and state[5] < noise:
+            C = C_before
+            state = pairs(C)
+    sigma, share, distance = (state[5], state[6], state[7]) if state is not None else (float("nan"), 0.0, float("nan"))
+    y = y0 + Phi @ C
+    residuals = landmark_residuals(scan, torch.from_numpy(y), landmark_indices)
+    movement = float(np.linalg.norm(y - y0, axis=1).mean())
+    return SurfaceFit(torch.from_numpy(y), share, sigma, residuals, distance, movement)
+
+
+def scan_noise(scan: PreparedScan, k: int = 12, sample: int = 2000, seed: int = 0) -> float:
+    """Robust noise level (mm) of a scan's points about their local planes: 1.4826 x the median
+    distance of a point to the least-squares plane of its k nearest neighbours (itself excluded),
+    divided by sqrt(1 + 1/k), on up to ``sample`` random points. On a sparse scan it includes the
+    sampling's curvature bias, which a fit to the scan's nearest vertices also sees."""
+    v = scan.vertices.numpy()
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(v), size=min(sample, len(v)), replace=False)
+    _, idx = scan.tree.query(v[pick], k=min(k + 1, len(v)))
+    nb = v[idx[:, 1:]]
+    centre = nb.mean(1, keepdims=True)
+    _, _, vt = np.linalg.svd(nb - centre, full_matrices=False)
+    normal = vt[:, -1]
+    # a point's offset from the plane of k noisy neighbours has variance sigma^2 (1 + 1/k)
+    kk = idx.shape[1] - 1
+    return 1.4826 * float(np.median(np.abs(((v[pick] - centre[:, 0]) * normal).sum(1)))) / np.sqrt(1 + 1 / kk)
