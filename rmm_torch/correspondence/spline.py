@@ -48,6 +48,19 @@ def _masked_log(s: torch.Tensor, keep: Optional[torch.Tensor] = None) -> Tuple[t
     return torch.log(torch.where(keep, s, 1.0)), keep
 
 
+def kernel_matrix(points: torch.Tensor, control: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
+    """[m, n] phi(|points_r - control_i|) (dense, O(m n)), phi(r) = r^2 ln r = s ln s / 2 for s = r^2."""
+    out = torch.empty(points.shape[0], control.shape[0], dtype=torch.float64)
+    for r0 in range(0, points.shape[0], chunk):
+        a = points[r0:r0 + chunk]
+        du = a[:, :1] - control[:, 0]
+        dv = a[:, 1:] - control[:, 1]
+        s = du * du + dv * dv
+        log_s, keep = _masked_log(s)
+        out[r0:r0 + a.shape[0]] = torch.where(keep, 0.5 * s * log_s, 0.0)
+    return out
+
+
 @dataclass
 class ThinPlateSpline:
     """Phi(alpha) = offset + alpha @ linear + sum_i phi(|alpha - p_i|) weights_i.
@@ -139,9 +152,7 @@ class SplineBasis:
         if n < 4 or float(torch.linalg.svdvals(control - control.mean(0))[1]) < 1e-9:
             raise DataError(f"{what}: the texture coordinates are collinear; they cannot parametrise a surface")
         system = torch.zeros(n + 3, n + 3, dtype=torch.float64)
-        zero = ThinPlateSpline(control, torch.eye(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64),
-                               torch.zeros(2, n, dtype=torch.float64))
-        system[:n, :n] = zero.evaluate(control)  # K, through the kernel sum with identity weights
+        system[:n, :n] = kernel_matrix(control, control)  # K
         P = torch.cat([torch.ones(n, 1, dtype=torch.float64), control], 1)
         system[:n, n:] = P
         system[n:, :n] = P.T
