@@ -14,71 +14,54 @@ import torch
 
 from .database import FaceDatabase
 from .io.reference_layout import load_reference_layout
+from .settings import check_values, setting
 
 KINDS = ("synthetic", "sfm", "reference_layout")
 
 
 @dataclass
 class DataSettings:
-    """Attributes:
-        kind: ``synthetic``, ``sfm`` or ``reference_layout``.
-        root, collection, corrupt_collection, landmarks, texcoords: the folder of a
-            ``reference_layout`` database and its file names (empty or null: not read).
-        path: the Surrey Face Model ``.npz`` for ``sfm``.
-        identities, expressions: size of a drawn database.
-        missing_rate, corrupt_rate: shares of the slots hidden / replaced by simulated scans.
-        permuted_rate: share of the identities whose expression labels are permuted.
-        drifted_rate, drift_mm: share of the registered shapes slid over their surface, and by how much.
-        identity_dependence, performance_noise: how expressions depend on the person, and a
-            per-shape performance term (:func:`rmm_torch.synthetic.draw_tensor`).
-        spatial_variation: > 0 draws the harder variant, expressions that differ per identity in
-            space, out of the blendshapes' span (1.0: the benchmarks' harder sets).
-        seed: seeds the draw.
-    """
+    """Where a run's database comes from (the Hydra ``data`` schema): read from files, or drawn with
+    known truth and damaged at given rates."""
 
-    kind: str = "synthetic"
-    root: Optional[str] = None
-    collection: str = "FileCollection.txt"
-    corrupt_collection: Optional[str] = "CorrFileCollection.txt"
-    landmarks: Optional[str] = "LmksAll_Indices.txt"
-    texcoords: Optional[str] = "TextureCoordinates.txt"
-    path: Optional[str] = None
-    identities: int = 12
-    expressions: int = 6
-    missing_rate: float = 0.2
-    corrupt_rate: float = 0.0
-    permuted_rate: float = 0.0
-    drifted_rate: float = 0.0
-    drift_mm: float = 3.0
-    identity_dependence: float = 1.0
-    performance_noise: float = 0.25
-    spatial_variation: float = 0.0
-    seed: int = 0
+    kind: str = setting("synthetic", "synthetic (built-in faces), sfm (drawn from the Surrey Face Model at path) or "
+                                     "reference_layout (the original tool's folder at root)", choices=KINDS)
+    root: Optional[str] = setting(None, "reference_layout: the database folder")
+    collection: str = setting("FileCollection.txt", "reference_layout: the file collection")
+    corrupt_collection: Optional[str] = setting("CorrFileCollection.txt", "reference_layout: the corrupt scans' "
+                                                                           "collection (empty or null: none)")
+    landmarks: Optional[str] = setting("LmksAll_Indices.txt", "reference_layout: the template landmark indices")
+    texcoords: Optional[str] = setting("TextureCoordinates.txt", "reference_layout: the template texture coordinates")
+    path: Optional[str] = setting(None, "sfm: the Surrey Face Model .npz")
+    identities: int = setting(12, "drawn: identities", ge=2)
+    expressions: int = setting(6, "drawn: expressions", ge=2)
+    missing_rate: float = setting(0.2, "drawn: share of the slots hidden", ge=0.0, le=1.0)
+    corrupt_rate: float = setting(0.0, "drawn: share of the slots replaced by simulated scans", ge=0.0, le=1.0)
+    permuted_rate: float = setting(0.0, "drawn: share of the identities whose expression labels are permuted",
+                                   ge=0.0, le=1.0)
+    drifted_rate: float = setting(0.0, "drawn: share of the registered shapes slid over their surface", ge=0.0,
+                                  le=1.0)
+    drift_mm: float = setting(3.0, "drawn: how far a drifted shape slides at most (mm)", ge=0.0)
+    identity_dependence: float = setting(1.0, "drawn: how much expressions depend on the person", ge=0.0)
+    performance_noise: float = setting(0.25, "drawn: a per-shape performance term (unpredictable)", ge=0.0)
+    spatial_variation: float = setting(0.0, "drawn: > 0 the harder variant, expressions that differ per identity "
+                                            "in space (1: the benchmarks' harder sets)", ge=0.0)
+    seed: int = setting(0, "drawn: seeds the draw")
 
     def validate(self) -> None:
-        """Raise ValueError naming the first setting that is out of range."""
-        if self.kind not in KINDS:
-            raise ValueError(f"data.kind must be one of {KINDS}, got '{self.kind}'")
-        if self.kind == "reference_layout":
-            if not self.root:
-                raise ValueError("data.root must name the database folder for data=reference_layout "
-                                 "(e.g. data.root=../shared/data/rmm_example)")
-            return
+        """ValueError naming the first setting that is out of range."""
+        check_values(self, "data")
+
+    def rules(self, path: str = "data") -> None:
+        """The rules between settings."""
+        if self.kind == "reference_layout" and not self.root:
+            raise ValueError("data.root must name the database folder for data=reference_layout "
+                             "(e.g. data.root=../shared/data/rmm_example)")
         if self.kind == "sfm" and not self.path:
             raise ValueError("data.path must name the Surrey Face Model .npz for data=sfm")
-        if self.identities < 2 or self.expressions < 2:
-            raise ValueError(f"data.identities and data.expressions must be >= 2, got {self.identities} and "
-                             f"{self.expressions}")
-        for name in ("missing_rate", "corrupt_rate", "permuted_rate", "drifted_rate"):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"data.{name} must lie in [0, 1], got {value}")
-        if self.missing_rate + self.corrupt_rate >= 1.0:
+        if self.kind != "reference_layout" and self.missing_rate + self.corrupt_rate >= 1.0:
             raise ValueError(f"data.missing_rate + data.corrupt_rate must be < 1 (some shapes must stay "
                              f"registered), got {self.missing_rate} + {self.corrupt_rate}")
-        if min(self.drift_mm, self.performance_noise, self.identity_dependence, self.spatial_variation) < 0:
-            raise ValueError("data.drift_mm, data.performance_noise, data.identity_dependence and "
-                             "data.spatial_variation must be >= 0")
 
 
 @dataclass

@@ -219,13 +219,19 @@ def specificity_curve(shapes: torch.Tensor, mode: str = "identity", components: 
     return {"components": ks, "error": errs}
 
 
-def model_quality(shapes: torch.Tensor, samples: int = 10000, seed: int = 0) -> Dict[str, dict]:
-    """Compactness, generalization and specificity curves for both modes."""
-    out = {"compactness": compactness_curve(shapes)}
-    out["components_for_90"] = {m: components_for(c) for m, c in out["compactness"].items()}
-    out["generalization"] = {m: generalization_curve(shapes, m) for m in ("identity", "expression")}
-    out["specificity"] = {m: specificity_curve(shapes, m, samples=samples, seed=seed)
-                          for m in ("identity", "expression")}
+def model_quality(shapes: torch.Tensor, samples: int = 2000, seed: int = 0) -> Dict[str, dict]:
+    """Compactness (every component), generalization and specificity (at 1, 2, 3, 5, 8, 12, 20, 30,
+    50 and all components) of the model of ``shapes`` [d2, d3, n, 3], per mode (paper section 5;
+    ``samples`` specificity samples, seeded by ``seed``)."""
+    d2, d3 = shapes.shape[:2]
+    comp = compactness_curve(shapes)
+    out = {"compactness": comp, "components_for_90": {m: components_for(c) for m, c in comp.items()},
+           "generalization": {}, "specificity": {}}
+    for mode, d in (("identity", d2), ("expression", d3)):
+        ks = sorted({1, 2, 3, 5, 8, 12, 20, 30, 50, d - 1} & set(range(1, d)))
+        if ks:
+            out["generalization"][mode] = generalization_curve(shapes, mode, ks)
+        out["specificity"][mode] = specificity_curve(shapes, mode, ks + [d] if ks else [d], samples, seed)
     return out
 
 

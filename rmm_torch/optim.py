@@ -14,6 +14,8 @@ from typing import Callable, Optional, Protocol, Sequence, Tuple
 
 import torch
 
+from .settings import setting
+
 
 class Term(Protocol):
     """An energy term: value (float) and gradient (a fresh tensor of x's shape) at x.
@@ -26,18 +28,11 @@ class Term(Protocol):
 
 @dataclass
 class LBFGSSettings:
-    """One ``torch.optim.LBFGS.step`` per shape visit (strong-Wolfe line search, zero tolerances,
-    so the evaluation budget is what stops it).
+    """One ``torch.optim.LBFGS.step`` per shape visit (strong-Wolfe line search, zero tolerances, so the
+    evaluation budget is what stops it)."""
 
-    max_eval: energy evaluations per shape visit (original: 50). history: memory (original: 5).
-    """
-
-    max_eval: int = 50
-    history: int = 5
-
-    def validate(self) -> None:
-        if self.max_eval < 1 or self.history < 1:
-            raise ValueError(f"lbfgs max_eval and history must be >= 1, got {self.max_eval} and {self.history}")
+    max_eval: int = setting(50, "energy evaluations per shape visit (original: 50)", ge=1)
+    history: int = setting(5, "L-BFGS memory (original: 5)", ge=1)
 
 
 class FunctionTerm:

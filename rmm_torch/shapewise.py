@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -25,10 +25,11 @@ from . import progress
 from .correspondence import CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, optimise_correspondence
 from .data_tensor import DataTensor
 from .database import FaceDatabase
-from .energies import DataTerm, GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator
+from .energies import DELTA, DataTerm, GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator
 from .optim import LBFGSSettings, Objective, lbfgs_minimise
 from .scans.alignment import icp
 from .scans.stage import ScanSettings, ScanState
+from .settings import group, setting
 
 log = logging.getLogger(__name__)
 
@@ -40,36 +41,17 @@ ENERGY_SCALES = ("gradient", "none")
 
 @dataclass
 class ShapeWiseSettings:
-    """The shape-wise pass.
+    """The shape-wise pass (paper Algorithm 1; weights: the paper's and the original tool's)."""
 
-    Attributes:
-        refine_missing: run the pass on missing slots after the initial estimate (always on for
-            ``completion="rmm"``, the paper's).
-        w_compactness: weight of E_C (paper: 1). w_reg: w_R of E_R^1 (paper and original: 20).
-        w_data: w_D of E_D for corrupt slots (original: 0.002).
-        delta: delta_2 = delta_3 of E_C (paper: 0.01).
-        energy_scale: ``gradient`` divides each shape's objective by the max-norm of its initial
-            gradient, so L-BFGS's first step and line search work in mm (:class:`ShapeWisePass`);
-            ``none`` uses the raw energy (the original).
-        lbfgs: the L-BFGS step per shape visit.
-    """
-
-    refine_missing: bool = False
-    w_compactness: float = 1.0
-    w_reg: float = 20.0
-    w_data: float = 0.002
-    delta: float = 0.01
-    energy_scale: str = "gradient"
-    lbfgs: LBFGSSettings = field(default_factory=LBFGSSettings)
-
-    def validate(self) -> None:
-        if self.energy_scale not in ENERGY_SCALES:
-            raise ValueError(f"shape_wise.energy_scale must be one of {ENERGY_SCALES}, got '{self.energy_scale}'")
-        if min(self.w_compactness, self.w_reg, self.w_data) < 0:
-            raise ValueError("shape_wise weights w_compactness, w_reg and w_data must be >= 0")
-        if self.delta <= 0:
-            raise ValueError(f"shape_wise.delta must be > 0, got {self.delta}")
-        self.lbfgs.validate()
+    refine_missing: bool = setting(False, "run the pass on missing slots after any completion (always for "
+                                          "completion=rmm)")
+    w_compactness: float = setting(1.0, "weight of E_C (paper: 1)", ge=0.0)
+    w_reg: float = setting(20.0, "w_R of E_R^1 (paper and original: 20)", ge=0.0)
+    w_data: float = setting(0.002, "w_D of E_D for corrupt slots (original: 0.002)", ge=0.0)
+    energy_scale: str = setting("gradient", "gradient: each shape's objective divided by its initial gradient's "
+                                            "max-norm, so L-BFGS steps in mm; none: the raw energy (the original)",
+                                choices=ENERGY_SCALES)
+    lbfgs: LBFGSSettings = group(LBFGSSettings, "the L-BFGS step per shape visit")
 
 
 class ShapeWisePass:
@@ -90,9 +72,10 @@ class ShapeWisePass:
 
     def __init__(self, db: FaceDatabase, data: DataTensor, slots: Sequence[Slot], settings: ShapeWiseSettings,
                  scans: ScanState, scan_settings: ScanSettings, seed: int,
-                 correspondence: Optional[CorrespondenceSettings] = None):
+                 correspondence: Optional[CorrespondenceSettings] = None, delta: float = DELTA):
         self.db, self.data, self.slots = db, data, [tuple(s) for s in slots]
         self.settings, self.scans, self.scan_settings = settings, scans, scan_settings
+        self.delta, self.correspondence = delta, correspondence
         n = db.num_vertices
         values = data.values
         self.operator = bilaplacian_operator(db.faces, n, dtype=values.dtype, device=values.device)
@@ -110,8 +93,7 @@ class ShapeWisePass:
             t0 = time.perf_counter()
             first = tuple(db.registered.nonzero()[0].tolist())  # not db.shapes[db.registered]: a copy of them all
             self.problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[first],
-                                                 db.outer_boundary, db.inner_boundary, correspondence,
-                                                 f"{db.source}: texcoords")
+                                                 db.outer_boundary, db.inner_boundary, f"{db.source}: texcoords")
             log.info("vertex correspondence: spline basis of %d control points factorised in %.1f s "
                      "(%.1f mm per texture unit; %d outer-boundary, %d fixed inner-boundary vertices)",
                      n, time.perf_counter() - t0, self.problem.mm_per_unit, len(self.problem.outer),
@@ -135,7 +117,7 @@ class ShapeWisePass:
                 e_d[(i, e)] = data_energy
         self.scans.data_energy.update(e_d)
         self.iteration += 1
-        delta = self.settings.delta
+        delta = self.delta
         record = {"iteration": self.iteration, "E_C": float(self.cache.compactness(delta, delta)),
                   "E_R_mean": e_r_total / max(len(self.slots), 1), "seconds": time.perf_counter() - t0}
         if e_d:
@@ -162,7 +144,7 @@ class ShapeWisePass:
             self.scans.transforms[(i, e)] = transform
             data_term = DataTerm(scan, transform, self.scan_settings.rho)
         smooth = SmoothnessTerm(self.smooth, self.reference_laplacian[(i, e)])
-        objective = Objective([(cfg.w_compactness, ShapeCompactness(self.cache, i, e, cfg.delta, cfg.delta)),
+        objective = Objective([(cfg.w_compactness, ShapeCompactness(self.cache, i, e, self.delta, self.delta)),
                                (cfg.w_reg, smooth), (cfg.w_data if data_term is not None else 0.0, data_term)])
         previous = param.detach().clone()
         scale, initial = 1.0, None
@@ -182,9 +164,9 @@ class ShapeWisePass:
             state = self.registered_states[(i, e)] = self.problem.shape(self.db.shapes[i, e].reshape(-1, 3),
                                                                          self.operator)
         cfg = self.settings
-        info = optimise_correspondence(state, self.problem, ShapeCompactness(self.cache, i, e, cfg.delta, cfg.delta),
+        info = optimise_correspondence(state, self.problem, ShapeCompactness(self.cache, i, e, self.delta, self.delta),
                                        self.smooth, self.cache.excluded_mean(i, e).view(n, 3),
-                                       cfg.energy_scale == "gradient")
+                                       cfg.energy_scale == "gradient", self.correspondence.w_reg)
         v = state.vertices(self.problem.param)
         state.local.release()
         self.cache.update(i, e, v.reshape(-1))

@@ -157,7 +157,7 @@ class RMMTrainer:
             if cfg.relabel:
                 scanned, evidence = self._scans_for_relabelling(db, estimate.shapes, estimate.estimator)
                 relabelled = relabel(db, estimate, cfg.relabelling, cfg.outer_iterations, cfg.seed, self.logger,
-                                     evidence)
+                                     evidence, cfg.delta)
                 db, perm, passes = relabelled.database, relabelled.permutation, relabelled.passes
                 if relabelled.changed:
                     estimate.validator = None
@@ -217,8 +217,7 @@ class RMMTrainer:
         scans, settings = prepare_scans(db, initial, cfg.scans), cfg.scans
         if settings.fit and settings.fit_method == "auto" and scans.scans:
             scans.choice = choose_fit_method(db, estimator, settings, cfg.seed)
-            settings = replace(settings, fit_method=scans.choice["fit_method"],
-                               model_prior_weight=scans.choice["model_prior_weight"])
+            settings = replace(settings, fit_method=scans.choice["fit_method"])
         if (settings.fit or settings.surface) and scans.scans:
             initial = fit_scans(db, initial, scans, settings, inplace)
         return scans, initial
@@ -264,7 +263,7 @@ class RMMTrainer:
         # the estimate is the trainer's own and not used after this: the pass writes into it
         data = DataTensor(initial.to(dev, cfg.torch_dtype), db.registered.to(dev), db.corrupt.to(dev), copy=False)
         shape_wise = ShapeWisePass(db, data, slots, cfg.shape_wise, scans, cfg.scans, cfg.seed,
-                                   cfg.correspondence if correspondence else None)
+                                   cfg.correspondence if correspondence else None, cfg.delta)
         if resume is not None:
             shape_wise.load_state_dict(resume["pass"])
             log.info("resuming after outer iteration %d of %d", shape_wise.iteration, cfg.outer_iterations)

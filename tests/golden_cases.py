@@ -140,6 +140,10 @@ def fit_case(cfg):
     return result.shapes.numpy(), result.permutation.numpy(), metrics
 
 
+#: metrics recorded before a setting became a constant, and no longer reported (the value is fixed)
+RETIRED = ("scan_fit_choice.model_prior_weight",)
+
+
 def differences(expected: dict, got: dict) -> List[str]:
     """Human-readable differences between two outcomes (empty: the same)."""
     out = []
@@ -155,7 +159,8 @@ def differences(expected: dict, got: dict) -> List[str]:
         if worst > ABS_TOL:
             slots = sorted(set(np.flatnonzero(np.abs(a - b).max(1) > ABS_TOL).tolist()))
             out.append(f"shapes: sketch differs by up to {worst:.3g} at slots {slots[:10]}")
-    em, gm = expected["metrics"], got["metrics"]
+    em = {k: v for k, v in expected["metrics"].items() if k not in RETIRED}
+    gm = got["metrics"]
     for key in sorted(set(em) | set(gm)):
         if key not in gm:
             out.append(f"metric {key}: missing (was {em[key]!r})")

@@ -81,11 +81,15 @@ def test_cli_resume_without_checkpoint_is_a_one_line_error(tmp_path):
     assert proc.returncode == 2 and "no checkpoint to resume from" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_resume_with_vertex_correspondence_equals_uninterrupted_run(tmp_path):
+def test_resume_with_vertex_correspondence_equals_uninterrupted_run(tmp_path, monkeypatch):
     """The re-parametrisation state (z, R, t, local spline expansions, re-parametrised registered
     shapes) travels through the checkpoint."""
+    import rmm_torch.correspondence.paper as paper_criterion
+
+    monkeypatch.setattr(paper_criterion, "SUB_RUNS", 2)  # short visits
+    monkeypatch.setattr(paper_criterion, "SUB_RUN_EVALS", 5)
     syn = make_database(None, 5, 3, missing_rate=0.1, drifted_rate=0.3, seed=4)
-    cfg = dict(vertex_correspondence=True, correspondence={"sub_runs": 2, "sub_run_evals": 5})
+    cfg = dict(vertex_correspondence=True)
     full = RMMTrainer(paper(outer_iterations=2, **cfg)).fit(syn.database)
     ckpt = tmp_path / "c.pt"
     part = RMMTrainer(paper(outer_iterations=1, runtime={"checkpoint": str(ckpt)}, **cfg)).fit(syn.database)

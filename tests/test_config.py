@@ -41,7 +41,7 @@ def compose_cfg(overrides):
 def test_nested_settings_from_dicts_and_objects():
     cfg = RMMConfig(relabel=True, seed=3, shape_wise={"lbfgs": {"max_eval": 7}, "w_reg": 4.0})
     assert cfg.shape_wise.lbfgs.max_eval == 7 and cfg.shape_wise.lbfgs.history == 5 and cfg.shape_wise.w_reg == 4.0
-    assert RMMConfig(shape_wise=ShapeWiseSettings(delta=0.5)).shape_wise.delta == 0.5
+    assert RMMConfig(shape_wise=ShapeWiseSettings(w_reg=0.5)).shape_wise.w_reg == 0.5
     paper = RMMConfig.paper(seed=1, shape_wise={"lbfgs": {"max_eval": 9}})
     # merged onto the paper's group, not onto the defaults
     assert paper.shape_wise.refine_missing and paper.shape_wise.energy_scale == "none"
@@ -55,14 +55,30 @@ def test_nested_settings_from_dicts_and_objects():
     (dict(completion="interaction"), "ranks"), (dict(shape_wise={"lbfgs": {"history": 0}}), "history"),
     (dict(shape_wise={"energy_scale": "log"}), "energy_scale"), (dict(scans={"rho": 0.0}), "rho"),
     (dict(estimate={"validation_fraction": 1.5}), "validation_fraction"), (dict(runtime={"threads": 0}), "threads"),
-    (dict(correspondence={"domain": [0.1, 1.2]}), "domain"),
-    (dict(scans={"frame": "world"}), "scans.frame"), (dict(scans={"surface_stiffness": [1.0, -1.0]}), "surface_stiffness"),
-    (dict(scans={"landmark_sigma": 0.0}), "landmark_sigma"), (dict(scans={"same_frame_mm": -1.0}), "same_frame_mm"),
-    (dict(scans={"surface_noise": -0.1}), "surface_noise"),
+    (dict(correspondence={"threshold": 1.0}), "correspondence.threshold must be > 1"),
+    (dict(scans={"frame": "world"}), "scans.frame"), (dict(scans={"icp_iterations": -1}), "icp_iterations"),
+    (dict(delta=0.0), "delta must be > 0"), (dict(relabelling={"misfit_drop": 1.0}), r"misfit_drop must lie in \[0, 1\)"),
+    (dict(correspondence={"criterion": "nearest"}), "criterion must be one of prediction, paper"),
 ])
 def test_out_of_range_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):
         RMMTrainer(RMMConfig(**bad))
+
+
+def test_at_most_40_settings_each_documented_in_one_line():
+    from rmm_torch.settings import leaves
+
+    rows = list(leaves(RMMConfig))
+    assert len(rows) <= 40
+    for name, _, doc in rows:
+        assert doc and "\n" not in doc, name
+
+
+def test_a_removed_setting_is_refused_naming_it():
+    """Internal thresholds are module constants, not settings (the CLI's one-line error for their old
+    keys: test_cli_bad_setting_is_one_line_and_exit_2)."""
+    with pytest.raises(TypeError, match="relabelling has no setting 'misfit_override'"):
+        RMMConfig(relabelling={"misfit_override": 0.3})
 
 
 def test_hydra_schema_lists_every_field_of_every_settings_class():
@@ -91,6 +107,7 @@ def test_cli_bad_setting_is_one_line_and_exit_2(tmp_path):
     for args, message in ((["data.missing_rate=1.5"], "data.missing_rate"), (["data=reference_layout"], "data.root"),
                           (["trainer.seed=abc"], "'abc' of type 'str' could not be converted to Integer"),
                           (["trainer.nosuch=1"], "Key 'nosuch' not in 'RMMConfig'"),
+                          (["trainer.relabelling.misfit_override=0.3"], "trainer.relabelling.misfit_override"),
                           (["experiment=nosuch"], "correspondence, corrupt, full, missing, relabel")):
         proc = subprocess.run([sys.executable, "-m", "rmm_torch.cli.train", *args, f"hydra.run.dir={tmp_path}"],
                               capture_output=True, text=True, timeout=300)
@@ -144,6 +161,21 @@ def test_well_typed_python_settings_are_kept():
     import torch
 
     cfg = RMMConfig(seed=np.int64(3), device=torch.device("cpu"), correspondence={"threshold": 3},
-                    scans={"surface_noise": None}, estimate={"ranks": [2, 3]})
-    assert cfg.seed == 3 and cfg.device == "cpu" and cfg.scans.surface_noise is None
+                    runtime={"threads": None}, estimate={"ranks": [2, 3]})
+    assert cfg.seed == 3 and cfg.device == "cpu" and cfg.runtime.threads is None
     assert cfg.correspondence.threshold == 3.0 and isinstance(cfg.correspondence.threshold, float)
+
+
+def test_cfg_job_documents_every_setting_in_one_line():
+    """``rmm-train --cfg job`` prints the composed settings as YAML, each leaf with its one-line doc."""
+    import yaml
+
+    from rmm_torch.cli.train import _job_config_lines
+
+    lines = _job_config_lines(compose_cfg(["experiment=full"]))
+    assert yaml.safe_load("\n".join(lines))["trainer"]["relabel"] is True  # still YAML
+    trainer = lines[lines.index(next(ln for ln in lines if ln.startswith("trainer:"))) + 1:]
+    trainer = trainer[:next(k for k, ln in enumerate(trainer) if not ln.startswith(" "))]
+    leaves = [ln for ln in trainer if not ln.rstrip().split("#")[0].rstrip().endswith(":")]
+    assert len(leaves) == len(_fields(RMMConfig)) <= 40
+    assert all("  # " in ln and ln.split("  # ", 1)[1].strip() for ln in leaves)

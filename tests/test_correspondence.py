@@ -10,6 +10,7 @@ from rmm_torch import DataError, RMMConfig, RMMTrainer
 from rmm_torch.correspondence import (CorrespondenceProblem, CorrespondenceSettings, LocalSpline, RegisteredShape,
                                       Reparametrisation, SplineBasis, interior_basis, optimise_correspondence,
                                       register_to_prediction, tangential_disagreement)
+from rmm_torch.correspondence.spline import NEIGHBOURS
 from rmm_torch.geometry import boundary_loops
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
 from rmm_torch.metrics import correspondence_errors
@@ -129,7 +130,7 @@ def test_one_visit_lowers_the_energy_and_keeps_constraints():
     db = syn.database
     n = db.num_vertices
     operator = bilaplacian_operator(db.faces, n)
-    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None, CorrespondenceSettings())
+    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None)
     i, e = syn.drifted.nonzero()[0].tolist()
     state = problem.shape(db.shapes[i, e], operator)
     cache = GramCache(db.shapes.reshape(10, 5, -1))
@@ -172,13 +173,14 @@ def test_registration_to_a_true_prediction_restores_the_correspondence_on_the_su
     """Known answer: a drifted shape registered to its own true correspondence comes back to it,
     and its vertices stay on its surface (the spline's; measured against the mesh's tangent planes)."""
     db, truth = _low_rank_drifted()
-    settings = CorrespondenceSettings()
-    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None, settings)
+    from rmm_torch.correspondence.stage import MODES
+
+    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None)
     fixed = torch.zeros(db.num_vertices, dtype=torch.bool)
     fixed[torch.cat([problem.outer, problem.inner])] = True
-    basis = interior_basis(db.faces, db.num_vertices, settings.modes, fixed)
+    basis = interior_basis(db.faces, db.num_vertices, MODES, fixed)
     assert basis[fixed].abs().max() == 0.0 and basis.pow(2).mean(0).sub(1).abs().max() < 1e-9
-    state = RegisteredShape(problem.basis.fit(db.shapes[1, 2]), problem.basis.tree, settings.neighbours)
+    state = RegisteredShape(problem.basis.fit(db.shapes[1, 2]), problem.basis.tree, NEIGHBOURS)
     info = register_to_prediction(state, problem, truth[1, 2], basis)
     after = state.vertices(problem.param)
     before_err = float((db.shapes[1, 2] - truth[1, 2]).norm(dim=1).mean())
@@ -208,10 +210,11 @@ def test_default_criterion_moves_the_drifted_shape_and_leaves_the_others():
     assert not result.history or "correspondence_shapes" not in result.history[0]  # not in the shape-wise pass
 
 
-def test_default_criterion_moves_nothing_without_drift_or_when_moves_are_too_long(caplog):
+def test_default_criterion_moves_nothing_without_drift_or_when_moves_are_too_long(caplog, monkeypatch):
     """Undrifted shapes disagree with their predictions only by the predictions' error: nothing
-    moves. A drifted shape whose registration would move it farther than max_move x its gap is
+    moves. A drifted shape whose registration would move it farther than MAX_MOVE x its gap is
     left as it is and named."""
+    import rmm_torch.correspondence.stage as stage
     from rmm_torch.correspondence.stage import register_to_predictions
     from rmm_torch.completion.stage import EstimateSettings
 
@@ -221,7 +224,8 @@ def test_default_criterion_moves_nothing_without_drift_or_when_moves_are_too_lon
     assert rep.moved == {} and torch.equal(out.shapes, syn.database.shapes)
     assert "correspondence left as it is" in caplog.text and len(rep.iterations) == 1
     db, _ = _low_rank_drifted(4.0)
-    out, rep = register_to_predictions(db, CorrespondenceSettings(max_move=0.05), EstimateSettings())
+    monkeypatch.setattr(stage, "MAX_MOVE", 0.05)
+    out, rep = register_to_predictions(db, CorrespondenceSettings(), EstimateSettings())
     assert rep.moved == {} and rep.iterations[0]["rejected"] == [(1, 2)] and torch.equal(out.shapes, db.shapes)
 
 
@@ -291,33 +295,21 @@ def test_correspondence_off_or_without_texcoords_leaves_registered_shapes_unchan
 
 
 def test_bad_correspondence_settings_are_refused():
-    with pytest.raises(ValueError, match="reference"):
-        RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence={"reference": "mean"}))
-    with pytest.raises(ValueError, match="sub_runs"):
-        RMMTrainer(RMMConfig(correspondence={"sub_runs": 0}))
     with pytest.raises(ValueError, match="criterion"):
         RMMTrainer(RMMConfig(correspondence={"criterion": "energy"}))
     with pytest.raises(ValueError, match="threshold"):
         RMMTrainer(RMMConfig(correspondence={"threshold": 1.0}))
-    with pytest.raises(ValueError, match="max_move"):
-        RMMTrainer(RMMConfig(correspondence={"max_move": 0}))
-    with pytest.raises(ValueError, match="modes"):
-        RMMTrainer(RMMConfig(correspondence={"modes": 0}))
-    with pytest.raises(ValueError, match="suspect"):
-        RMMTrainer(RMMConfig(correspondence={"suspect": -1}))
-    with pytest.raises(ValueError, match="boundary_share"):
-        RMMTrainer(RMMConfig(correspondence={"boundary_share": 1.0}))
-    with pytest.raises(ValueError, match="error_scope"):
-        RMMTrainer(RMMConfig(correspondence={"error_scope": "identity"}))
-    with pytest.raises(ValueError, match="min_column"):
-        RMMTrainer(RMMConfig(correspondence={"min_column": 1}))
+    with pytest.raises(ValueError, match="iterations"):
+        RMMTrainer(RMMConfig(correspondence={"iterations": 0}))
+    with pytest.raises(ValueError, match="w_reg"):
+        RMMTrainer(RMMConfig(correspondence={"w_reg": -1.0}))
 
 
-def test_prediction_error_per_expression():
+def test_prediction_error_per_expression(monkeypatch):
     """Known answer: expression 0 is predicted to ~1 mm (one drifted shape at 5 mm), expression 1
     to ~3 mm, expression 2 has too few shapes and takes the database's error. A shape of expression
     1 at 5 mm is within twice its expression's error, though above twice the database's."""
-    from rmm_torch.correspondence import CorrespondenceSettings
+    import rmm_torch.correspondence.prediction as prediction
     from rmm_torch.correspondence import expression_errors, prediction_error
 
     rng = np.random.default_rng(0)
@@ -325,19 +317,18 @@ def test_prediction_error_per_expression():
     disagreement[(8, 0)] = 5.0
     disagreement.update({(i, 1): float(v) for i, v in enumerate(rng.uniform(2.8, 3.2, 9))})
     disagreement.update({(i, 2): 2.0 for i in range(3)})
-    settings = CorrespondenceSettings(min_column=6)
-    overall = prediction_error(list(disagreement.values()), settings.threshold)
-    errors = expression_errors(disagreement, set(), overall, settings, 3)
+    threshold = CorrespondenceSettings().threshold
+    overall = prediction_error(list(disagreement.values()), threshold)
     # by default an expression needs 30 shapes: these columns are too small, the database's error holds
-    assert expression_errors(disagreement, set(), overall, CorrespondenceSettings(), 3) == [overall] * 3
+    assert expression_errors(disagreement, set(), overall, threshold, 3) == [overall] * 3
+    monkeypatch.setattr(prediction, "MIN_COLUMN", 6)
+    errors = expression_errors(disagreement, set(), overall, threshold, 3)
     assert 0.9 < errors[0] < 1.1 and 2.8 < errors[1] < 3.2 and errors[2] == overall
-    assert 5.0 > settings.threshold * overall and 5.0 < settings.threshold * errors[1]
-    assert 5.0 > settings.threshold * errors[0]  # the drifted shape of expression 0 still stands out
+    assert 5.0 > threshold * overall and 5.0 < threshold * errors[1]
+    assert 5.0 > threshold * errors[0]  # the drifted shape of expression 0 still stands out
     # moved shapes do not count, and a column left with too few falls back
     moved = {(i, 1) for i in range(4)}
-    assert expression_errors(disagreement, moved, overall, settings, 3)[1] == overall
-    database = CorrespondenceSettings(error_scope="database", min_column=6)
-    assert expression_errors(disagreement, set(), overall, database, 3) == [overall] * 3
+    assert expression_errors(disagreement, moved, overall, threshold, 3)[1] == overall
 
 
 def test_predictions_without_the_suspects_are_not_pulled_by_their_drift():

@@ -5,7 +5,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from rmm_torch.cli.train import CONF_DIR, run
-from rmm_torch.relabel import RelabelSettings
+from rmm_torch.relabel.misfit import MISFIT_SHRINKAGE
 from rmm_torch.report import main as report_main
 
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
@@ -37,7 +37,7 @@ def test_experiment_composes_and_runs(name, tmp_path):
             assert set(rep["left_alone"]) <= names and set(rep["least_misfit_labelling"]) <= names
             assert all(not drop >= 0.3 for drop in rep["left_alone"].values())
             if not rep["skipped"]:  # the misfit's shrinkage is one of its candidates, with their counts
-                assert set(rep["misfit_agreement"]) == {str(float(a)) for a in RelabelSettings().misfit_shrinkage}
+                assert set(rep["misfit_agreement"]) == {str(float(a)) for a in MISFIT_SHRINKAGE}
                 assert str(rep["misfit_shrinkage"]) in rep["misfit_agreement"]
         outcome = saved["relabelling_outcome"]
         assert outcome["permuted"] + outcome["correct"] == 8 and 0 <= outcome["restored"] <= outcome["permuted"]

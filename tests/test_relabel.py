@@ -221,28 +221,25 @@ def test_relabelled_database_moves_names_masks_and_scans():
         db.relabelled(torch.zeros(5, 4, dtype=torch.long))
 
 
-def test_additive_stand_ins_leave_a_correct_database_unchanged():
+def test_additive_stand_ins_leave_a_correct_database_unchanged(monkeypatch):
+    import rmm_torch.relabel.passes as passes
+
+    monkeypatch.setattr(passes, "STAND_INS", "additive")  # the stand-ins and margin before the consistent ones
+    monkeypatch.setattr(passes, "MISSING_MARGIN_FACTOR", 0.5)
     syn = make_database(None, 12, 5, missing_rate=0.1, seed=5, performance_noise=0.25)
-    r = RMMTrainer(RMMConfig(relabel=True, relabelling={"stand_ins": "additive", "missing_margin_factor": 0.5})).fit(syn.database)
+    r = RMMTrainer(RMMConfig(relabel=True)).fit(syn.database)
     assert torch.equal(r.permutation, torch.arange(5).repeat(12, 1))
 
 
 def test_bad_relabel_settings():
-    with pytest.raises(ValueError, match="stand_ins"):
-        RelabelSettings(stand_ins="mean").validate()
-    with pytest.raises(ValueError):
-        RMMConfig(relabelling={"stand_ins": "mean"}).validate()
-    with pytest.raises(ValueError):
-        RelabelSettings(margin_factor=-1).validate()
-    with pytest.raises(ValueError):
-        RelabelSettings(levels=0).validate()
-    with pytest.raises(ValueError, match="misfit_drop"):
-        RelabelSettings(misfit_drop=1.0).validate()
-    for shrinkage in ([], [1.5], [0.0], ["a"], 0.5, [True]):
-        with pytest.raises(ValueError, match="misfit_shrinkage"):
-            RelabelSettings(misfit_shrinkage=shrinkage).validate()
-    with pytest.raises(ValueError, match="misfit_covariance_rows"):
-        RelabelSettings(misfit_covariance_rows=1).validate()
+    for bad, match in ((dict(margin_factor=-1), "relabelling.margin_factor must be >= 0"),
+                       (dict(levels=0), "relabelling.levels must be >= 1"),
+                       (dict(candidates=0), "relabelling.candidates must be >= 1"),
+                       (dict(misfit_drop=1.0), "misfit_drop")):
+        with pytest.raises(ValueError, match=match):
+            RMMConfig(relabelling=bad).validate()
+        with pytest.raises(ValueError, match=match):
+            relabel_pass(torch.eye(4), torch.arange(2).repeat(2, 1), 2, 2, 0, RelabelSettings(**bad))
 
 
 def test_reported_gain_is_the_whole_passs_measured_gain():
@@ -253,8 +250,9 @@ def test_reported_gain_is_the_whole_passs_measured_gain():
     d2, d3, _ = X.shape
     start = torch.arange(d3).repeat(d2, 1)
     report = relabel_pass(G, start, d2, d3, seed=0)
-    settings = RelabelSettings()
-    delta = settings.delta + settings.relative_delta * float(torch.trace(G)) / (d2 * d3)
+    from rmm_torch.relabel.passes import RELATIVE_DELTA
+
+    delta = 0.01 + RELATIVE_DELTA * float(torch.trace(G)) / (d2 * d3)
     final = report.permutation
     accepted = [c for c in report.changes if c.accepted]
     assert accepted and {c.identity for c in accepted} == set(report.changed)
@@ -453,18 +451,19 @@ def test_misfit_shrinkage_is_chosen_where_identities_vary_along_shared_direction
 
 
 @pytest.mark.parametrize("seed", [1, 3])
-def test_shrunk_misfit_restores_identities_that_perform_expressions_their_own_way(seed):
+def test_shrunk_misfit_restores_identities_that_perform_expressions_their_own_way(seed, monkeypatch):
     """Built-in 12 x 6, harder variant (expressions differing per identity in space), 25% permuted:
     with the per-coordinate misfit alone (shrinkage [1.0], the rule before) 2 and 0 of the 3 permuted
     identities were restored; with the chosen shrinkage (below 1 here) all 3, and still no correct
     identity changes."""
+    import rmm_torch.relabel.passes as passes
     from rmm_torch.metrics import relabelling_outcome
 
     syn = make_database(None, 12, 6, permuted_rate=0.25, seed=seed, performance_noise=0.25, spatial_variation=1.0)
     outcome = {}
-    for name, shrinkage in (("before", [1.0]), ("default", RelabelSettings().misfit_shrinkage)):
-        cfg = RMMConfig(relabel=True, seed=seed, outer_iterations=0, runtime={"threads": 1},
-                        relabelling={"misfit_shrinkage": shrinkage})
+    for name, shrinkage in (("before", (1.0,)), ("default", passes.MISFIT_SHRINKAGE)):
+        monkeypatch.setattr(passes, "MISFIT_SHRINKAGE", shrinkage)
+        cfg = RMMConfig(relabel=True, seed=seed, outer_iterations=0, runtime={"threads": 1})
         result = RMMTrainer(cfg).fit(syn.database)
         outcome[name] = relabelling_outcome(result.permutation, syn.true_permutation)
         if name == "default":
@@ -518,7 +517,7 @@ def test_shrunk_misfit_covariance_rows_are_bounded_on_large_databases():
 @pytest.mark.slow
 def test_thin_surrey_database_with_scans_restores_with_the_fixed_shrinkage():
     """Surrey 12 x 6, harder variant, 10% missing + 5% corrupt (scans), 25% permuted, seed 1: the
-    choice of shrinkage by agreement (candidates [1, 0.5, 0.2, 0.1], the default before 2026-12-21)
+    choice of shrinkage by agreement (candidates [1, 0.5, 0.2, 0.1], the rule before the fixed 0.5)
     took 1 in both passes (6 against 4 identities agreeing, then 10 against 8) and restored 1 of
     the 3 permuted identities; 0.5 restores 2, and no correct identity changes either way."""
     from rmm_torch.metrics import relabelling_outcome
@@ -539,7 +538,7 @@ def test_identity_whose_stand_ins_hide_its_labels_is_restored_by_misfit_and_resi
     has inputs 0 and 2 missing. With stand-ins in its missing slots E_C ranks its true labelling
     245th of the 720 (with its true missing shapes: 1st), while the expression misfit and the
     registered shapes' residual both rank it first; E_C's evidence rule kept it wrong (4 of the
-    5 permuted identities restored, `missing_by_residual=False`). The least-misfit labelling now
+    5 permuted identities restored, without MISSING_BY_RESIDUAL). The least-misfit labelling now
     stands on the misfit and the residual: 5 of 5, and no correct identity changes."""
     from rmm_torch.metrics import relabelling_outcome
     from rmm_torch.synthetic import load_sfm
@@ -641,7 +640,7 @@ def test_a_large_misfit_drop_restores_an_identity_against_e_c():
     """Surrey 20 x 6, harder variant, fully registered, 25% permuted, held-out seed 6: identity 2's
     true labelling is its least-misfit one (a drop of 0.67 against its input labels), but E_C
     prefers the wrong input labels by 0.011 (56-113x the evidence margin), so the misfit move
-    needing E_C's gain left it (4 of 5 restored). With ``misfit_override`` the misfit decides
+    needing E_C's gain left it (4 of 5 restored). With MISFIT_OVERRIDE the misfit decides
     there: 5 of 5, and no correct identity changes."""
     from rmm_torch.metrics import relabelling_outcome
     from rmm_torch.synthetic import load_sfm
@@ -653,7 +652,3 @@ def test_a_large_misfit_drop_restores_an_identity_against_e_c():
     assert outcome["restored"] == 5 and outcome["correct_changed"] == 0
     assert 2 in result.relabelling[0].misfit_moves
 
-
-def test_bad_misfit_override_is_refused():
-    with pytest.raises(ValueError, match="misfit_override"):
-        RelabelSettings(misfit_override=1.5).validate()

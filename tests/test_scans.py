@@ -280,7 +280,7 @@ def test_without_residual_subspace_the_corrupt_slot_gets_the_shape_wise_pass(cap
     assert not result.scan_fits and result.history and "E_D_mean" in result.history[0]
     auto = RMMTrainer(RMMConfig(**cfg)).fit(syn.database)
     assert auto.scan_fit_choice["fit_method"] == "both" and "subspace" not in auto.scan_fit_choice["median_mm"]
-    assert auto.scan_fit_choice["chosen"] == "both" and auto.scan_fit_choice["model_prior_weight"] == 1.0
+    assert auto.scan_fit_choice["chosen"] == "both"
     assert all(x is None for x in auto.scan_fit_choice["errors_mm"]["subspace"])
     assert set(auto.scan_fits) == set(syn.database.scans) and all("model" in r for r in auto.scan_fits.values())
 
@@ -339,12 +339,17 @@ def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
     surfaced = RMMTrainer(RMMConfig(scans={"surface": True}, **cfg)).fit(db)
     assert all("surface" in r and r["surface"]["scan_noise_mm"] > 0 for r in surfaced.scan_fits.values())
     # the built-in face's scans are sparse: the noise rule keeps the surface fit from following
-    # their sampling, and without it (surface_noise=0) the fit moves
+    # their sampling, and without it (a noise of 0) the fit moves
     assert all(r["surface"]["movement_mm"] == 0.0 for r in surfaced.scan_fits.values())
-    unruled = RMMTrainer(RMMConfig(scans={"surface": True, "surface_noise": 0.0}, **cfg)).fit(db)
-    assert all(r["surface"]["movement_mm"] > 0.05 for r in unruled.scan_fits.values())
-    auto = RMMTrainer(RMMConfig(scans={"same_frame_mm": 100.0}, **cfg)).fit(db)
-    assert all(r["frame"] == "model" for r in auto.scan_fits.values())
+    import rmm_torch.scans.stage as stage
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(stage, "scan_noise", lambda scan: 0.0)
+        unruled = RMMTrainer(RMMConfig(scans={"surface": True}, **cfg)).fit(db)
+        assert all(r["surface"]["movement_mm"] > 0.05 for r in unruled.scan_fits.values())
+        patch.setattr(stage, "SAME_FRAME_MM", 100.0)
+        auto = RMMTrainer(RMMConfig(**cfg)).fit(db)
+        assert all(r["frame"] == "model" for r in auto.scan_fits.values())
 
 
 def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces():
@@ -382,22 +387,17 @@ def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces
     assert with_junk == plain
 
 
-@pytest.mark.parametrize("bad", [dict(auto_candidates=[]), dict(auto_candidates=["auto"]),
-                                 dict(auto_candidates=["subspace", "nearest"]), dict(auto_probes=0),
-                                 dict(auto_max_shapes=2), dict(model_prior_weight=-0.5)])
-def test_auto_fit_method_settings_are_checked(bad):
-    with pytest.raises(ValueError, match="scans.(auto_|model_prior)"):
-        RMMTrainer(RMMConfig(scans={"fit_method": "auto", **bad}))
+def test_model_prior_weight_holds_the_model_fit_at_the_slots_own_coefficients(monkeypatch):
+    """MODEL_PRIOR_WEIGHT is the model fit's prior weight: a strong prior (centred at the slot's own
+    coefficients) keeps the fit near the estimate, a weak one lets it follow the scan."""
+    import rmm_torch.scans.stage as stage
 
-
-def test_model_prior_weight_holds_the_model_fit_at_the_slots_own_coefficients():
-    """``scans.model_prior_weight`` is the model fit's prior weight: a strong prior (centred at the
-    slot's own coefficients) keeps the fit near the estimate, a weak one lets it follow the scan."""
     syn = make_database(None, 10, 5, corrupt_rate=0.1, seed=2, performance_noise=0.25)
     cfg = dict(outer_iterations=0, estimate={"validation_folds": 3})
     moved = {}
     for weight in (0.1, 1e4):
-        result = RMMTrainer(RMMConfig(scans={"fit_method": "model", "model_prior_weight": weight}, **cfg)).fit(syn.database)
+        monkeypatch.setattr(stage, "MODEL_PRIOR_WEIGHT", weight)
+        result = RMMTrainer(RMMConfig(scans={"fit_method": "model"}, **cfg)).fit(syn.database)
         moved[weight] = np.mean([r["model"]["movement_mm"] for r in result.scan_fits.values()])
     assert moved[1e4] < 0.5 * moved[0.1]
 

@@ -57,9 +57,9 @@ def test_unknown_scores_are_refused():
         SelfValidator(db, score="median")
     with pytest.raises(ValueError, match="score must be one of"):
         SelfValidator(db).choose(score="mean")
-    from rmm_torch.completion.stage import EstimateSettings
+    from rmm_torch import RMMConfig
     with pytest.raises(ValueError, match="estimate.validation_score"):
-        EstimateSettings(validation_score="best").validate("auto")
+        RMMConfig(estimate={"validation_score": "best"}).validate()
 
 
 def test_relabelling_starts_from_the_rms_choice_and_the_result_uses_the_typical_one(monkeypatch):

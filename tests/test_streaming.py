@@ -130,15 +130,15 @@ def test_validator_on_identities_equals_validator_on_that_subdatabase():
         assert report.chosen.ranks[0] == 11  # the subset's full identity mode is the database's
 
 
-def test_large_database_validates_on_a_subset():
+def test_large_database_validates_on_a_subset(monkeypatch):
+    import rmm_torch.completion.stage as stage
     from rmm_torch import RMMConfig, RMMTrainer
 
     syn = _db(seed=8, d2=30, d3=4, missing=0.1)
-    res = RMMTrainer(RMMConfig(estimate={"validation_max_shapes": 40})).fit(syn.database)
+    monkeypatch.setattr(stage, "VALIDATION_MAX_SHAPES", 40)
+    res = RMMTrainer(RMMConfig()).fit(syn.database)
     assert res.validation.identities == 10
     assert torch.isfinite(res.shapes).all()
-    with pytest.raises(ValueError, match="validation_max_shapes"):
-        RMMConfig(estimate={"validation_max_shapes": 2}).validate()
 
 
 def test_progress_bars_pass_items_through_and_stay_off_for_short_loops(capsys):

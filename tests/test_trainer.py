@@ -76,14 +76,12 @@ def test_self_validation_never_reads_hidden_shapes():
 def test_config_rejects_unavailable_features():
     import pytest
 
-    with pytest.raises(ValueError):
-        RMMTrainer(RMMConfig(vertex_correspondence=True, correspondence={"neighbours": 1}))
-    with pytest.raises(ValueError):
-        RMMTrainer(RMMConfig(relabel=True, relabelling={"neighbours": "sideways"}))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="completion must be one of"):
         RMMTrainer(RMMConfig(completion="magic"))
-    with pytest.raises(ValueError, match="fit_components"):
-        RMMTrainer(RMMConfig(scans={"fit_components": 0}))
+    with pytest.raises(ValueError, match="scans.fit_method must be one of"):
+        RMMTrainer(RMMConfig(scans={"fit_method": "nearest"}))
+    with pytest.raises(ValueError, match="float64"):
+        RMMTrainer(RMMConfig(vertex_correspondence=True, dtype="float32"))
 
 
 def test_float32_runs_end_to_end():

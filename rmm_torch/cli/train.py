@@ -46,7 +46,10 @@ def _conf_dir() -> Path:
 
 CONF_DIR = _conf_dir()
 
-ConfigStore.instance().store(group="trainer", name="rmm_config", node=RMMConfig)
+# the trainer's options come from the settings classes themselves (one source each: the defaults, and
+# the paper preset of RMMConfig.paper()); the data sources are conf/data/*.yaml on this schema
+ConfigStore.instance().store(group="trainer", name="default", node=RMMConfig)
+ConfigStore.instance().store(group="trainer", name="paper", node=RMMConfig.paper())
 ConfigStore.instance().store(group="data", name="data_schema", node=DataSettings)
 
 
@@ -303,11 +306,67 @@ def override_error(overrides: List[str]) -> Optional[str]:
     return None
 
 
+#: the documentation of the configuration's own keys (the settings classes document theirs)
+_RUN_KEYS = {"resume": "continue a killed run from checkpoint.pt in its run dir (set hydra.run.dir to that dir)",
+             "progress": "progress bars on stderr for the long steps: auto (when stderr is a terminal), true or false",
+             "metrics": "what metrics.json measures",
+             "metrics.specificity_samples": "random model samples of the specificity curves",
+             "metrics.seed": "seeds those samples",
+             "experiment": "the experiment that set data and trainer values (conf/experiment/)"}
+
+
+def _job_config_lines(cfg: DictConfig) -> List[str]:
+    """The composed job configuration as YAML, each setting with its one-line documentation."""
+    import yaml
+
+    from ..settings import docs
+
+    notes = {**_RUN_KEYS, **docs(RMMConfig, "trainer."), **docs(DataSettings, "data."),
+             "trainer": "rmm_torch.RMMConfig (docs/: one page per stage)", "data": "rmm_torch.data.DataSettings"}
+    lines = ["# rmm-train: the settings of this run, each with what it decides; set any with KEY=VALUE"]
+
+    def emit(node, prefix: str, indent: int) -> None:
+        for key, value in node.items():
+            name = f"{prefix}{key}"
+            doc = notes.get(name, "")
+            if isinstance(value, dict):
+                lines.append(" " * indent + f"{key}:" + (f"  # {doc}" if doc else ""))
+                emit(value, name + ".", indent + 2)
+                continue
+            text = yaml.safe_dump(value, default_flow_style=True, width=10 ** 6).strip()
+            text = text[:-4].rstrip() if text.endswith("\n...") else text.removesuffix("...").rstrip()
+            entry = " " * indent + f"{key}: {text}"
+            lines.append(f"{entry:<44}  # {doc}" if doc else entry)
+
+    emit(OmegaConf.to_container(cfg, resolve=True), "", 0)
+    return lines
+
+
+def _print_job_config(overrides: List[str]) -> None:
+    """``rmm-train --cfg job``: the composed configuration with one line of documentation a setting."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    print("\n".join(_job_config_lines(cfg)))
+
+
 def main() -> None:
     if not (CONF_DIR / "config.yaml").is_file():
         print(f"rmm-train: error: configuration folder {CONF_DIR} not found (reinstall rmm_torch)", file=sys.stderr)
         sys.exit(2)
     args = sys.argv[1:]
+    for flag in (["--cfg", "job"], ["-c", "job"], ["--cfg=job"]):
+        at = next((k for k in range(len(args)) if args[k:k + len(flag)] == flag), None)
+        if at is not None:
+            rest = args[:at] + args[at + len(flag):]
+            if not any(a.startswith("-") for a in rest):
+                problem = override_error(rest)
+                if problem:
+                    print(f"rmm-train: error: {problem}", file=sys.stderr)
+                    sys.exit(2)
+                _print_job_config(rest)
+                return
     if not any(a.startswith("-") for a in args):  # a plain run (flags: --help, --multirun, ... go to Hydra)
         problem = override_error(args)
         if problem:

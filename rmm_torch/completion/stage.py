@@ -15,53 +15,26 @@ from typing import Callable, Dict, List, Optional
 import torch
 
 from ..database import FaceDatabase
+from ..settings import setting
 from . import baselines
 from .estimators import Estimator, complete
-from .validation import VALIDATION_SCORES, SelfValidator, ValidationReport, validation_identities
+from .validation import (VALIDATION_MAX_SHAPES, VALIDATION_SCORES, SelfValidator, ValidationReport,
+                         validation_identities)
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class EstimateSettings:
-    """Settings of the initial estimate.
+    """Settings of the initial estimate and of the self-validation that chooses it (docs/completion.md)."""
 
-    Attributes:
-        ranks: (r2, r3) interaction ranks for ``completion="interaction"``.
-        validation_folds, validation_fraction: self-validation folds and the share of slots each hides.
-        validation_margin: the interaction must beat the additive fit by this share of its
-            validated error to be chosen (the simpler model wins near ties).
-        validation_max_shapes: above this many slots, self-validation runs on a seeded subset of
-            about this many shapes (whole identities), and the ranks it chooses complete the whole
-            database (:func:`rmm_torch.completion.validation_identities`; README, Scale).
-        validation_score: what the estimators are ranked by, ``"typical"`` (the mean error of the
-            best-predicted three quarters of hidden shapes) or ``"rms"`` (over all of them);
-            :meth:`rmm_torch.completion.SelfValidator.score`.
-    """
-
-    ranks: Optional[List[int]] = None
-    validation_folds: int = 5
-    validation_fraction: float = 0.05
-    validation_margin: float = 0.05
-    validation_max_shapes: int = 2500
-    validation_score: str = "typical"
-
-    def validate(self, completion: str) -> None:
-        if completion not in ESTIMATORS:
-            raise ValueError(f"completion must be one of {tuple(ESTIMATORS)}, got '{completion}'")
-        if completion == "interaction" and (self.ranks is None or len(self.ranks) != 2 or min(self.ranks) < 0):
-            raise ValueError("completion='interaction' needs estimate.ranks=[r2, r3] (two ranks >= 0)")
-        if self.validation_folds < 1:
-            raise ValueError(f"estimate.validation_folds must be >= 1, got {self.validation_folds}")
-        if not 0.0 < self.validation_fraction < 1.0:
-            raise ValueError(f"estimate.validation_fraction must lie in (0, 1), got {self.validation_fraction}")
-        if not 0.0 <= self.validation_margin < 1.0:
-            raise ValueError(f"estimate.validation_margin must lie in [0, 1), got {self.validation_margin}")
-        if self.validation_score not in VALIDATION_SCORES:
-            raise ValueError(f"estimate.validation_score must be one of {VALIDATION_SCORES}, "
-                             f"got {self.validation_score!r}")
-        if self.validation_max_shapes < 6:
-            raise ValueError(f"estimate.validation_max_shapes must be >= 6, got {self.validation_max_shapes}")
+    ranks: Optional[List[int]] = setting(None, "(r2, r3) interaction ranks for completion=interaction")
+    validation_folds: int = setting(5, "self-validation folds", ge=1)
+    validation_fraction: float = setting(0.05, "share of the slots each fold hides", gt=0.0, lt=1.0)
+    validation_margin: float = setting(0.05, "an interaction must beat the additive fit's validated error by "
+                                             "this share to be chosen", ge=0.0, lt=1.0)
+    validation_score: str = setting("typical", "what ranks the estimators: typical (the best-predicted 3/4 of "
+                                                "hidden shapes) or rms (all of them)", choices=VALIDATION_SCORES)
 
 
 @dataclass
@@ -123,7 +96,7 @@ def _interaction(db: FaceDatabase, settings: EstimateSettings, seed: int) -> Ini
 
 
 def _auto(db: FaceDatabase, settings: EstimateSettings, seed: int, score: Optional[str] = None) -> InitialEstimate:
-    identities = validation_identities(db.registered, settings.validation_max_shapes, seed)
+    identities = validation_identities(db.registered, VALIDATION_MAX_SHAPES, seed)
     validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, seed,
                               settings.validation_margin, identities, settings.validation_score)
     report = validator.choose(score=score)

@@ -48,14 +48,21 @@ def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float 
     return out
 
 
-def validation_identities(registered: torch.Tensor, max_shapes: int, seed: int = 0) -> Optional[torch.Tensor]:
+#: above this many slots self-validation runs on a seeded subset of about this many shapes (whole
+#: identities): what it decides (two ranks) needs a few thousand shapes, and its EM is cubic in the
+#: database size (docs/scale.md)
+VALIDATION_MAX_SHAPES = 2500
+
+
+def validation_identities(registered: torch.Tensor, max_shapes: int = VALIDATION_MAX_SHAPES, seed: int = 0
+                          ) -> Optional[torch.Tensor]:
     """The identities self-validation runs on: None (all) when the database has at most
     ``max_shapes`` slots; otherwise a seeded random subset of max(3, max_shapes // d3) identities
     (sorted), grown until every expression has a registered shape in it.
 
     Why a subset: the validation's EM costs O(|hidden + missing| N_obs^2) per fold, rank and
     iteration, cubic in N = d2 d3, while what it decides (two ranks) needs a few thousand shapes,
-    not all of them; the chosen ranks then apply to the whole database (README, Scale).
+    not all of them; the chosen ranks then apply to the whole database (docs/scale.md).
     """
     registered = registered.to(torch.bool)
     d2, d3 = registered.shape

@@ -13,9 +13,17 @@ from ..optim import FunctionTerm, LBFGSSettings, lbfgs_minimise
 from .problem import CorrespondenceProblem, RegisteredShape
 
 
+#: L-BFGS sub-runs per shape visit and evaluations per sub-run, each followed by a rigid re-alignment
+#: to the mean of the other shapes (the original's 5 x 10), and the L-BFGS memory (the original's 5)
+SUB_RUNS = 5
+SUB_RUN_EVALS = 10
+HISTORY = 5
+
+
 def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProblem, compactness_term,
-                            smoothness_term, excluded_mean: torch.Tensor, energy_scale: bool = True) -> dict:
-    """One visit of a registered shape: ``sub_runs`` L-BFGS sub-runs of E_C + w_R E_R^0 over z,
+                            smoothness_term, excluded_mean: torch.Tensor, energy_scale: bool = True,
+                            w_reg: float = 20.0) -> dict:
+    """One visit of a registered shape: :data:`SUB_RUNS` L-BFGS sub-runs of E_C + ``w_reg`` E_R over z,
     each followed by re-expansion of the local spline where the parameters moved, acceptance only
     if the energy went down, and a rigid re-alignment (rotation + translation) of the shape to
     ``excluded_mean`` [n, 3] (mean of the other shapes). Unlike the original, the re-alignment is
@@ -28,7 +36,6 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
     place; returns {"energy_before", "energy_after", "accepted" (sub-runs kept), "realigned"
     (re-alignments kept), "evaluations"}. The energy never goes up.
     """
-    cfg = problem.settings
     param, control = problem.param, problem.basis.control
     n = control.shape[0]
     evaluations = [0]
@@ -41,11 +48,11 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
         v = phi @ state.R.T + state.t
         ec, gc = compactness_term.value_and_grad(v.reshape(-1))
         er, gr = smoothness_term.value_and_grad(v, target[0])
-        value = ec + cfg.w_reg * er
+        value = ec + w_reg * er
         evaluations[0] += 1
         if not with_grad:
             return value, None
-        g_phi = (gc.view(n, 3) + cfg.w_reg * gr.view(n, 3)) @ state.R
+        g_phi = (gc.view(n, 3) + w_reg * gr.view(n, 3)) @ state.R
         alpha.backward(vjp(g_phi))
         return value, zt.grad
 
@@ -53,12 +60,12 @@ def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProbl
         if state.reference_laplacian is not None:  # the reference turns with the shape
             target[0] = state.reference_laplacian @ state.R.T
 
-    term, lbfgs = FunctionTerm(energy), LBFGSSettings(cfg.sub_run_evals, cfg.history)
+    term, lbfgs = FunctionTerm(energy), LBFGSSettings(SUB_RUN_EVALS, HISTORY)
     set_target()
     before = energy(state.z, False)[0]
     current = before
     accepted = realigned = 0
-    for _ in range(cfg.sub_runs):
+    for _ in range(SUB_RUNS):
         scale, initial = 1.0, None
         if energy_scale:
             initial = energy(state.z)

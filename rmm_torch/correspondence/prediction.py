@@ -22,11 +22,18 @@ from ..completion.validation import SelfValidator
 from ..errors import DataError
 from ..geometry import vertex_adjacency, vertex_normals
 from ..optim import FunctionTerm, LBFGSSettings, lbfgs_minimise
-from .settings import CorrespondenceSettings
 from .problem import CorrespondenceProblem, RegisteredShape
 from .spline import Reparametrisation, SplineBasis
 
 Slot = Tuple[int, int]
+
+#: L-BFGS runs per registration and evaluations per run, each run followed by re-expansion
+REGISTRATION_RUNS = 2
+REGISTRATION_EVALS = 30
+#: the predictions' error is estimated per expression where it has at least this many unmoved registered
+#: shapes (else over the database): from fewer, a third of them drifted, the robust median is itself too
+#: uncertain (20 x 7: per-expression errors moved fewer drifted shapes; docs/correspondence.md)
+MIN_COLUMN = 30
 
 
 def interior_basis(faces, n: int, modes: int, fixed: torch.Tensor) -> torch.Tensor:
@@ -102,14 +109,13 @@ def register_to_prediction(state: RegisteredShape, problem: CorrespondenceProble
     """Slide a registered shape over its own surface towards ``prediction`` [n, 3]: minimise the
     mean squared distance |Phi(p + delta(z0 + B c)) - q|^2 / n over the coefficients c [k, 2] (mm)
     of the smooth fields ``basis`` B [n, k] (:func:`interior_basis`), z0 the state's current free
-    variables. ``registration_runs`` L-BFGS runs of ``registration_evals`` evaluations, each followed
+    variables. :data:`REGISTRATION_RUNS` L-BFGS runs of :data:`REGISTRATION_EVALS` evaluations, each followed
     by re-expansion of the local spline where the parameters moved (:class:`LocalSpline`), and kept
     only if the exactly re-evaluated distance went down. No rigid move: the surface stays where it is.
 
     Cost per evaluation O(n K + n k). Updates ``state.z`` in place; returns {"distance_before",
     "distance_after" (RMS, mm), "accepted", "evaluations"}.
     """
-    cfg = problem.settings
     param, control = problem.param, problem.basis.control
     n = control.shape[0]
     q = prediction.to(torch.float64)
@@ -128,11 +134,11 @@ def register_to_prediction(state: RegisteredShape, problem: CorrespondenceProble
         alpha.backward(vjp((2.0 / n) * d @ state.R))
         return value, basis.T @ zt.grad
 
-    term, lbfgs = FunctionTerm(energy), LBFGSSettings(cfg.registration_evals, 10)
+    term, lbfgs = FunctionTerm(energy), LBFGSSettings(REGISTRATION_EVALS, 10)
     c = torch.zeros(basis.shape[1], 2, dtype=torch.float64)
     before = current = energy(c, False)[0]
     accepted = 0
-    for _ in range(cfg.registration_runs):
+    for _ in range(REGISTRATION_RUNS):
         trial = c.clone()
         lbfgs_minimise(term, trial, lbfgs, best_value=current)
         trial = trial.detach()
@@ -197,16 +203,16 @@ def prediction_error(values: List[float], threshold: float) -> float:
     return min(m, LOWER_QUARTILE_TO_MEDIAN * quartile)
 
 
-def expression_errors(disagreement: Dict[Slot, float], moved, error: float, settings: CorrespondenceSettings,
+def expression_errors(disagreement: Dict[Slot, float], moved, error: float, threshold: float,
                       num_expressions: int) -> List[float]:
-    """[d3] the predictions' tangential error per expression: :func:`prediction_error` over the
-    expression's registered shapes not in ``moved``, where there are at least ``settings.min_column``
-    of them; ``error`` (the database's) elsewhere, and everywhere with ``error_scope = "database"``."""
+    """[d3] the predictions' tangential error per expression: :func:`prediction_error` (with
+    ``threshold``) over the expression's registered shapes not in ``moved``, where there are at least
+    :data:`MIN_COLUMN` of them; ``error`` (the database's) elsewhere. How well the others predict a
+    shape depends on its expression: on the harder Surrey variant, 40 x 10 with 30% drifted, one
+    database-wide error flagged 27 drifted and 19 undrifted shapes, per-expression errors 29 and 2."""
     out = [error] * num_expressions
-    if settings.error_scope == "database":
-        return out
     for e in range(num_expressions):
         column = [d for s, d in disagreement.items() if s[1] == e and s not in moved]
-        if len(column) >= settings.min_column:
-            out[e] = prediction_error(column, settings.threshold)
+        if len(column) >= MIN_COLUMN:
+            out[e] = prediction_error(column, threshold)
     return out

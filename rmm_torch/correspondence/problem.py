@@ -9,8 +9,16 @@ import torch
 from scipy.spatial import cKDTree
 
 from ..geometry import boundary_loops
-from .settings import CorrespondenceSettings
-from .spline import LocalSpline, Reparametrisation, SplineBasis, ThinPlateSpline, mm_per_texture_unit
+from .spline import NEIGHBOURS, LocalSpline, Reparametrisation, SplineBasis, ThinPlateSpline, mm_per_texture_unit
+
+#: after each L-BFGS run the vertices that slid farther than this (mm) from their expansion centre are
+#: re-expanded (exact there); the others carry the expansion's third-order error (median 3e-6 mm, max
+#: 3e-4 mm at 0.1 mm of sliding on the Surrey-model mean)
+TRUST_MM = 0.1
+#: E_R's reference for the paper's criterion: "input" penalises the change of the bi-Laplacian from the
+#: input shape's (zero for an untouched shape); "none" is the original's E_R^0, which with w_R = 20
+#: slid every shape, correct or not (docs/correspondence.md)
+REFERENCE = "input"
 
 
 class RegisteredShape:
@@ -35,12 +43,10 @@ class RegisteredShape:
 
 class CorrespondenceProblem:
     """Everything shared by the registered slots of one database: the spline basis (factorised
-    once), the constraint map and the settings."""
+    once) and the constraint map."""
 
     def __init__(self, texcoords: torch.Tensor, faces: torch.Tensor, reference: torch.Tensor,
-                 outer: Optional[torch.Tensor], inner: Optional[torch.Tensor], settings: CorrespondenceSettings,
-                 what: str = "texcoords"):
-        settings.validate()
+                 outer: Optional[torch.Tensor], inner: Optional[torch.Tensor], what: str = "texcoords"):
         n = texcoords.shape[0]
         if outer is None or inner is None:
             loops = boundary_loops(faces, n)
@@ -48,20 +54,18 @@ class CorrespondenceProblem:
                 outer = torch.from_numpy(loops[0]) if loops else torch.zeros(0, dtype=torch.long)
             if inner is None:
                 inner = torch.from_numpy(np.concatenate(loops[1:])) if len(loops) > 1 else torch.zeros(0, dtype=torch.long)
-        self.settings = settings
         self.basis = SplineBasis(texcoords, what)
         self.mm_per_unit = mm_per_texture_unit(reference, texcoords.to(torch.float64), faces)
-        self.param = Reparametrisation(self.basis.control, outer, inner, self.mm_per_unit, settings.domain,
-                                       settings.outer_slack, settings.max_offset)
+        self.param = Reparametrisation(self.basis.control, outer, inner, self.mm_per_unit)
         self.outer, self.inner = outer, inner
-        self.trust = settings.trust_mm / self.mm_per_unit
+        self.trust = TRUST_MM / self.mm_per_unit
 
     def shape(self, vertices: torch.Tensor, operator: Optional[torch.Tensor] = None) -> RegisteredShape:
         """The state of a registered shape [n, 3]; ``operator`` (sparse bi-Laplacian) is needed for
-        ``reference="input"``."""
+        E_R relative to the input (:data:`REFERENCE`)."""
         ref = None
-        if self.settings.reference == "input":
+        if REFERENCE == "input":
             if operator is None:
-                raise ValueError("reference='input' needs the bi-Laplacian operator")
+                raise ValueError("E_R relative to the input needs the bi-Laplacian operator")
             ref = operator @ vertices.to(torch.float64)
-        return RegisteredShape(self.basis.fit(vertices), self.basis.tree, self.settings.neighbours, ref)
+        return RegisteredShape(self.basis.fit(vertices), self.basis.tree, NEIGHBOURS, ref)

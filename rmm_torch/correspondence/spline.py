@@ -16,7 +16,7 @@ Cost (n vertices, K near control points):
   control points is split into its K nearest control points, summed exactly (this holds the
   kernel's log singularity), and the far rest, a smooth function of alpha_k, replaced by its
   second-order Taylor expansion at a centre c_k (one O(n) far-field sum per vertex). After every
-  L-BFGS sub-run the vertices that slid farther than ``trust_mm`` from their centre are re-expanded
+  L-BFGS sub-run the vertices that slid farther than ``TRUST_MM`` from their centre are re-expanded
   at their new parameters, so they are exact; the others carry the third-order error (measured on
   the Surrey-model mean, n = 3448: median 3e-6 mm, max 3e-4 mm at 0.1 mm of sliding, the default;
   median 3e-4 mm, max 0.03 mm at 0.5 mm).
@@ -170,6 +170,10 @@ class SplineBasis:
         return ThinPlateSpline(self.control, sol[:n].clone(), sol[n].clone(), sol[n + 1:].clone())
 
 
+#: K of :class:`LocalSpline`: the control points summed exactly per vertex (the rest is a Taylor expansion)
+NEIGHBOURS = 16
+
+
 class LocalSpline:
     """O(n K) evaluation of one spline at n moving parameters (see the module docstring).
 
@@ -178,7 +182,7 @@ class LocalSpline:
     the current alpha (one dense far-field pass, O(n^2)); at its centre a vertex is exact.
     """
 
-    def __init__(self, spline: ThinPlateSpline, tree: cKDTree, neighbours: int = 32):
+    def __init__(self, spline: ThinPlateSpline, tree: cKDTree, neighbours: int = NEIGHBOURS):
         self.spline = spline
         self.tree = tree
         n = spline.control.shape[0]
@@ -259,6 +263,13 @@ class LocalSpline:
         return self.value_and_vjp(alpha)[0]
 
 
+#: the parameter box of rmm-spec 6.3 (texture units): ordinary vertices stay in [DOMAIN],
+#: outer-boundary vertices within OUTER_SLACK of their place, and no offset is longer than MAX_OFFSET
+DOMAIN = (-0.2, 1.2)
+OUTER_SLACK = 0.1
+MAX_OFFSET = 1.0
+
+
 class Reparametrisation:
     """Free variables z [n, 2] (in mm, see ``mm_per_unit``) -> parameter offsets delta [n, 2] within
     the box constraints of rmm-spec 6.3, smoothly:
@@ -272,8 +283,8 @@ class Reparametrisation:
     """
 
     def __init__(self, control: torch.Tensor, outer: Optional[torch.Tensor], inner: Optional[torch.Tensor],
-                 mm_per_unit: float, domain: Tuple[float, float] = (-0.2, 1.2), outer_slack: float = 0.1,
-                 max_offset: float = 1.0):
+                 mm_per_unit: float, domain: Tuple[float, float] = DOMAIN, outer_slack: float = OUTER_SLACK,
+                 max_offset: float = MAX_OFFSET):
         lower = (domain[0] - control).clamp_max(0.0)
         upper = (domain[1] - control).clamp_min(0.0)
         if outer is not None and len(outer):

@@ -10,12 +10,12 @@ the database agrees on. Each outer iteration:
    prediction along the shape's normals (:func:`rmm_torch.correspondence.tangential_disagreement`);
 2. estimates the prediction's own tangential error from the shapes not moved yet (a moved shape's
    disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`),
-   per expression (``error_scope``; :func:`expression_errors`);
+   per expression where it has enough shapes (:func:`expression_errors`);
 3. visits the registered shapes in a seeded order; a shape whose tangential disagreement with its
-   current prediction exceeds ``threshold`` times its expression's error (and ``min_gap_edges`` of an edge)
+   current prediction exceeds ``threshold`` times its expression's error (and :data:`MIN_GAP_EDGES` of an edge)
    slides over its own surface (:func:`rmm_torch.correspondence.register_to_prediction`, a
    thin-plate spline in texture space, so the surface is kept) towards the prediction made without
-   the *suspects*, the unmoved shapes whose disagreement exceeds ``suspect`` times the error (their
+   the *suspects*, the unmoved shapes whose disagreement exceeds :data:`SUSPECT` times the error (their
    drift would pull it), and is written back at once, so later predictions use it.
 
 Undrifted shapes disagree with their predictions only by the prediction's error, so they stay; when
@@ -45,10 +45,37 @@ from .problem import CorrespondenceProblem, RegisteredShape
 from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface, predict_slot,
                          prediction_error, register_to_prediction, tangential_disagreement, unfaithful_vertices)
 from .settings import CorrespondenceSettings
+from .spline import NEIGHBOURS
 
 log = logging.getLogger(__name__)
 
 Slot = Tuple[int, int]
+
+# The registration's internal constants (measured in docs/correspondence.md).
+#: the re-parametrisation is z = a field of the MODES smoothest vertex fields of the template that
+#: vanish on its boundaries (the smoothness prior, and a small L-BFGS problem)
+MODES = 100
+#: a registration that would leave a shape's vertices farther from its input on average than this
+#: multiple of its first tangential disagreement is undone: sliding onto the prediction moves them by
+#: about that gap; farther crosses features to meet a poor prediction, or follows its identity's
+#: shapes that slid (an outlier identity's shapes slid 7-17 mm together over three iterations without it)
+MAX_MOVE = 1.5
+#: a shape moves only if its tangential disagreement also exceeds this share of the template's median
+#: edge: on exactly low-rank data the predictions' error is ~1e-3 mm, and twice that is no drift
+MIN_GAP_EDGES = 0.05
+#: a vertex slides at most this share of its texture-space distance to the nearest boundary vertex:
+#: beyond a boundary the spline only extrapolates
+BOUNDARY_SHARE = 0.5
+#: vertices where the spline's Jacobian exceeds this multiple of the mesh's stretch do not slide
+#: (:func:`~.prediction.unfaithful_vertices`)
+SPLINE_STRETCH_LIMIT = 1.5
+#: a moving shape slides towards a prediction made without the unmoved shapes whose disagreement exceeds
+#: this multiple of the predictions' error (their drift would pull it; 0: off): Surrey 20 x 7, 30%
+#: drifted by 2 mm, -44% instead of -17%
+SUSPECT = 1.5
+#: slide only the share 1 - P^2 / d^2 of the way to the prediction (:func:`~.prediction.blend_share`);
+#: off: better at 12 x 7 with half the shapes drifted, mixed at 20 x 7, the same at 40 x 10
+BLEND = False
 
 
 @dataclass
@@ -60,7 +87,8 @@ class CorrespondenceReport:
     ([d3], what decided), ``threshold_mm`` and ``threshold_by_expression_mm`` (the disagreements a shape
     had to exceed), ``moved`` (slots moved in it),
     ``rejected`` (slots whose registration would have moved them farther from their input than
-    ``max_move`` x their first tangential disagreement, undone), ``seconds``. moved: per moved slot, the mean distance (mm) of its final vertices from its input.
+    :data:`MAX_MOVE` x their first tangential disagreement, undone), ``seconds``. moved: per moved slot, the mean
+    distance (mm) of its final vertices from its input.
     disagreement: per registered slot, the tangential disagreement (mm) with its prediction when
     the stage began. skipped: why nothing ran (empty when it ran).
     """
@@ -100,20 +128,20 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
     n = db.num_vertices
     t_start = time.perf_counter()
     problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[slots[0]], db.outer_boundary,
-                                    db.inner_boundary, settings, what=f"{db.source}: texcoords")
+                                    db.inner_boundary, what=f"{db.source}: texcoords")
     fixed = torch.zeros(n, dtype=torch.bool)
     fixed[problem.outer] = True
     fixed[problem.inner] = True
-    basis = interior_basis(db.faces, n, settings.modes, fixed)
+    basis = interior_basis(db.faces, n, MODES, fixed)
     reference = db.shapes[db.registered].mean(0)
-    unfaithful = unfaithful_vertices(problem.basis, reference, db.faces, settings.spline_stretch_limit)
-    keep_on_the_surface(problem.param, problem.basis.control, fixed, settings.boundary_share, unfaithful)
+    unfaithful = unfaithful_vertices(problem.basis, reference, db.faces, SPLINE_STRETCH_LIMIT)
+    keep_on_the_surface(problem.param, problem.basis.control, fixed, BOUNDARY_SHARE, unfaithful)
     log.info("vertex correspondence: spline basis of %d control points and %d smooth fields in %.1f s; %d vertices "
              "where the spline is not a faithful surface model do not slide", n, basis.shape[1],
              time.perf_counter() - t_start, int(unfaithful.sum()))
     edges = torch.cat([db.faces[:, [0, 1]], db.faces[:, [1, 2]], db.faces[:, [2, 0]]]).long()
     template = db.shapes[slots[0]]
-    floor = settings.min_gap_edges * float((template[edges[:, 0]] - template[edges[:, 1]]).norm(dim=1).median())
+    floor = MIN_GAP_EDGES * float((template[edges[:, 0]] - template[edges[:, 1]]).norm(dim=1).median())
     states: Dict[Slot, RegisteredShape] = {}
     generator = torch.Generator().manual_seed(seed)
     for iteration in range(settings.iterations):
@@ -129,25 +157,26 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
             report.disagreement = dict(disagreement)
         unmoved = [d for s, d in disagreement.items() if s not in report.moved] or list(disagreement.values())
         error = prediction_error(unmoved, settings.threshold)
-        by_expression = expression_errors(disagreement, report.moved, error, settings, db.num_expressions)
+        by_expression = expression_errors(disagreement, report.moved, error, settings.threshold,
+                                          db.num_expressions)
         limits = [max(settings.threshold * p, floor) for p in by_expression]
         moved: List[Slot] = []
         rejected: List[Slot] = []
         suspects = {s for s in slots if s not in report.moved
-                    and disagreement[s] > max(settings.suspect * by_expression[s[1]], floor)}
+                    and disagreement[s] > max(SUSPECT * by_expression[s[1]], floor)}
         for k in torch.randperm(len(slots), generator=generator).tolist():
             s = slots[k]
             prediction = predictions[s] if not moved else predict_slot(validator, estimator, s)
             tangential = disagreement[s] if not moved else tangential_disagreement(shapes[s], prediction, db.faces)[0]
             if tangential <= limits[s[1]]:
                 continue
-            if settings.suspect > 0 and suspects - {s}:
+            if SUSPECT > 0 and suspects - {s}:
                 prediction = predict_slot(validator, estimator, s, tuple(sorted(suspects - {s})))
-            if settings.blend:
+            if BLEND:
                 current = shapes[s].to(prediction.dtype)
                 prediction = current + blend_share(tangential, by_expression[s[1]]) * (prediction - current)
             if s not in states:
-                states[s] = RegisteredShape(problem.basis.fit(db.shapes[s]), problem.basis.tree, settings.neighbours)
+                states[s] = RegisteredShape(problem.basis.fit(db.shapes[s]), problem.basis.tree, NEIGHBOURS)
             state = states[s]
             before_z, before_local = state.z, state.local.state_dict()
             info = register_to_prediction(state, problem, prediction, basis)
@@ -157,7 +186,7 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
             # began with; farther means it slides across features to meet a poor prediction, or
             # follows siblings that slid (an identity's shapes sliding together barely change its
             # predictions: nothing else anchors that common mode).
-            if info["accepted"] == 0 or movement > settings.max_move * report.disagreement[s]:
+            if info["accepted"] == 0 or movement > MAX_MOVE * report.disagreement[s]:
                 state.z = before_z
                 state.local.load_state_dict(before_local)
                 rejected.append(s)

@@ -24,6 +24,18 @@ from typing import Optional
 import numpy as np
 import torch
 
+#: the misfit is measured on at most this many coordinates (a fixed random subset), which keeps it
+#: O(d2 d3 k) on large meshes
+MISFIT_COORDINATES = 3000
+#: the misfit's shrinkage candidates (1: per-coordinate weights; below 1 a Mahalanobis distance under
+#: the identities' own ways of performing an expression). With several, each pass takes the one the
+#: labels agree with best (:func:`choose_shrinkage`); 0.5 alone restored as many or more in every cell
+#: of scripts/bench_relabel_small.py, where the choice from (1, 0.5, 0.2, 0.1) took 1 (docs/relabelling.md)
+MISFIT_SHRINKAGE = (0.5,)
+#: the shrunk misfit's covariance is estimated from at most this many residuals (a seeded subset), so
+#: each identity costs O(rows^2 (rows + k))
+COVARIANCE_ROWS = 400
+
 
 class MisfitTable:
     """All identities' expression offsets by position under one labelling, sorted per coordinate,
@@ -35,7 +47,7 @@ class MisfitTable:
     """
 
     def __init__(self, offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, weighted: bool = True,
-                 shrinkage: float = 1.0, covariance_rows: int = 400, seed: int = 0):
+                 shrinkage: float = 1.0, covariance_rows: int = COVARIANCE_ROWS, seed: int = 0):
         d2, d3, k = offsets.shape
         self.shrinkage = float(shrinkage)
         self.offsets, self.judged = offsets, judged
@@ -221,7 +233,7 @@ class ExpressionMisfit:
 
 
 def choose_shrinkage(offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, candidates,
-                     covariance_rows: int = 400, seed: int = 0):
+                     covariance_rows: int = COVARIANCE_ROWS, seed: int = 0):
     """The shrinkage (of ``candidates``, each in (0, 1]) under which the labels ``labels`` [d2, d3]
     agree best with themselves: per candidate, how many identities (with data) have their
     least-misfit labelling equal to their current one, the others at theirs; ties go to the larger

@@ -22,7 +22,7 @@ the E_C gain of the best permutation found exceeds ``margin`` = ``margin_factor`
 |E_C change| that a random neighbour move causes on the identities' current labellings, a scale
 measured on the data in every pass. A mislabelled identity gains about what a label error costs a
 correct one; a correct identity gains nothing or, on small noisy databases, a fraction of it. With
-too few identities to estimate that scale (``min_identities``) the pass changes nothing and says so.
+too few identities to estimate that scale (:data:`MIN_IDENTITIES`) the pass changes nothing and says so.
 
 **Misfit rule** (not in the paper): at small sizes E_C alone moves correctly labelled identities
 (Surrey-model 12x6, expressions varying per identity in space: 12 of 27 correct identities moved,
@@ -31,12 +31,12 @@ every change must also lower the expression misfit of the inputs it moves
 (:class:`~.misfit.ExpressionMisfit`: the weighted mean squared distance of their expression
 offsets to the per-coordinate median of the other identities' offsets at each position, the others
 at their final labels; a Mahalanobis distance where identities perform expressions their own way,
-``misfit_shrinkage``) by at least ``misfit_drop`` of its value; a change that does not is undone and reported
+:data:`~.misfit.MISFIT_SHRINKAGE`) by at least ``misfit_drop`` of its value; a change that does not is undone and reported
 (``PassReport.left_alone``): E_C prefers it, but the identity's shapes give no independent sign of
 a label error. Then, in rounds until none moves, each identity is offered its least-misfit labelling
 (an assignment problem), taken where it clears the misfit rule and E_C's evidence rule against the
-pass's start, or where its misfit drop reaches ``misfit_override`` whatever E_C says
-(``misfit_candidates``, ``PassReport.misfit_moves``): where E_C's own search lands on a
+pass's start, or where its misfit drop reaches :data:`MISFIT_OVERRIDE` whatever E_C says
+(:data:`MISFIT_CANDIDATES`, ``PassReport.misfit_moves``): where E_C's own search lands on a
 wrong labelling of a mislabelled identity, or a group move relabels most identities at once, the
 misfit's labelling is more often right (harder variant, 20x6, seeds 1-3: 6 -> 13 of 15 restored).
 
@@ -45,13 +45,13 @@ misfit's labelling is more often right (harder variant, 20x6, seeds 1-3: 6 -> 13
 from the identity's registered inputs *in that candidate's positions* (the completion's additive +
 interaction model, the other identities held fixed), so the stand-ins never carry the old labels. A
 change that puts missing inputs at other positions than the input labels do needs a further
-``missing_margin_factor`` of the scale (charged against the input labels, so an identity moved by an
+:data:`MISSING_MARGIN_FACTOR` of the scale (charged against the input labels, so an identity moved by an
 early pass can move on or back without paying it twice), and it must also lower the least-squares
 residual of the identity's registered shapes about that prediction: E_C alone barely tells a missing
 input from a registered one at a similar position, because a misplaced shape's error lies along the
 expression mode, which the log-determinant charges little. For the same reason E_C's gain is no
 evidence for the least-misfit labelling of an identity with missing inputs where it moves them
-(``missing_by_residual``): the stand-ins, the most compact shapes a position can hold, make E_C
+(:data:`MISSING_BY_RESIDUAL`): the stand-ins, the most compact shapes a position can hold, make E_C
 favour labellings that leave the identity's most idiosyncratic positions to them, so there the
 misfit's drop and a lower residual decide.
 
@@ -71,15 +71,43 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 
+from ..energies.compactness import DELTA
+from ..settings import check_values
 from .energy import ConsistentIdentityEnergy, IdentityEnergy, virtual_shapes
-from .misfit import MisfitTable, choose_shrinkage, misfit_offsets
+from .misfit import (COVARIANCE_ROWS, MISFIT_COORDINATES, MISFIT_SHRINKAGE, MisfitTable, choose_shrinkage,
+                     misfit_offsets)
 from .search import neighbour, assignment_candidates, group_moves, threshold_accepting
 from .settings import RelabelSettings
 
 log = logging.getLogger(__name__)
 
-NEIGHBOURS = ("current", "best")
-STAND_INS = ("consistent", "additive")
+# The evidence rules' internal constants (measured in docs/relabelling.md).
+#: fewest identities for which relabelling is attempted: below it the data's scale of a label error
+#: (the median |E_C change| of random neighbour moves) cannot be told from sampling noise
+MIN_IDENTITIES = 5
+#: the further margin, in the same scale, for a labelling that puts missing inputs at other positions
+#: than the input labels do
+MISSING_MARGIN_FACTOR = 0.1
+#: delta's floor as a share of the mean squared norm of the centred shapes: with mm coordinates
+#: (mean 2-3e5 on Surrey-model sets) delta = 0.01 alone left E_C to the performance noise in the
+#: smallest eigenvalues (30x17 at 100% permuted: 0.90 restored without the floor, 1.00 with it)
+RELATIVE_DELTA = 1e-3
+#: sweeps of assignment-problem moves before threshold accepting (until none moves), and the most
+#: rounds of least-misfit labellings at the end of a pass
+SWEEPS = 10
+#: what a missing input stands for: "consistent" (the prediction refitted for each candidate;
+#: ConsistentIdentityEnergy) or "additive" (the additive prediction fitted once to the current labels)
+STAND_INS = "consistent"
+#: end each pass with group moves (two positions exchanged in a whole group of identities at once)
+GROUP_MOVES = True
+#: offer each identity its least-misfit labelling at the end of a pass
+MISFIT_CANDIDATES = True
+#: a least-misfit labelling that moves missing inputs stands on the misfit's drop and a lower residual
+#: of the registered shapes alone, without E_C's gain (Surrey 20x6 harder, seed 1: 4 -> 5 of 5 restored)
+MISSING_BY_RESIDUAL = True
+#: a least-misfit labelling whose misfit drop reaches this stands without E_C's gain (0: never):
+#: Surrey 20x6 harder, held-out seed 6, E_C kept wrong labels whose true labelling dropped the misfit by 0.67
+MISFIT_OVERRIDE = 0.5
 
 
 @dataclass
@@ -139,7 +167,8 @@ class PassReport:
 def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed: int,
                  settings: Optional[RelabelSettings] = None,
                  registered: Optional[torch.Tensor] = None, interaction_rank=(0, 0),
-                 pinned: Optional[torch.Tensor] = None, shapes: Optional[torch.Tensor] = None) -> PassReport:
+                 pinned: Optional[torch.Tensor] = None, shapes: Optional[torch.Tensor] = None,
+                 delta: float = DELTA) -> PassReport:
     """One pass over all identities in a fresh seeded random order (each sees the labelling as
     updated by those before it).
 
@@ -147,7 +176,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         gram: centred Gram matrix [N, N] of the complete current tensor, input-slot order.
         perm: current labelling long [d2, d3].
         registered: bool [d2, d3] in input order (None: all); the other inputs' shapes are
-            estimates, which the energies replace by stand-ins (see ``RelabelSettings.stand_ins``).
+            estimates, which the energies replace by stand-ins (see :data:`STAND_INS`).
         interaction_rank: (r2, r3) of the completion's interaction term, used by the consistent
             stand-ins ((0, 0): additive).
         pinned: bool [d2, d3] in input order (None: none): inputs that keep their input position,
@@ -165,11 +194,11 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
     offered its least-misfit labelling, in rounds (``PassReport.misfit_moves``).
     """
     settings = settings or RelabelSettings()
-    settings.validate()
+    check_values(settings, "relabelling")
     t0 = time.perf_counter()
     G = gram.detach().cpu().double().numpy()
     G4 = G.reshape(d2, d3, d2, d3)
-    delta = settings.delta + settings.relative_delta * float(np.trace(G)) / (d2 * d3)
+    delta = delta + RELATIVE_DELTA * float(np.trace(G)) / (d2 * d3)
     current = perm.cpu().numpy().astype(np.int64).copy()
     has_data = np.ones((d2, d3), bool) if registered is None else registered.cpu().numpy().astype(bool)
     pinned_np = np.zeros((d2, d3), bool) if pinned is None else pinned.cpu().numpy().astype(bool)
@@ -179,7 +208,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         missing = ~has_data[i]
         if not missing.any():
             return IdentityEnergy(G4, current, i, delta)
-        if settings.stand_ins == "consistent":
+        if STAND_INS == "consistent":
             return ConsistentIdentityEnergy(G, current, i, delta, missing, interaction_rank)
         return IdentityEnergy(G4, current, i, delta, missing, virtual_shapes(G, current, has_data, i))
 
@@ -203,7 +232,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         missing = ~has_data[i]
         if np.array_equal(missing[cand], missing[base]):
             return True
-        if settings.stand_ins == "consistent":
+        if STAND_INS == "consistent":
             # E_C barely tells a missing input from a registered one at a similar position (a
             # stand-in fits wherever it goes, and a misplaced shape's error lies along the
             # expression mode, which log-det charges little); least squares does
@@ -217,7 +246,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         """The least-misfit labelling ``cand`` (misfit drop ``drop`` against ``base``, at least
         ``misfit_drop``) replaces identity i's labels where E_C's evidence rule supports it; pins
         always hold. Without E_C's gain it stands where it moves missing inputs and their registered
-        shapes' residual drops (``missing_by_residual``): a stand-in is the most compact shape a
+        shapes' residual drops (:data:`MISSING_BY_RESIDUAL`): a stand-in is the most compact shape a
         position can hold, so E_C prefers the labellings that put the stand-ins where the
         identity's registered shapes are most its own (Surrey-model 20x6 harder, seed 1, identity
         0: with its true missing shapes E_C ranks the true labelling first of 720, with stand-ins
@@ -229,23 +258,23 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             return True
         if not np.array_equal(cand[pins[i]], pins[i]):
             return False
-        decides = bool(settings.misfit_override) and drop >= settings.misfit_override
+        decides = bool(MISFIT_OVERRIDE) and drop >= MISFIT_OVERRIDE
         missing = ~has_data[i]
         if np.array_equal(missing[cand], missing[base]):
             return decides
         # the residual needs the consistent stand-ins' least-squares fit
-        if settings.stand_ins != "consistent" or not f.residual(cand) < f.residual(base):
+        if STAND_INS != "consistent" or not f.residual(cand) < f.residual(base):
             return False
-        return settings.missing_by_residual or decides
+        return MISSING_BY_RESIDUAL or decides
 
     rng = np.random.default_rng(seed)
     report = PassReport(perm.clone())
     if d3 < 2:
         report.skipped = "a single expression has nothing to relabel"
         return report
-    if d2 < settings.min_identities:
+    if d2 < MIN_IDENTITIES:
         report.skipped = (f"{d2} identities are too few to tell a label error from sampling noise "
-                          f"(relabelling needs at least {settings.min_identities})")
+                          f"(relabelling needs at least {MIN_IDENTITIES})")
         return report
     swaps = max(1, int(math.floor(0.1 * d3 + 0.5)))
     # tau_0 as the original: half the sum of |dE| under full random permutations of ~10% of identities
@@ -263,14 +292,14 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         evaluations += 4
     scale = float(np.median(moves))
     margin = settings.margin_factor * scale
-    missing_margin = settings.missing_margin_factor * scale
+    missing_margin = MISSING_MARGIN_FACTOR * scale
     report.tau0, report.margin, report.scale = tau0, margin, scale
     report.missing_margin = missing_margin
     start = current.copy()
     stats: dict = {}
     # cheap sweeps first: each identity to its best assignment-problem labelling, repeated until no
     # identity moves, so that mislabelled identities agree on a consensus before the slow search
-    for _ in range(settings.sweeps):
+    for _ in range(SWEEPS):
         moved = False
         for i in rng.permutation(d2).tolist():
             f = energy(i)
@@ -290,7 +319,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             current[i] = best
         report.changes.append(IdentityChange(i, start[i].tolist(), current[i].tolist(), e0, e_best, margin,
                                              not np.array_equal(current[i], start[i]), n_eval))
-    if settings.group_moves:
+    if GROUP_MOVES:
         # only identities with no missing (or pinned) input take part
         current, report.group_moves, n_eval = group_moves(G4, current, has_data & ~pinned_np, delta, margin)
         evaluations += n_eval
@@ -311,10 +340,10 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         current[weakest[1]] = start[weakest[1]]
         report.undone.append(weakest[1])
     if shapes is not None and settings.misfit_drop > 0:
-        offsets = misfit_offsets(shapes, settings.misfit_coordinates, seed)
+        offsets = misfit_offsets(shapes, MISFIT_COORDINATES, seed)
         report.misfit_drop = settings.misfit_drop
-        rows = settings.misfit_covariance_rows
-        alpha, report.misfit_agreement = choose_shrinkage(offsets, has_data, start, settings.misfit_shrinkage,
+        rows = COVARIANCE_ROWS
+        alpha, report.misfit_agreement = choose_shrinkage(offsets, has_data, start, MISFIT_SHRINKAGE,
                                                           rows, seed)
         report.misfit_shrinkage = alpha
 
@@ -336,7 +365,7 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
                 current[i] = start[i]
                 report.left_alone.append((i, drop))
         # rounds until none moves: each restored identity sharpens the medians the others are judged by
-        for _ in range(settings.sweeps if settings.misfit_candidates else 0):
+        for _ in range(SWEEPS if MISFIT_CANDIDATES else 0):
             moved = False
             table = misfit_table(current)
             for i in rng.permutation(d2).tolist():

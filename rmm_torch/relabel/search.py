@@ -10,6 +10,13 @@ import numpy as np
 from .energy import IdentityEnergy
 from .settings import RelabelSettings
 
+#: threshold accepting: a level ends after more than this many consecutive rejections (the original's)
+PATIENCE = 50
+#: where a candidate comes from: "current" (paper Algorithm 2, a neighbour of the last accepted
+#: labelling, so an accepted uphill move can lead somewhere) or "best" (the original tool: always a
+#: neighbour of the best labelling, a random local search)
+NEIGHBOURS_OF = "current"
+
 
 def assignment_candidates(energy: IdentityEnergy, start: np.ndarray, steps: int = 10):
     """Start points for the search from two linear assignment problems (each a jump over many
@@ -101,7 +108,7 @@ def threshold_accepting(energy, start: np.ndarray, tau0: float, rng: np.random.G
         tau = tau0 * 0.5 ** t
         rejections = 0
         for _ in range(min(int(math.floor(0.1 * settings.candidates * 2 ** t + 0.5)), settings.candidates)):
-            base = cur if settings.neighbours == "current" else best
+            base = cur if NEIGHBOURS_OF == "current" else best
             cand = neighbour(base, swaps, rng)
             e = energy(cand)
             evaluations += 1
@@ -115,7 +122,7 @@ def threshold_accepting(energy, start: np.ndarray, tau0: float, rng: np.random.G
                     best, e_best = cand.copy(), e
             else:
                 rejections += 1
-                if rejections > settings.patience:
+                if rejections > PATIENCE:
                     break
     best, e_best, n_eval = transposition_descent(energy, best, e_best)
     return best, e0, e_best, evaluations + n_eval

@@ -14,6 +14,7 @@ import torch
 
 from ..completion.stage import InitialEstimate
 from ..database import FaceDatabase
+from ..energies.compactness import DELTA
 from ..errors import DataError
 from ..logger import RunLogger
 from ..streaming import tensor_gram
@@ -39,7 +40,8 @@ class Relabelled:
 
 
 def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettings, max_passes: int, seed: int,
-            logger: RunLogger, scanned: Optional[Dict[Tuple[int, int], torch.Tensor]] = None) -> Relabelled:
+            logger: RunLogger, scanned: Optional[Dict[Tuple[int, int], torch.Tensor]] = None,
+            delta: float = DELTA) -> Relabelled:
     """At most ``max_passes`` passes (at least one) on the complete current tensor; after a pass
     that changed labels the unknown slots are estimated again in the new labelling with the same
     estimator. A pass whose labelling would leave the database unusable is not taken.
@@ -71,7 +73,7 @@ def relabel(db: FaceDatabase, estimate: InitialEstimate, settings: RelabelSettin
             gram = tensor_gram(inputs)
             rep = relabel_pass(gram, out.permutation, d2, d3, seed=seed * 1000003 + it, settings=settings,
                                registered=db.registered | judged, interaction_rank=estimate.interaction_rank,
-                               pinned=db.corrupt & ~judged, shapes=inputs.reshape(d2, d3, -1))
+                               pinned=db.corrupt & ~judged, shapes=inputs.reshape(d2, d3, -1), delta=delta)
         finally:
             for slot, before in stand_ins.items():
                 inputs[slot] = before

@@ -19,14 +19,22 @@ from .stage import ScanSettings, Slot, fit_slot, fit_tools, prepare_scans
 
 log = logging.getLogger(__name__)
 
+#: the fits the self-validation chooses among (the model fit alone, "model", lost to "both" wherever
+#: the model fit paid; docs/scans.md)
+CANDIDATES = ("subspace", "both")
+#: registered shapes hidden in turn and given a simulated scan
+PROBES = 6
+#: the probes are drawn from a seeded subset of at most this many slots (whole identities)
+MAX_SHAPES = 400
+
 
 def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings: ScanSettings, seed: int
                       ) -> dict:
     """Self-validation of the scan fit (``scans.fit_method: auto``): which of
-    ``settings.auto_candidates`` reconstructs *this database's* faces best from scans of them.
+    :data:`CANDIDATES` reconstructs *this database's* faces best from scans of them.
 
-    Up to ``auto_probes`` registered shapes (seeded, spread over identities and expressions; on a
-    seeded subset of at most ``auto_max_shapes`` slots, whole identities) are each hidden in turn,
+    Up to :data:`PROBES` registered shapes (seeded, spread over identities and expressions; on a
+    seeded subset of at most :data:`MAX_SHAPES` slots, whole identities) are each hidden in turn,
     completed by ``estimator`` (the initial estimate's, not chosen again; None: additive) from the
     other registered shapes, given a scan simulated from the hidden shape
     (:func:`rmm_torch.synthetic.simulate_scan`: resampled, occluded, noisy, spiked, moved) and
@@ -35,19 +43,16 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
     log(its error / the best candidate's error on that probe) wins (paired: the probes' own
     difficulty varies 5x), the first candidate on a tie. A candidate that cannot fit (no residual
     subspace for ``subspace``) gets None errors and is not chosen. The same rule as the
-    completion's estimator choice, on scans: which fit pays depends on the faces (README, Corrupt
-    scans).
+    completion's estimator choice, on scans: which fit pays depends on the faces (docs/scans.md).
 
-    Returns ``{"chosen": candidate, "fit_method": the same, "model_prior_weight": the settings',
-    "errors_mm": {candidate: [per probe]}, "median_mm": {candidate: x},
+    Returns ``{"chosen": candidate, "fit_method": the same, "errors_mm": {candidate: [per probe]}, "median_mm": {candidate: x},
     "median_log_ratio_to_best": {candidate: x}, "probes": [slot names], "seconds": s}``; with no
     usable probe, the first candidate and empty errors.
     """
-
     t0 = time.perf_counter()
-    options = {m: dataclasses.replace(settings, fit_method=m) for m in settings.auto_candidates}
+    options = {m: dataclasses.replace(settings, fit_method=m) for m in CANDIDATES}
     candidates = list(options)
-    ids = validation_identities(db.registered, settings.auto_max_shapes, seed)
+    ids = validation_identities(db.registered, MAX_SHAPES, seed)
     sub = dataclasses.replace(db, scans={}) if ids is None else dataclasses.replace(
         db, shapes=db.shapes[ids], registered=db.registered[ids], scans={},
         names=None if db.names is None else [db.names[i] for i in ids.tolist()])
@@ -60,7 +65,7 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
     for rule in (lambda i, e: i not in {p[0] for p in probes} and e not in {p[1] for p in probes},
                  lambda i, e: i not in {p[0] for p in probes}, lambda i, e: True):
         for i, e in usable:  # spread: distinct identities and expressions first
-            if len(probes) < settings.auto_probes and (i, e) not in probes and rule(i, e):
+            if len(probes) < PROBES and (i, e) not in probes and rule(i, e):
                 probes.append((i, e))
     rng = np.random.default_rng(seed + 31337)
     errors: Dict[str, List[float]] = {m: [] for m in candidates}
@@ -95,8 +100,7 @@ def choose_fit_method(db: FaceDatabase, estimator: Optional[Estimator], settings
             errors[m].append(v)
         names.append(sub.slot_name(i, e))
     def result(chosen, **extra):
-        return {"chosen": chosen, "fit_method": options[chosen].fit_method,
-                "model_prior_weight": options[chosen].model_prior_weight, "errors_mm": errors, **extra,
+        return {"chosen": chosen, "fit_method": options[chosen].fit_method, "errors_mm": errors, **extra,
                 "probes": names, "seconds": time.perf_counter() - t0}
 
     if not names:

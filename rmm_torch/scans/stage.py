@@ -8,17 +8,18 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 
 from ..database import LANDMARK_NAMES, FaceDatabase
-from ..energies.data_term import DataTerm
+from ..energies.data_term import RHO, DataTerm
 from ..errors import DataError
 from ..fitting import Fit, fit_scan
 from ..geometry import Similarity, mean_motion
 from ..model import MultilinearModel
-from .alignment import PreparedScan, icp, landmark_alignment, landmark_residuals, overlap
+from ..settings import setting
+from .alignment import ICP_ITERATIONS, PreparedScan, icp, landmark_alignment, landmark_residuals, overlap
 from .subspace import fit_subspace, residual_subspace
 from .surface import fit_surface, scan_noise, smooth_basis
 
@@ -26,148 +27,38 @@ log = logging.getLogger(__name__)
 
 Slot = Tuple[int, int]
 
+#: a scan whose share of template vertices within rho after the alignment is below this is not used
+#: (a warning; the slot is completed as missing)
+MIN_OVERLAP = 0.2
+#: the model fit's prior weight (:func:`rmm_torch.fitting.fit_scan`, the prior centred at the slot's
+#: own coefficients): 1 is the Bayesian weight for the fit's estimated noise; harder Surrey 30x7 at
+#: 1-50% corrupt, 2.09-2.57 mm against 2.07-2.82 at 10 (docs/scans.md)
+MODEL_PRIOR_WEIGHT = 1.0
+#: frame auto: the scan is in the model's frame when the alignment moves the estimate by at most this
+#: (mm) on average, about twice the completion's rigid error by leave-one-out Procrustes on the real example
+SAME_FRAME_MM = 1.5
+
 
 FIT_METHODS = ("subspace", "model", "both")
 
 
 @dataclass
 class ScanSettings:
-    """How corrupt slots use their scans.
+    """How corrupt slots use their scans (docs/scans.md measures each choice)."""
 
-    Attributes:
-        rho: E_D truncation radius and ICP rejection distance (mm).
-        scale: fit a scale in the landmark alignment (a similarity, as the paper and original;
-            ``RMMConfig.paper()`` sets it). False (default) fits a rigid transform, for model and
-            scans both in mm: ICP refines no scale, and a scale from landmarks with 1 mm noise is
-            off by 1-3% (measured), i.e. 1-3 mm across a face.
-        icp_iterations: fixed ICP count after the alignment and before each shape-wise
-            optimisation of a corrupt slot (original: 20).
-        min_overlap: a scan whose share of template vertices within ``rho`` after alignment is
-            below this is not used (warning; the slot is completed as missing).
-        fit: fit each corrupt slot's estimate to its scan in the subspace where completions are
-            uncertain, with that subspace's variances as the prior
-            (:func:`rmm_torch.completion.residual_subspace`, :func:`rmm_torch.scans.fit_subspace`);
-            the fit becomes the slot's start and E_R reference. Not in the paper (``paper()`` turns
-            it off): point-to-plane E_D only informs the surface-normal part of a vertex's error,
-            a third of it on Surrey-model data (README), and the prior recovers the rest.
-        fit_components, fit_iterations: the subspace's size and the fit's rounds (ICP + solve).
-        fit_method: ``"subspace"``: the fit above; ``"model"``: the multilinear model learned from
-            the estimate (corrupt slots completed as missing; one more tensor of the data's size) is
-            fitted to the scan (:func:`rmm_torch.fitting.fit_scan`: landmarks, truncated
-            point-to-plane pairs, pose and coefficients jointly), starting at the slot's own
-            coefficients and pose, its prior centred there; ``"both"``: the model fit, then the
-            subspace fit from it; ``"auto"`` (default): chosen per database among
-            ``auto_candidates`` by self-validation on simulated scans of ``auto_probes`` of its
-            registered shapes (:func:`choose_fit_method`, on at most ``auto_max_shapes`` slots).
-            Which fit pays depends on the faces (README, measured): the subspace fit on the plain
-            Surrey-model generator (30 x 7, 10% corrupt: 0.139 mm against 0.211 for ``both``) and
-            the built-in faces (0.015 against 0.35), the model fit on real faces (the example's
-            corrupt slot, covered region: 0.907 against 1.165) and on the harder Surrey-model
-            variant (30 x 7, 25%: 2.23 against 3.34); its many coefficients follow the scan's noise
-            where the subspace's few directions explain the faces.
-        model_prior_weight: the model fit's prior weight (:func:`rmm_torch.fitting.fit_scan`'s
-            ``prior_weight``, the prior centred at the slot's own coefficients). 1, the Bayesian
-            weight for the estimated noise (10 until 2026-12-21). Measured on the harder
-            Surrey-model variant, 30 x 7, seed 1 (README): the corrupt slots' median error at 1 /
-            5 / 10 / 25 / 50% corrupt 2.50 / 2.15 / 2.57 / 2.09 / 2.28 mm against 2.36 / 2.07 /
-            2.82 / 2.23 / 2.42 at 10; seed 2, 10%: 2.11 against 2.10; the example's real slot
-            0.906 against 0.907. Offered to the self-validation as further candidates, 0.1, 1 and
-            10 tied on its probes (median log-ratios 0.006-0.015) at four times its cost, so the
-            weight is not chosen automatically.
-        surface: after the subspace fit (or from the completion where there is none), fit the
-            slot's surface to the scan by a smooth displacement field that keeps the estimate's
-            correspondence (:func:`rmm_torch.scans.fit_surface`: truncated point-to-plane, robust
-            landmarks, bending stiffness lowered step by step while the fit stays above the scan's
-            noise, a tangential prior). Not in the paper. Off by default: it brings the surface
-            onto the scan (normal error 0.17-0.22 -> 0.06 mm in a prototype on scans simulated in
-            the model frame) but not the correspondence, and with the noise rule it changed
-            nothing on the real-face self-validation, the harder Surrey generator or the real slot
-            (README).
-        surface_components, surface_stiffness, surface_tangential, landmark_sigma: the
-            displacement basis' size, the stiffness schedule, the tangential prior's weight and the
-            landmarks' noise (mm).
-        surface_noise: the noise (mm) below which the surface fit's residual must not go (the
-            discrepancy rule); None (default) estimates it from each scan
-            (:func:`rmm_torch.scans.scan_noise`), 0 turns the rule off. Off, the fit follows a
-            sparse scan's sampling (Surrey-model 30x7: 0.123 -> 0.233 mm) but reaches 1.06 mm on
-            the example's noise-free real scan, where the estimate (0.12 mm, the mesh's
-            curvature) stops it at once (README).
-        frame: where the scan's coordinates are. ``"scan"``: the scan has its own frame, and the
-            fitted shape is mapped back by the inverse of the estimated model -> scan transform.
-            ``"model"``: the scan is already in the database's frame (as the original example's
-            scan, and any scan a database's registrations were made on), and the fitted shape is
-            kept where the scan puts it: the transform estimated from the completion only finds
-            the correspondences, since its error is the completion's own rigid error (1.3 mm on
-            the original example). ``"auto"`` (default): ``"model"`` when the transform moves the
-            estimate by at most ``same_frame_mm`` on average, else ``"scan"``. The threshold is
-            about twice the completion's rigid error measured by leave-one-out Procrustes on the
-            example (0.4-0.9 mm); a scan misjudged either way carries a rigid error of that size.
-            Measured (README): on the example's real scan the alignment moves the subspace fit by
-            0.69 mm (the scan-free completion by 1.29 mm), and ``"model"`` makes the covered
-            region's mean error 1.16 mm instead of 1.56 (scans ignored: 1.50). ``RMMConfig.paper()`` uses ``"scan"``, as the original does.
-        refine: after the fit, also run the shape-wise E_C + w_D E_D + w_R E_R pass on the corrupt
-            slots (they always get it when they were not fitted: ``fit`` and ``surface`` off, or no
-            residual subspace without ``surface``). Off by default: on Surrey-model data it drags
-            the fit away (README).
-    """
-
-    rho: float = 5.0
-    scale: bool = False
-    icp_iterations: int = 20
-    min_overlap: float = 0.2
-    fit: bool = True
-    fit_components: int = 50
-    fit_iterations: int = 10
-    fit_method: str = "auto"
-    auto_candidates: List[str] = field(default_factory=lambda: ["subspace", "both"])
-    model_prior_weight: float = 1.0
-    auto_probes: int = 6
-    auto_max_shapes: int = 400
-    surface: bool = False
-    surface_components: int = 200
-    surface_stiffness: List[float] = field(default_factory=lambda: [100.0, 30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01])
-    surface_tangential: float = 1.0
-    landmark_sigma: float = 1.0
-    surface_noise: Optional[float] = None
-    frame: str = "auto"
-    same_frame_mm: float = 1.5
-    refine: bool = False
-
-    def validate(self) -> None:
-        if self.rho <= 0:
-            raise ValueError(f"scans.rho must be > 0 (mm), got {self.rho}")
-        if self.icp_iterations < 0:
-            raise ValueError(f"scans.icp_iterations must be >= 0, got {self.icp_iterations}")
-        if not 0.0 <= self.min_overlap <= 1.0:
-            raise ValueError(f"scans.min_overlap must lie in [0, 1], got {self.min_overlap}")
-        if self.fit_components < 1 or self.fit_iterations < 1:
-            raise ValueError("scans.fit_components and scans.fit_iterations must be >= 1")
-        if self.surface_components < 1:
-            raise ValueError(f"scans.surface_components must be >= 1, got {self.surface_components}")
-        if not self.surface_stiffness or any(a < 0 for a in self.surface_stiffness):
-            raise ValueError(f"scans.surface_stiffness must be a non-empty list of values >= 0, "
-                             f"got {list(self.surface_stiffness)}")
-        if self.surface_tangential < 0:
-            raise ValueError(f"scans.surface_tangential must be >= 0, got {self.surface_tangential}")
-        if self.surface_noise is not None and self.surface_noise < 0:
-            raise ValueError(f"scans.surface_noise must be >= 0 (mm) or null, got {self.surface_noise}")
-        if self.landmark_sigma <= 0:
-            raise ValueError(f"scans.landmark_sigma must be > 0 (mm), got {self.landmark_sigma}")
-        if self.fit_method not in FIT_METHODS + ("auto",):
-            raise ValueError(f"scans.fit_method must be 'auto', 'subspace', 'model' or 'both', got '{self.fit_method}'")
-        if not self.auto_candidates or any(m not in FIT_METHODS for m in self.auto_candidates):
-            raise ValueError(f"scans.auto_candidates must be a non-empty list of {FIT_METHODS}, "
-                             f"got {list(self.auto_candidates)}")
-        if self.model_prior_weight < 0:
-            raise ValueError(f"scans.model_prior_weight must be >= 0, got {self.model_prior_weight}")
-        if self.auto_probes < 1:
-            raise ValueError(f"scans.auto_probes must be >= 1, got {self.auto_probes}")
-        if self.auto_max_shapes < 6:
-            raise ValueError(f"scans.auto_max_shapes must be >= 6, got {self.auto_max_shapes}")
-        if self.frame not in ("auto", "model", "scan"):
-            raise ValueError(f"scans.frame must be 'auto', 'model' or 'scan', got '{self.frame}'")
-        if self.same_frame_mm < 0:
-            raise ValueError(f"scans.same_frame_mm must be >= 0 (mm), got {self.same_frame_mm}")
+    rho: float = setting(RHO, "E_D's truncation radius, ICP's rejection distance and the fits' pairing radius (mm)",
+                         gt=0.0)
+    scale: bool = setting(False, "fit a scale in the landmark alignment (a similarity, as the paper); false: rigid, "
+                                 "for model and scans both in mm")
+    icp_iterations: int = setting(ICP_ITERATIONS, "rigid ICP steps after the alignment and before each shape-wise "
+                                                  "visit of a corrupt slot (original: 20)", ge=0)
+    fit: bool = setting(True, "fit each corrupt slot's estimate to its scan (fit_method); not in the paper")
+    fit_method: str = setting("auto", "auto (chosen by self-validation on simulated scans of the database's own "
+                                      "faces), subspace, model or both", choices=("auto",) + FIT_METHODS)
+    surface: bool = setting(False, "then fit the slot's surface to the scan by a smooth displacement field")
+    frame: str = setting("auto", "where the scan's coordinates are: model (the database's frame), scan (its own; "
+                                 "the fit is mapped back) or auto", choices=("auto", "model", "scan"))
+    refine: bool = setting(False, "also run the shape-wise E_C + w_D E_D + w_R E_R pass on fitted corrupt slots")
 
 
 @dataclass
@@ -209,7 +100,7 @@ def prepare_scans(db: FaceDatabase, initial: torch.Tensor, settings: ScanSetting
         transform = landmark_alignment(prepared, v[db.landmark_indices], slot, settings.scale)
         transform, _ = icp(prepared, v, transform, settings.icp_iterations, settings.rho)
         share = overlap(prepared, v, transform, settings.rho)
-        if share < settings.min_overlap:
+        if share < MIN_OVERLAP:
             log.log(logging.DEBUG if quiet else logging.WARNING,
                     "%s (%s): only %.0f%% of the template lies within %.1f mm of the scan after alignment; "
                     "the scan is not used and the slot is completed as missing", slot, scan.name,
@@ -244,7 +135,7 @@ def fit_tools(db: FaceDatabase, initial: torch.Tensor, settings: ScanSettings, q
     if settings.fit and settings.fit_method in ("model", "both"):
         tools.model = MultilinearModel.from_tensor(initial, db.faces, landmark_indices=db.landmark_indices)
     if settings.fit and settings.fit_method != "model":
-        tools.basis, tools.variances = residual_subspace(db, settings.fit_components, centred=centred)
+        tools.basis, tools.variances = residual_subspace(db, centred=centred)
         if tools.basis.shape[0] == 0:
             if not quiet:
                 log.warning("%s: the registered shapes leave no residual subspace (too few of them, or exactly "
@@ -252,7 +143,7 @@ def fit_tools(db: FaceDatabase, initial: torch.Tensor, settings: ScanSettings, q
                             "the corrupt slots go through the shape-wise E_C + E_D + E_R pass instead")
             tools.basis = tools.variances = None
     if settings.surface:
-        tools.smooth = smooth_basis(db.faces, db.num_vertices, settings.surface_components)
+        tools.smooth = smooth_basis(db.faces, db.num_vertices)
     return tools
 
 
@@ -271,7 +162,7 @@ def fit_slot(db: FaceDatabase, shape: torch.Tensor, i: int, e: int, scan: Prepar
                     transform.t[None].to(model.core.dtype), None, None, 0)
         fit = fit_scan(model, db.scans[(i, e)], db.landmark_indices, start=start, rho=settings.rho,
                        scale=settings.scale, prior_mean=(model.U_id[i], model.U_exp[e]),
-                       prior_weight=settings.model_prior_weight)
+                       prior_weight=MODEL_PRIOR_WEIGHT)
         movement = float((fit.shapes[0].to(torch.float64) - shape).norm(dim=1).mean())
         shape, transform = fit.shapes[0].to(torch.float64), fit.transform(0)
         report["model"] = {"movement_mm": movement, "ranks": list(model.ranks),
@@ -280,7 +171,7 @@ def fit_slot(db: FaceDatabase, shape: torch.Tensor, i: int, e: int, scan: Prepar
         log.debug("%s: model fit to %s (ranks %s): moved %.2f mm on average, median distance to the scan %.2f mm",
                   slot, scan.name, tuple(model.ranks), movement, fit.report[0].get("scan_distance_mm", float("nan")))
     if tools.basis is not None:
-        fit = fit_subspace(scan, shape, tools.basis, tools.variances, transform, settings.fit_iterations, settings.rho)
+        fit = fit_subspace(scan, shape, tools.basis, tools.variances, transform, rho=settings.rho)
         shape, transform = fit.shape, fit.transform
         report["subspace"] = {"sigma_mm": fit.sigma, "inlier_share": fit.inlier_share,
                               "movement_mm": fit.movement, "components": int(tools.basis.shape[0])}
@@ -289,13 +180,11 @@ def fit_slot(db: FaceDatabase, shape: torch.Tensor, i: int, e: int, scan: Prepar
                   fit.movement, fit.sigma, 100 * fit.inlier_share, settings.rho)
     motion = mean_motion(transform, shape)
     frame = settings.frame if settings.frame != "auto" else \
-        ("model" if motion <= settings.same_frame_mm else "scan")
+        ("model" if motion <= SAME_FRAME_MM else "scan")
     if tools.smooth is not None:
-        noise = scan_noise(scan) if settings.surface_noise is None else settings.surface_noise
-        surf = fit_surface(scan, shape, db.faces, transform, tools.smooth, db.landmark_indices,
-                           tuple(settings.surface_stiffness), rho=settings.rho,
-                           landmark_sigma=settings.landmark_sigma, tangential=settings.surface_tangential,
-                           noise=noise or None, rounds=2)
+        noise = scan_noise(scan)  # the discrepancy rule's floor: the fit must not explain the scan's noise
+        surf = fit_surface(scan, shape, db.faces, transform, tools.smooth, db.landmark_indices, rho=settings.rho,
+                           noise=noise or None)
         on_scan = surf.shape
         report["surface"] = {"sigma_mm": surf.sigma, "scan_noise_mm": noise, "inlier_share": surf.inlier_share,
                              "movement_mm": surf.movement, "components": int(tools.smooth[0].shape[1])}

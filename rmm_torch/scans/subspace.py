@@ -21,7 +21,13 @@ from ..streaming import centred_gram
 from .alignment import PreparedScan, icp
 
 
-def residual_subspace(db: FaceDatabase, components: int = 50, rel_tol: float = 1e-9, dense_up_to: int = 3000,
+#: the residual subspace's size (its directions holding more than a 1e-9 share of the variation)
+SUBSPACE_COMPONENTS = 50
+#: the subspace fit's rounds (ICP + solve)
+SUBSPACE_ROUNDS = 10
+
+
+def residual_subspace(db: FaceDatabase, components: int = SUBSPACE_COMPONENTS, rel_tol: float = 1e-9, dense_up_to: int = 3000,
                       centred: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Tuple[torch.Tensor, torch.Tensor]:
     """Where completed shapes are uncertain: principal directions of what the least-squares
     additive fit leaves unexplained in the registered shapes (the identity x expression
@@ -93,7 +99,7 @@ class SubspaceFit:
 
 
 def fit_subspace(scan: PreparedScan, base: torch.Tensor, basis: torch.Tensor, variances: torch.Tensor,
-                 transform: Similarity, iterations: int = 10, rho: float = RHO,
+                 transform: Similarity, iterations: int = SUBSPACE_ROUNDS, rho: float = RHO,
                  icp_iterations: int = 3, tangential_weight: float = 0.0,
                  landmark_indices: Optional[torch.Tensor] = None, landmark_sigma: float = 1.0) -> SubspaceFit:
     """MAP fit of x = base + sum_k c_k basis_k, c ~ N(0, diag(variances)), to a scan.

@@ -21,7 +21,20 @@ from .alignment import PreparedScan, landmark_residuals
 _SMOOTH_BASES: dict = {}
 
 
-def smooth_basis(faces, n: int, components: int = 200) -> Tuple[np.ndarray, np.ndarray]:
+#: the displacement basis' size: the smoothest eigenvectors of the template's graph Laplacian
+SURFACE_COMPONENTS = 200
+#: the bending stiffness schedule, lowered step by step (optimal-step non-rigid ICP, Amberg et al. 2007)
+SURFACE_STIFFNESS = (100.0, 30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01)
+#: correspondence updates per stiffness level
+SURFACE_ROUNDS = 2
+#: the tangential prior's weight: without it the fit slides the correspondence (real faces: tangential
+#: error 0.94 -> 1.62 mm at weight 0.01, 0.93 at 1; docs/scans.md)
+SURFACE_TANGENTIAL = 1.0
+#: the scans' landmark noise (mm): the simulated scans' is 1 mm
+LANDMARK_SIGMA = 1.0
+
+
+def smooth_basis(faces, n: int, components: int = SURFACE_COMPONENTS) -> Tuple[np.ndarray, np.ndarray]:
     """(basis [n, K], eigenvalues [K]): the K smoothest eigenvectors of the template's graph
     Laplacian (random-walk normalised; columns scaled to mean square 1, so a unit coefficient moves
     vertices by about 1 mm), the basis of :func:`fit_surface`'s displacement field.
@@ -69,8 +82,9 @@ class SurfaceFit:
 
 def fit_surface(scan: PreparedScan, start: torch.Tensor, faces: torch.Tensor, transform: Similarity,
                 basis: Tuple[np.ndarray, np.ndarray], landmark_indices: Optional[torch.Tensor] = None,
-                stiffness: Tuple[float, ...] = (1.0, 0.1, 0.01), rounds: int = 3, rho: float = RHO,
-                landmark_sigma: float = 1.0, tangential: float = 1.0, normal_agreement: float = 0.5,
+                stiffness: Tuple[float, ...] = SURFACE_STIFFNESS, rounds: int = SURFACE_ROUNDS, rho: float = RHO,
+                landmark_sigma: float = LANDMARK_SIGMA, tangential: float = SURFACE_TANGENTIAL,
+                normal_agreement: float = 0.5,
                 noise: Optional[float] = None) -> SurfaceFit:
     """Non-rigid fit of ``start`` [n, 3] (model coordinates, placed on the scan by ``transform``)
     to the scan's surface by a smooth displacement field U = Phi C (Phi [n, K], C [K, 3]):
@@ -98,7 +112,7 @@ def fit_surface(scan: PreparedScan, start: torch.Tensor, faces: torch.Tensor, tr
     built-in 576-vertex face: 0.03 -> 0.43 mm). K is also capped at m / 20 for a scan of m points.
 
     Cost per round: one kd-tree query O(n log m) plus O(n K^2): about 0.3 s at n = 5996, K = 200,
-    so 6 s per slot for the stage's 9 stiffness levels x 2 rounds when the noise rule does not stop it.
+    so 6 s per slot for the 9 stiffness levels x 2 rounds when the noise rule does not stop it.
     """
     start = start.detach().to("cpu", torch.float64).reshape(-1, 3)
     n = start.shape[0]
