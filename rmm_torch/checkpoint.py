@@ -1,12 +1,15 @@
-"""Checkpoints of the shape-wise pass: written atomically after every outer iteration, read to
-resume a killed run with exactly the result of an uninterrupted one.
+"""Checkpoints of a fit: written atomically between stages and after every outer iteration of the
+shape-wise pass, read to resume a killed run with exactly the result of an uninterrupted one.
 
-A checkpoint holds only tensors, numbers and strings (``torch.load(weights_only=True)`` reads it):
-the shape-wise pass's ``state_dict`` (:class:`rmm_torch.stages.shapewise.ShapeWisePass`: the Gram
-cache's inner products bit for bit, so the resumed run does not re-accumulate them differently, the
-data tensor, the corrupt slots' transforms, with vertex correspondence each registered shape's
-parameters, pose and spline expansion, the shape-order generator, the history),
-plus the settings and a fingerprint of the database, which must match on resume.
+A checkpoint holds the stage to run next, the fit's state (:meth:`rmm_torch.pipeline.FitState.state_dict`:
+the data tensor, the labelling, the estimator, the scans' transforms and fits, the corrected
+registered shapes, the stages' reports), within the shape-wise pass the pass's own state
+(:class:`rmm_torch.shapewise.ShapeWisePass`: the Gram cache's inner products bit for bit, so the
+resumed run does not re-accumulate them differently, E_R's references, with vertex correspondence
+each registered shape's parameters, pose and spline expansion, the shape-order generator, the
+history), and the settings and a fingerprint of the database, which must match on resume. Only
+tensors, numbers, strings and the report classes are unpickled (``torch.load(weights_only=True)``
+with :data:`SAFE_CLASSES`).
 """
 from __future__ import annotations
 
@@ -16,12 +19,21 @@ from pathlib import Path
 
 import torch
 
+from .completion.estimate import Estimate
+from .completion.estimators import Estimator
+from .completion.stage import EstimateReport
+from .completion.validation import ValidationReport
+from .correspondence.stage import CorrespondenceReport
 from .errors import DataError
 from .io.atomic import atomic_write
+from .relabel.passes import IdentityChange, PassReport
+from .relabel.stage import RelabelReport
+from .scans.stage import ScanReport
+from .shapewise import ShapeWiseReport
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: settings (dotted paths of RMMConfig) that may differ between the killed run and its resumption
-RESUMABLE = ("outer_iterations", "device", "runtime.checkpoint", "runtime.threads")
+RESUMABLE = ("outer_iterations", "device", "runtime.checkpoint", "runtime.threads", "runtime.progress")
 
 
 def database_fingerprint(db) -> str:
@@ -57,6 +69,11 @@ def settings_of(config) -> dict:
     return {k: v for k, v in _flat(dataclasses.asdict(config)).items() if k not in RESUMABLE}
 
 
+#: the classes a checkpoint may hold besides tensors and builtins: the stages' reports and what they contain
+SAFE_CLASSES = [Estimate, Estimator, EstimateReport, ValidationReport, CorrespondenceReport, IdentityChange, PassReport,
+                RelabelReport, ScanReport, ShapeWiseReport]
+
+
 def save(path, state: dict) -> None:
     """Write ``state`` atomically (a killed write leaves the previous checkpoint intact)."""
     with atomic_write(path) as fh:
@@ -70,7 +87,8 @@ def load(path, config, fingerprint: str, source: str) -> dict:
     if not path.is_file():
         raise DataError(f"{path}: no checkpoint to resume from")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals(SAFE_CLASSES):
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, not a torch file, or foreign objects inside
         raise DataError(f"{path}: not a readable rmm_torch checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or state.get("format_version") != FORMAT_VERSION:

@@ -17,11 +17,12 @@ from typing import Optional
 
 import torch
 
-from .completion.stage import ESTIMATORS, EstimateSettings
+from .completion.estimate import ESTIMATORS
+from .completion.settings import EstimateSettings
 from .correspondence.settings import CorrespondenceSettings
 from .energies.compactness import DELTA
 from .relabel.settings import RelabelSettings
-from .scans.stage import ScanSettings
+from .scans.settings import ScanSettings
 from .settings import check_type, check_types, check_values, group, merge, setting
 from .shapewise import ShapeWiseSettings
 

@@ -3,12 +3,13 @@ masks"): one contiguous tensor of all shapes, the masks of registered, corrupt a
 buffers, and each unregistered slot's shape a leaf ``nn.Parameter`` viewing its row."""
 from __future__ import annotations
 
-from typing import List, Tuple
+from typing import List
 
 import torch
 from torch import nn
 
-Slot = Tuple[int, int]
+from .database import Slot
+
 
 
 class DataTensor(nn.Module):
@@ -47,10 +48,11 @@ class DataTensor(nn.Module):
         index = torch.tensor(self.unknown_slots, device=self.values.device).T
         return torch.index_put(self.values.detach(), (index[0], index[1]), torch.stack(list(self.unknown)))
 
+    @property
     def shapes(self) -> torch.Tensor:
-        """[d2, d3, n, 3] a detached copy of the current shapes."""
+        """[d2, d3, n, 3] the current shapes, a view of ``values`` (writing it writes the tensor)."""
         d2, d3, d1 = self.values.shape
-        return self.values.detach().clone().view(d2, d3, d1 // 3, 3)
+        return self.values.view(d2, d3, d1 // 3, 3)
 
     def _apply(self, fn, recurse=True):
         # .to() / .double() convert buffers and parameters separately: make the parameters views again

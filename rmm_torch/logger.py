@@ -1,6 +1,7 @@
-"""The one logger of a run: :meth:`RMMTrainer.fit` and the CLI report events to a
-:class:`RunLogger`; the base class writes them to Python logging, :class:`TensorBoardLogger` also
-to TensorBoard (the only place a ``SummaryWriter`` is built). The library runs without TensorBoard.
+"""The one logger of a run: the stages of :meth:`RMMTrainer.fit` hand it their events (log lines and
+scalars) and their reports (each report's ``scalars()``); :class:`RunLogger` writes the lines to
+Python logging, :class:`TensorBoardLogger` also the scalars, meshes and images to TensorBoard (the
+only place a ``SummaryWriter`` is built). The library runs without TensorBoard.
 
 To send events elsewhere (a larger training loop's own logger, say), subclass :class:`RunLogger`
 and override :meth:`~RunLogger.scalar` (and :meth:`~RunLogger.mesh`, :meth:`~RunLogger.image`).
@@ -8,7 +9,7 @@ and override :meth:`~RunLogger.scalar` (and :meth:`~RunLogger.mesh`, :meth:`~Run
 from __future__ import annotations
 
 import logging
-from typing import Optional
+from typing import Optional, Sequence, Tuple
 
 import torch
 
@@ -16,7 +17,7 @@ log = logging.getLogger("rmm_torch")
 
 
 class RunLogger:
-    """Events of a fit, written to Python logging; ``scalar``/``mesh``/``image`` do nothing here."""
+    """Events of a fit: lines to Python logging; ``scalar``/``mesh``/``image`` do nothing here."""
 
     # ---------------------------------------------------------------- sinks (override these)
     def scalar(self, tag: str, value: float, step: int) -> None:
@@ -37,57 +38,21 @@ class RunLogger:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # ---------------------------------------------------------------- events of a fit
-    def validation(self, report) -> None:
-        """The self-validation's report (:class:`rmm_torch.completion.ValidationReport`)."""
-        self.scalar("validation/estimated_median_error_mm", report.estimated_median_error, 0)
+    # ---------------------------------------------------------------- what the stages hand over
+    def event(self, lines: Sequence[str] = (), scalars: Sequence[Tuple[str, float, int]] = ()) -> None:
+        """Something a stage did: ``lines`` to Python logging (INFO), ``scalars`` (tag, value, step)
+        to :meth:`scalar`."""
+        for line in lines:
+            log.info(line)
+        for tag, value, step in scalars:
+            self.scalar(tag, value, step)
 
-    def correspondence(self, report) -> None:
-        """What the registration to predictions did (:class:`rmm_torch.stages.correspondence.CorrespondenceReport`)."""
-        for it in report.iterations:
-            self.scalar("correspondence/shapes_moved", len(it["moved"]), it["iteration"])
-            self.scalar("correspondence/prediction_error_mm", it["prediction_error_mm"], it["iteration"])
-        if report.moved:
-            self.scalar("correspondence/mean_movement_mm", sum(report.moved.values()) / len(report.moved), 0)
-
-    def relabel_pass(self, index: int, report, db) -> None:
-        """Relabelling pass ``index`` (1-based) with its :class:`rmm_torch.relabel.PassReport`."""
-        if report.skipped:
-            return
-        changed = report.changed
-        names = ", ".join(db.identity_name(i) for i in changed[:8]) + ("…" if len(changed) > 8 else "")
-        log.info("relabelling pass %d: %d identities relabelled (%s), %d candidates in %.2f s (%.1f us each), "
-                 "margin %.3g", index, len(changed), names, report.evaluations, report.seconds,
-                 1e6 * report.seconds_per_candidate, report.margin)
-        if report.left_alone:
-            held = ", ".join(f"{db.identity_name(i)} ({drop:.2f})" for i, drop in report.left_alone[:8])
-            log.info("relabelling pass %d: E_C prefers other labels for %d identities, but their shapes fit the "
-                     "other identities' expressions hardly better (misfit drop below %.2f: %s%s); E_C cannot "
-                     "tell at this size, labels left alone", index, len(report.left_alone),
-                     report.misfit_drop, held, "…" if len(report.left_alone) > 8 else "")
-        if report.misfit_moves:
-            log.info("relabelling pass %d: %d identities took their least-misfit labelling, which E_C supports "
-                     "too (%s)", index, len(report.misfit_moves),
-                     ", ".join(db.identity_name(i) for i in report.misfit_moves[:8]))
-        self.scalar("relabel/identities_changed", len(changed), index)
-        self.scalar("relabel/identities_left_alone", len(report.left_alone), index)
-        self.scalar("relabel/acceptance_rate", report.acceptance_rate, index)
-        self.scalar("relabel/initial_threshold", report.tau0, index)
-        self.scalar("relabel/margin", report.margin, index)
-
-    def iteration(self, record: dict, total: int) -> None:
-        """One outer iteration of the shape-wise pass: ``record`` has ``iteration``, ``E_C``,
-        ``E_R_mean``, ``seconds`` and, when they apply, ``E_D_mean`` and ``correspondence_gain_mean``."""
-        it = record["iteration"]
-        extra = f", mean E_D {record['E_D_mean']:.4g}" if "E_D_mean" in record else ""
-        log.info("outer iteration %d/%d: E_C %.5f, mean E_R %.4g%s (%.1f s)", it, total, record["E_C"],
-                 record["E_R_mean"], extra, record["seconds"])
-        for key in ("E_C", "E_R_mean", "E_D_mean", "correspondence_gain_mean"):
-            if key in record:
-                self.scalar(f"energy/{key}", record[key], it)
+    def report(self, report) -> None:
+        """A stage's report (:class:`rmm_torch.pipeline.Report`): its scalars."""
+        self.event((), report.scalars())
 
     def metrics(self, metrics: dict) -> None:
-        """The model-quality curves of a finished run (``rmm_torch.cli.train.evaluate``'s dict)."""
+        """The model-quality curves of a finished run (:func:`rmm_torch.evaluate.evaluate`'s dict)."""
         for mode, curve in metrics["compactness"].items():
             for k, v in enumerate(curve, start=1):
                 self.scalar(f"compactness/{mode}", v, k)

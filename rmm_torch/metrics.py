@@ -139,10 +139,9 @@ def generalization_curve(shapes: torch.Tensor, mode: str = "identity", component
 
     For ``mode='identity'`` each identity is left out in turn, a model is learned from the others
     (HOSVD of the rest, re-centred, all expression components kept), and each left-out shape
-    (i, e) is reconstructed with the known expression coefficients of e and identity
-    coefficients fitted by least squares. The error is the root-mean-square per-vertex distance
-    averaged over all left-out shapes. ``'expression'`` is symmetric. Everything is computed from
-    the centred Gram matrix, so no geometry per fold is built.
+    (i, e) is reconstructed with the known expression coefficients of e and least-squares identity
+    coefficients; the error is the RMS per-vertex distance averaged over the left-out shapes
+    (``'expression'``: symmetric). All from the centred Gram matrix, no geometry per fold.
     """
     d2, d3, n, _ = shapes.shape
     G = tensor_gram(shapes)

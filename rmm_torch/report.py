@@ -154,7 +154,8 @@ def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, f
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = [model_quality_figure(metrics, out / "model_quality.png", metrics.get("database", ""))]
-    p = energies_figure(metrics.get("history", []), out / "energies.png")
+    history = next((st.get("history", []) for st in metrics.get("stages", []) if st["stage"] == "shape_wise"), [])
+    p = energies_figure(history, out / "energies.png")
     if p:
         written.append(p)
     if "completion_error_cdf" in metrics:

@@ -16,24 +16,25 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
 from . import progress
 from .correspondence import CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, optimise_correspondence
 from .data_tensor import DataTensor
-from .database import FaceDatabase
+from .database import FaceDatabase, Slot
 from .energies import DELTA, DataTerm, GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator
 from .optim import LBFGSSettings, Objective, lbfgs_minimise
+from .pipeline import FitState
 from .scans.alignment import icp
-from .scans.stage import ScanSettings, ScanState
+from .scans.settings import ScanSettings
+from .scans.state import ScanState
 from .settings import group, setting
 
 log = logging.getLogger(__name__)
 
-Slot = Tuple[int, int]
 
 
 ENERGY_SCALES = ("gradient", "none")
@@ -80,18 +81,19 @@ class ShapeWisePass:
         values = data.values
         self.operator = bilaplacian_operator(db.faces, n, dtype=values.dtype, device=values.device)
         self.smooth = Smoothness(self.operator)
-        # E_R's reference is the initial estimate: taken now, before any step (and before a resume)
+        # E_R's reference is the estimate the pass starts from: taken now, before any step (a resumed
+        # pass gets the saved one, load_state_dict)
         self.reference_laplacian = {s: self.smooth.L @ values[s].view(n, 3) for s in self.slots
-                                    if not db.registered[s]}
+                                    if not data.registered[s]}
         self.cache = GramCache(values)
         self.generator = torch.Generator().manual_seed(seed)
         self.iteration = 0
         self.history: List[dict] = []
         self.problem: Optional[CorrespondenceProblem] = None
         self.registered_states: Dict[Slot, RegisteredShape] = {}
-        if correspondence is not None and any(db.registered[s] for s in self.slots):
+        if correspondence is not None and any(data.registered[s] for s in self.slots):
             t0 = time.perf_counter()
-            first = tuple(db.registered.nonzero()[0].tolist())  # not db.shapes[db.registered]: a copy of them all
+            first = tuple(data.registered.nonzero()[0].tolist())  # not db.shapes[db.registered]: a copy of them all
             self.problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[first],
                                                  db.outer_boundary, db.inner_boundary, f"{db.source}: texcoords")
             log.info("vertex correspondence: spline basis of %d control points factorised in %.1f s "
@@ -107,7 +109,7 @@ class ShapeWisePass:
         e_r_total, e_d, corr_gain, corr_visits = 0.0, {}, 0.0, 0
         for k in progress.bar(order, desc=f"shape-wise pass {self.iteration + 1}", unit="shape"):
             i, e = self.slots[k]
-            if self.db.registered[i, e]:
+            if self.data.registered[i, e]:
                 corr_gain += self._visit_registered(i, e)
                 corr_visits += 1
                 continue
@@ -174,27 +176,124 @@ class ShapeWisePass:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
-        """Everything a resumed pass needs to continue bit for bit (tensors, numbers, strings)."""
-        # the whole tensor (a slot's parameter is a view of it, and torch.save writes a view's storage anyway)
-        state = {"iteration": self.iteration, "values": self.data.values, "cache": self.cache.state_dict(),
-                 "generator": self.generator.get_state(), "history": self.history, "scans": self.scans.state_dict()}
+        """What a resumed pass needs to continue bit for bit (tensors, numbers, strings), beyond the data
+        tensor and the scans' state, which the fit's state holds (:class:`rmm_torch.pipeline.FitState`):
+        E_R's references (the estimate the pass started from), the Gram cache, the shape order's
+        generator, the history and, with vertex correspondence, each registered shape's parameters."""
+        state = {"iteration": self.iteration, "cache": self.cache.state_dict(), "generator": self.generator.get_state(),
+                 "history": self.history, "reference_laplacian": {f"{i},{e}": v for (i, e), v in
+                                                                  self.reference_laplacian.items()}}
         if self.problem is not None:
             state["correspondence"] = {f"{i},{e}": {"z": st.z, "R": st.R, "t": st.t, "local": st.local.state_dict()}
                                        for (i, e), st in self.registered_states.items()}
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        values = self.data.values
-        with torch.no_grad():
-            values.copy_(state["values"].to(values.device, values.dtype))
+        """Continue from :meth:`state_dict` (the pass built on the data tensor and scans it was saved with)."""
+        self.reference_laplacian = {tuple(int(v) for v in k.split(",")): t.to(self.data.values.device)
+                                    for k, t in state["reference_laplacian"].items()}
         self.cache.load_state_dict(state["cache"])
         self.generator.set_state(state["generator"])
         self.iteration = int(state["iteration"])
         self.history = list(state["history"])
-        self.scans.load_state_dict(state["scans"])
         for key, st in state.get("correspondence", {}).items():
             i, e = (int(v) for v in key.split(","))
             shape = self.problem.shape(self.db.shapes[i, e].reshape(-1, 3), self.operator)
             shape.z, shape.R, shape.t = st["z"].clone(), st["R"].clone(), st["t"].clone()
             shape.local.load_state_dict(st["local"])
             self.registered_states[(i, e)] = shape
+
+
+@dataclass
+class ShapeWiseReport:
+    """What the pass did: per outer iteration E_C, mean E_R (and E_D), timings (``history``), and per
+    corrupt slot it refined, by name, its final E_D (mm^2) and model -> scan transform."""
+
+    history: List[dict] = field(default_factory=list)
+    corrupt_scans: Dict[str, dict] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        out = {"history": self.history}
+        if self.corrupt_scans:
+            out["corrupt_scans"] = self.corrupt_scans
+        return out
+
+    def scalars(self) -> List[Tuple[str, float, int]]:
+        return [("energy/outer_iterations", float(len(self.history)), 0)]
+
+
+def iteration_event(record: dict, total: int) -> Tuple[List[str], List[Tuple[str, float, int]]]:
+    """(log lines, scalars) of one outer iteration's ``record`` (:meth:`ShapeWisePass.run_iteration`)."""
+    it = record["iteration"]
+    extra = f", mean E_D {record['E_D_mean']:.4g}" if "E_D_mean" in record else ""
+    line = (f"outer iteration {it}/{total}: E_C {record['E_C']:.5f}, mean E_R {record['E_R_mean']:.4g}{extra} "
+            f"({record['seconds']:.1f} s)")
+    scalars = [(f"energy/{key}", record[key], it) for key in ("E_C", "E_R_mean", "E_D_mean", "correspondence_gain_mean")
+               if key in record]
+    return [line], scalars
+
+
+class ShapeWiseStage:
+    """The shape-wise pass (paper Algorithm 1) over the slots that take it: missing slots with
+    ``refine_missing``, corrupt slots whose scans were used but not fitted (or with
+    ``scans.refine``), and with the paper's correspondence criterion the registered slots;
+    ``outer_iterations`` times. ``resume``: the pass's state to continue from; ``on_iteration``:
+    called with the pass's state after every outer iteration (the trainer sets both, for checkpoints)."""
+
+    name = "shape_wise"
+
+    def __init__(self, settings: ShapeWiseSettings, scan_settings: ScanSettings, outer_iterations: int,
+                 refine_missing: bool, seed: int, delta: float, device: str,
+                 correspondence: Optional[CorrespondenceSettings], logger):
+        self.settings, self.scan_settings, self.outer_iterations = settings, scan_settings, outer_iterations
+        self.refine_missing, self.seed, self.delta, self.device = refine_missing, seed, delta, device
+        self.correspondence, self.logger = correspondence, logger
+        self.resume: Optional[dict] = None
+        self.on_iteration: Optional[Callable[[dict], None]] = None
+
+    def slots(self, state: FitState) -> Tuple[List[Slot], bool]:
+        """The slots the pass visits, and whether the registered ones are among them."""
+        data, scans = state.data, state.scans
+        slots = [s for s in data.unknown_slots
+                 if (self.refine_missing and bool(data.missing[s])) or  # scans: when asked, or when nothing else used them
+                 (s in scans.scans and (self.scan_settings.refine or s not in scans.fits))]
+        registered = self.correspondence is not None and self.outer_iterations > 0
+        if registered and state.database.texcoords is None:
+            log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
+                        "registered shapes are kept as they are", state.database.source)
+            registered = False
+        if registered:
+            slots += [tuple(s) for s in data.registered.nonzero().tolist()]
+        return slots, registered
+
+    def run(self, state: FitState) -> FitState:
+        slots, registered = self.slots(state)
+        history: List[dict] = []
+        if self.outer_iterations > 0 and slots:
+            history = self._pass(state, slots, registered)
+        db, scans = state.database, state.scans
+        corrupt = {db.slot_name(*s): {"E_D_mm2": scans.data_energy.get(s), "model_to_scan": scans.transforms[s].as_dict()}
+                   for s in sorted(scans.transforms) if s in slots}
+        report = ShapeWiseReport(history, corrupt)
+        self.logger.report(report)
+        state.reports.append((self.name, report))
+        return state
+
+    def _pass(self, state: FitState, slots: List[Slot], registered: bool) -> List[dict]:
+        """Run the pass on ``state``'s data tensor (on ``device`` meanwhile); returns the history."""
+        state.data = state.data.to(torch.device(self.device))
+        shape_wise = ShapeWisePass(state.database, state.data, slots, self.settings, state.scans, self.scan_settings,
+                                   self.seed, self.correspondence if registered else None, self.delta)
+        if self.resume is not None:
+            shape_wise.load_state_dict(self.resume)
+            log.info("resuming after outer iteration %d of %d", shape_wise.iteration, self.outer_iterations)
+        while shape_wise.iteration < self.outer_iterations:
+            self.logger.event(*iteration_event(shape_wise.run_iteration(), self.outer_iterations))
+            if self.on_iteration is not None:
+                self.on_iteration(shape_wise.state_dict())
+        state.data = state.data.to(torch.device("cpu"))
+        if not registered:  # registered slots bit for bit, whatever the dtype (identity by identity:
+            data, db = state.data, state.database  # boolean indexing of the whole tensor would copy it twice)
+            for i in range(db.num_identities):
+                state.shapes[i][data.registered[i]] = db.shapes[i][data.registered[i]]
+        return shape_wise.history

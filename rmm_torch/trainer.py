@@ -1,51 +1,46 @@
-"""RMMTrainer: complete a face database and learn its multilinear model, as a pipeline of stages
-(:mod:`rmm_torch.stages`):
+"""RMMTrainer: complete a face database and learn its multilinear model, as a list of stages
+(:mod:`rmm_torch.pipeline`) built from the settings (:func:`build_stages`), in this order:
 
-0. **vertex correspondence** (with ``vertex_correspondence`` and the default criterion
-   ``prediction``; :mod:`~rmm_torch.stages.correspondence`): drifted registered shapes slide over
-   their surfaces towards what the other shapes predict for them;
-1. **initial estimate** of every unregistered slot (:mod:`~rmm_torch.stages.initial`): by default
-   the self-validated additive + multilinear-interaction estimator; ``completion="rmm"`` is the
-   paper's AVS;
-2. **relabelling** (with ``relabel``; :mod:`~rmm_torch.stages.relabelling`): passes until the
-   labels settle, the estimate redone in each new labelling and its estimator chosen again at the end;
-   corrupt slots are judged by their fits to their scans (stage 3 run once in the input labelling);
-3. **scans** of corrupt slots (with ``use_scans``; :mod:`~rmm_torch.stages.scans`): alignment,
-   ICP and the subspace fit, which replaces the slot's estimate;
-4. **shape-wise pass** (paper Algorithm 1; :mod:`~rmm_torch.stages.shapewise`) over the slots that
-   take it, ``outer_iterations`` times, checkpointed after each; with ``vertex_correspondence``
-   and ``correspondence.criterion="paper"`` the registered slots join it;
-5. **model**: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
+1. **correspondence** (with ``vertex_correspondence`` and the default criterion ``prediction``):
+   drifted registered shapes slide over their surfaces towards what the other shapes predict;
+2. **estimate** of every unknown slot (:mod:`rmm_torch.completion.stage`): by default the
+   self-validated additive + multilinear-interaction estimator; ``completion="rmm"``: the paper's AVS;
+3. with ``relabel``: **relabel_evidence**, the corrupt slots fitted to their scans in the input
+   labelling (their labels' evidence); **relabel**, passes until the labels settle; **estimate_again**,
+   the estimator chosen again in the new labels (or by the configured score on the same folds);
+4. **scans** of the corrupt slots (with ``use_scans``): alignment, ICP and the scan fit;
+5. **shape_wise**, the paper's Algorithm 1 over the slots that take it, ``outer_iterations`` times;
+   with ``vertex_correspondence`` and ``correspondence.criterion="paper"`` the registered slots join it;
+
+then the model: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
+The state is checkpointed between stages and after every outer iteration (``runtime.checkpoint``).
 """
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
 import torch
 
 from . import checkpoint, progress
-from .completion.estimators import Estimator
-from .completion.stage import initial_estimate
+from .completion.stage import EstimateStage
 from .completion.validation import ValidationReport
-from .correspondence.stage import CorrespondenceReport, register_to_predictions
-from .data_tensor import DataTensor
 from .config import RMMConfig, RuntimeSettings, auto_threads
-from .database import FaceDatabase, to_input_order
+from .correspondence.stage import CorrespondenceReport, CorrespondenceStage
+from .database import FaceDatabase, Slot, to_input_order
+from .geometry import Similarity
 from .logger import RunLogger
 from .model import MultilinearModel
+from .pipeline import FitState, Report, Stage
 from .relabel.passes import PassReport
-from .geometry import Similarity
-from .relabel.stage import relabel
-from .scans.choice import choose_fit_method
-from .scans.stage import ScanState, fit_scans, prepare_scans
-from .shapewise import ShapeWisePass
+from .relabel.stage import RelabelStage
+from .scans.stage import ScanStage
+from .shapewise import ShapeWiseStage
 
 log = logging.getLogger(__name__)
 
-Slot = Tuple[int, int]
 
 
 @dataclass
@@ -54,37 +49,46 @@ class RMMResult:
 
     shapes [d2, d3, n, 3]: every slot filled; ``shapes[i, e]`` is input slot (i, permutation[i, e]).
     permutation long [d2, d3]: ``permutation[i, e]`` is the input expression whose shape sits at
-    expression e of identity i (the identity labelling unless ``relabel`` changed something).
+    expression e of identity i (the identity labelling unless relabelling changed something).
     model: MultilinearModel of ``shapes`` (full rank).
-    history: per outer iteration, energies and timings.
-    validation: self-validation report (estimated completion error) when it ran.
-    estimator: name of the initial estimator used.
-    transforms: per used corrupt slot (i, e) of the result's labelling, the final model -> scan transform.
-    data_energy: per used corrupt slot (result's labelling), E_D (without w_D, mm^2) of the final shape.
-    relabelling: one report per relabelling pass (:class:`rmm_torch.relabel.PassReport`).
-    scan_fits: per fitted corrupt slot (result's labelling): ``subspace`` and ``surface`` (each fit's
-        ``sigma_mm``, ``inlier_share``, ``movement_mm``, ``components``, where it ran), ``frame``,
-        ``alignment_motion_mm``, ``scan_distance_mm`` (median nearest-scan-vertex distance),
-        ``coverage`` (share of the template within rho of the scan) and ``landmark_residuals_mm``.
-    correspondence: what stage 0 did (:class:`rmm_torch.stages.correspondence.CorrespondenceReport`),
-        when it ran.
-    scan_fit_choice: with ``scans.fit_method: auto``, the self-validation that chose the scan fit
-        (:func:`rmm_torch.stages.scans.choose_fit_method`: ``chosen``, ``median_mm`` and
-        ``errors_mm`` per candidate, ``probes``).
+    estimator: name of the estimator that completed the unknown slots; validation: its
+        self-validation report (estimated completion error) when one ran.
+    history: per outer iteration of the shape-wise pass, energies and timings.
+    transforms, data_energy, scan_fits: per used corrupt slot (i, e) of the result's labelling, its
+        final model -> scan transform, E_D (without w_D, mm^2) and fit report (fitted slots only:
+        each fit's numbers, ``frame``, ``alignment_motion_mm``, ``scan_distance_mm``, ``coverage``,
+        ``landmark_residuals_mm``); scan_fit_choice: the self-validation that chose the scan fit
+        (``scans.fit_method: auto``).
+    relabelling: one report per relabelling pass; correspondence: what the correspondence stage did.
+    stages: (name, report) of every stage that ran, in order (each report's ``as_dict()`` is in metrics.json),
+    and stage_seconds {name: seconds}.
     """
 
     shapes: torch.Tensor
     permutation: torch.Tensor
     model: MultilinearModel
-    history: List[dict] = field(default_factory=list)
-    validation: Optional[ValidationReport] = None
     estimator: str = ""
+    validation: Optional[ValidationReport] = None
+    history: List[dict] = field(default_factory=list)
     transforms: Dict[Slot, Similarity] = field(default_factory=dict)
     data_energy: Dict[Slot, float] = field(default_factory=dict)
-    relabelling: List[PassReport] = field(default_factory=list)
     scan_fits: Dict[Slot, dict] = field(default_factory=dict)
-    correspondence: Optional[CorrespondenceReport] = None
     scan_fit_choice: Optional[dict] = None
+    relabelling: List[PassReport] = field(default_factory=list)
+    correspondence: Optional[CorrespondenceReport] = None
+    stages: List[Tuple[str, Report]] = field(default_factory=list)
+    stage_seconds: Dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, state: FitState, model: MultilinearModel) -> "RMMResult":
+        """The result of a finished fit's state."""
+        scans, shape_wise, relabel = state.scans, state.report("shape_wise"), state.report("relabel")
+        return cls(shapes=state.shapes, permutation=state.permutation, model=model, estimator=state.estimate.name,
+                   validation=state.estimate.report, history=shape_wise.history if shape_wise else [],
+                   transforms=dict(scans.transforms), data_energy=dict(scans.data_energy), scan_fits=dict(scans.fits),
+                   scan_fit_choice=scans.choice, relabelling=relabel.passes if relabel else [],
+                   correspondence=state.report("correspondence"), stages=list(state.reports),
+                   stage_seconds=dict(state.seconds))
 
     def in_input_order(self) -> torch.Tensor:
         """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e].
@@ -92,6 +96,26 @@ class RMMResult:
         if torch.equal(self.permutation, torch.arange(self.permutation.shape[1]).expand_as(self.permutation)):
             return self.shapes
         return to_input_order(self.shapes, self.permutation)
+
+
+def build_stages(cfg: RMMConfig, logger: RunLogger) -> List[Stage]:
+    """The stages of a fit with ``cfg``, in order (the module docstring says why this order)."""
+    stages: List[Stage] = []
+    if cfg.vertex_correspondence and cfg.correspondence.criterion == "prediction":
+        stages.append(CorrespondenceStage(cfg.correspondence, cfg.estimate, cfg.seed, logger))
+    # relabelling starts from the estimator the RMS error chooses: it judges every identity's shapes
+    # against the others' (as the correspondence stage does), and a rank chosen for the typical shape
+    # left one of the flagship demo's permuted identities unrestored; the final choice is made again
+    stages.append(EstimateStage(cfg.completion, cfg.estimate, cfg.seed, logger, score="rms" if cfg.relabel else None))
+    if cfg.relabel:
+        stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed, logger, for_relabelling=True),
+                   RelabelStage(cfg.relabelling, cfg.outer_iterations, cfg.seed, cfg.delta, logger),
+                   EstimateStage(cfg.completion, cfg.estimate, cfg.seed, logger, again=True)]
+    paper_correspondence = cfg.vertex_correspondence and cfg.correspondence.criterion == "paper"
+    stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed, logger),
+               ShapeWiseStage(cfg.shape_wise, cfg.scans, cfg.outer_iterations, cfg.refines_missing, cfg.seed, cfg.delta,
+                              cfg.device, cfg.correspondence if paper_correspondence else None, logger)]
+    return stages
 
 
 class _Threads:
@@ -132,10 +156,9 @@ class RMMTrainer:
     def fit(self, db: FaceDatabase, resume_from=None) -> RMMResult:
         """Complete ``db`` and learn its model.
 
-        ``resume_from``: a checkpoint written by a run with the same database and settings (only
-        ``outer_iterations``, ``device`` and ``runtime`` may differ); the stages before the
-        shape-wise pass are deterministic and run again, the pass continues after the checkpoint's
-        iteration, and the result equals that of an uninterrupted run.
+        ``resume_from``: a checkpoint written by a fit of the same database with the same settings
+        (only ``outer_iterations``, ``device`` and ``runtime`` may differ); the fit continues after
+        the last stage (or outer iteration) it holds, and the result equals an uninterrupted fit's.
         """
         cfg, t0 = self.config, time.perf_counter()
         with _Threads(cfg.runtime):
@@ -143,138 +166,34 @@ class RMMTrainer:
             # hashing reads every registered shape: once, for writing and for checking alike
             fingerprint = (checkpoint.database_fingerprint(db)
                            if cfg.runtime.checkpoint or resume_from is not None else None)
-            resume = checkpoint.load(resume_from, cfg, fingerprint, db.source) if resume_from is not None else None
-            db, correspondence = self._correspondence(db)
-            # relabelling starts from the estimator the RMS error chooses: it judges every
-            # identity's shapes against the others' (as the correspondence stage does), and a rank
-            # chosen for the typical shape left one of the flagship demo's permuted identities
-            # unrestored; the final estimate is chosen by the configured score below
-            estimate = self._estimate(db, score="rms" if cfg.relabel else None)
-            perm, passes = torch.arange(db.num_expressions).repeat(db.num_identities, 1), []
-            # with relabelling, the scan stage runs first in the input labelling (the corrupt slots'
-            # evidence); it is redone below only if the labels changed
-            scanned = evidence = None
-            if cfg.relabel:
-                scanned, evidence = self._scans_for_relabelling(db, estimate.shapes, estimate.estimator)
-                relabelled = relabel(db, estimate, cfg.relabelling, cfg.outer_iterations, cfg.seed, self.logger,
-                                     evidence, cfg.delta)
-                db, perm, passes = relabelled.database, relabelled.permutation, relabelled.passes
-                if relabelled.changed:
-                    estimate.validator = None
-                    estimate.shapes = relabelled.shapes
-                    if (~db.registered).any():
-                        estimate = self._estimate(db)  # chosen under the old labels: choose again
-                    scanned = None
-                else:
-                    final = estimate.rechoose(db, cfg.estimate.validation_score)
-                    if final is not estimate:  # another estimator: its own scan stage below
-                        estimate, scanned, evidence = final, None, {}
-                        self.logger.validation(estimate.report)
-                    else:  # the fits back in place (the estimate's stand-ins were only for relabelling)
-                        for slot, fitted in evidence.items():
-                            scanned[1][slot] = fitted
-            if db.corrupt.any() and not cfg.use_scans:
-                log.info("%s: use_scans=False, %d corrupt slots are completed like missing ones", db.source,
-                         int(db.corrupt.sum()))
-            if scanned is None:
-                scanned = self._scans(db, estimate.shapes, True, estimate.estimator)  # not used after this
-            scans, initial = scanned
-            shapes, history = self._shape_wise(db, initial, scans, resume, fingerprint)
-            model = MultilinearModel.from_tensor(shapes, db.faces, landmark_indices=db.landmark_indices)
-        log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0, estimate.name)
-        return RMMResult(shapes, perm, model, history, estimate.report, estimate.name, dict(scans.transforms),
-                         dict(scans.data_energy), passes, dict(scans.fits), correspondence,
-                         scans.choice)
+            saved = checkpoint.load(resume_from, cfg, fingerprint, db.source) if resume_from is not None else None
+            state = FitState.start(db) if saved is None else FitState.from_state_dict(saved["state"], db)
+            stages = build_stages(cfg, self.logger)
+            for k, stage in enumerate(stages):
+                if saved is not None and k < saved["next_stage"]:
+                    continue
+                if isinstance(stage, ShapeWiseStage):
+                    stage.resume = saved.get("pass") if saved is not None and k == saved["next_stage"] else None
+                    stage.on_iteration = lambda progress_, k=k: self._checkpoint(k, state, fingerprint, progress_)
+                started = time.perf_counter()
+                state = stage.run(state)
+                state.seconds[stage.name] = time.perf_counter() - started
+                if k + 1 < len(stages):
+                    self._checkpoint(k + 1, state, fingerprint)
+            model = MultilinearModel.from_tensor(state.shapes, db.faces, landmark_indices=db.landmark_indices)
+        log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0,
+                 state.estimate.name)
+        return RMMResult.of(state, model)
 
-    def _correspondence(self, db: FaceDatabase) -> Tuple[FaceDatabase, Optional[CorrespondenceReport]]:
-        """Stage 0: the database with its drifted registered shapes re-parametrised (criterion
-        ``prediction``); unchanged otherwise."""
-        cfg = self.config
-        if not (cfg.vertex_correspondence and cfg.correspondence.criterion == "prediction"):
-            return db, None
-        if db.texcoords is None:
-            log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
-                        "registered shapes are kept as they are", db.source)
-            return db, None
-        db, report = register_to_predictions(db, cfg.correspondence, cfg.estimate, cfg.seed)
-        self.logger.correspondence(report)
-        return db, report
-
-    def _estimate(self, db: FaceDatabase, score: Optional[str] = None):
-        estimate = initial_estimate(db, self.config.completion, self.config.estimate, self.config.seed, score)
-        if estimate.report is not None:
-            self.logger.validation(estimate.report)
-        return estimate
-
-    def _scans(self, db: FaceDatabase, initial: torch.Tensor, inplace: bool, estimator: Optional[Estimator]
-               ) -> Tuple[ScanState, torch.Tensor]:
-        """Stage 3 on the estimate ``initial`` [d2, d3, n, 3] of ``estimator``: the used scans'
-        state, and the estimate with the fitted corrupt slots replaced by their fits (written into
-        ``initial`` with ``inplace``). ``scans.fit_method: auto`` is resolved here, per database."""
-        cfg = self.config
-        if not (cfg.use_scans and db.corrupt.any()):
-            return ScanState(), initial
-        scans, settings = prepare_scans(db, initial, cfg.scans), cfg.scans
-        if settings.fit and settings.fit_method == "auto" and scans.scans:
-            scans.choice = choose_fit_method(db, estimator, settings, cfg.seed)
-            settings = replace(settings, fit_method=scans.choice["fit_method"])
-        if (settings.fit or settings.surface) and scans.scans:
-            initial = fit_scans(db, initial, scans, settings, inplace)
-        return scans, initial
-
-    def _scans_for_relabelling(self, db: FaceDatabase, shapes: torch.Tensor, estimator: Optional[Estimator]
-                               ) -> Tuple[Tuple[ScanState, torch.Tensor], Dict[Slot, torch.Tensor]]:
-        """The scan stage in the input labelling, written into ``shapes`` (no copy of the data's
-        size), and the evidence relabelling judges corrupt slots by: {slot: [n, 3] fitted to its
-        scan}. ``shapes`` gets its stand-ins back at the fitted slots (relabelling compares
-        labellings with them), so the fits are put back only if the labels stay."""
-        stand_ins = {tuple(s): shapes[tuple(s)].clone() for s in db.corrupt.nonzero().tolist()}
-        state, shapes = self._scans(db, shapes, True, estimator)
-        evidence = {s: shapes[s].clone() for s in state.fits}
-        for s, before in stand_ins.items():
-            shapes[s] = before
-        return (state, shapes), evidence
-
-    def _slots(self, db: FaceDatabase, scans: ScanState) -> Tuple[List[Slot], bool]:
-        """The slots the shape-wise pass visits, and whether vertex correspondence runs."""
-        cfg = self.config
-        slots = [s for s in map(tuple, (~db.registered).nonzero().tolist())
-                 if (cfg.refines_missing and not db.corrupt[s]) or  # scans: when asked, or when nothing else used them
-                 (s in scans.scans and (cfg.scans.refine or s not in scans.fits))]
-        correspondence = (cfg.vertex_correspondence and cfg.correspondence.criterion == "paper"
-                          and cfg.outer_iterations > 0)
-        if correspondence and db.texcoords is None:
-            log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
-                        "registered shapes are kept as they are", db.source)
-            correspondence = False
-        if correspondence:
-            slots += [tuple(s) for s in db.registered.nonzero().tolist()]
-        return slots, correspondence
-
-    def _shape_wise(self, db: FaceDatabase, initial: torch.Tensor, scans: ScanState, resume: Optional[dict],
-                    fingerprint: Optional[str]) -> Tuple[torch.Tensor, List[dict]]:
-        """Run the shape-wise pass (checkpointed after every outer iteration); returns the
-        completed shapes [d2, d3, n, 3] (the run's dtype, CPU) and the history."""
-        cfg = self.config
-        slots, correspondence = self._slots(db, scans)
-        if cfg.outer_iterations == 0 or not slots:
-            return initial.to(cfg.torch_dtype).cpu(), []
-        dev = torch.device(cfg.device)
-        # the estimate is the trainer's own and not used after this: the pass writes into it
-        data = DataTensor(initial.to(dev, cfg.torch_dtype), db.registered.to(dev), db.corrupt.to(dev), copy=False)
-        shape_wise = ShapeWisePass(db, data, slots, cfg.shape_wise, scans, cfg.scans, cfg.seed,
-                                   cfg.correspondence if correspondence else None, cfg.delta)
-        if resume is not None:
-            shape_wise.load_state_dict(resume["pass"])
-            log.info("resuming after outer iteration %d of %d", shape_wise.iteration, cfg.outer_iterations)
-        while shape_wise.iteration < cfg.outer_iterations:
-            self.logger.iteration(shape_wise.run_iteration(), cfg.outer_iterations)
-            if cfg.runtime.checkpoint:
-                checkpoint.save(cfg.runtime.checkpoint, {"pass": shape_wise.state_dict(), "fingerprint": fingerprint,
-                                                         "settings": checkpoint.settings_of(cfg)})
-        d2, d3, d1 = data.values.shape
-        shapes = data.values.detach().view(d2, d3, d1 // 3, 3).to("cpu", cfg.torch_dtype)  # no copy on the CPU
-        if not correspondence:  # registered slots bit for bit, whatever the dtype (identity by identity:
-            for i in range(d2):  # boolean indexing of the whole tensor would copy the data twice)
-                shapes[i][db.registered[i]] = db.shapes[i][db.registered[i]]
-        return shapes, shape_wise.history
+    def _checkpoint(self, next_stage: int, state: FitState, fingerprint: Optional[str],
+                    stage_progress: Optional[dict] = None) -> None:
+        """Write the checkpoint (``runtime.checkpoint``): the state, the stage to run next and, within
+        the shape-wise pass, the pass's own state."""
+        path = self.config.runtime.checkpoint
+        if not path:
+            return
+        content = {"next_stage": next_stage, "state": state.state_dict(), "fingerprint": fingerprint,
+                   "settings": checkpoint.settings_of(self.config)}
+        if stage_progress is not None:
+            content["pass"] = stage_progress
+        checkpoint.save(path, content)

@@ -149,8 +149,11 @@ def fit_stages(args, db: FaceDatabase, source, memory: PeakMemory, stages: dict)
     from pathlib import Path
 
     from rmm_torch import RMMConfig, RMMTrainer
-    from rmm_torch import trainer as trainer_module
+    from rmm_torch.completion.stage import EstimateStage
     from rmm_torch.io.reference_layout import write_shapes
+    from rmm_torch.relabel.stage import RelabelStage
+    from rmm_torch.scans.stage import ScanStage
+    from rmm_torch.shapewise import ShapeWiseStage
     from rmm_torch.synthetic import simulate_scan
 
     def timed(name, fn):
@@ -177,10 +180,10 @@ def fit_stages(args, db: FaceDatabase, source, memory: PeakMemory, stages: dict)
         db.shapes[i, e] = float("nan")
     db = dataclasses.replace(db, registered=registered, scans=scans,
                              landmark_indices=torch.from_numpy(source.landmark_indices))
-    patches = [(RMMTrainer, "_estimate", "fit: initial estimate (additive)"),
-               (RMMTrainer, "_scans", f"fit: scans ({args.corrupt} corrupt)"),
-               (RMMTrainer, "_shape_wise", f"fit: shape-wise pass (1 iteration, {args.shape_wise} evaluations)"),
-               (trainer_module, "relabel", "fit: relabelling")]
+    patches = [(EstimateStage, "run", "fit: initial estimate (additive)"),
+               (ScanStage, "run", f"fit: scans ({args.corrupt} corrupt)"),
+               (ShapeWiseStage, "run", f"fit: shape-wise pass (1 iteration, {args.shape_wise} evaluations)"),
+               (RelabelStage, "run", "fit: relabelling")]
     saved = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in patches]
     for owner, attr, name in patches:
         setattr(owner, attr, timed(name, getattr(owner, attr)))

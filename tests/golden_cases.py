@@ -95,9 +95,35 @@ def _leaves(tree, prefix: str = "") -> Dict[str, object]:
 _SKIPPED = ("seconds", "completion_error_cdf", "data.")
 
 
+def legacy_view(metrics: dict) -> dict:
+    """metrics.json in the layout the golden file was recorded in: the stages' reports (``stages``,
+    in the order they ran) back under the keys they had before the stage protocol."""
+    if "stages" not in metrics:
+        return metrics
+    out = {k: v for k, v in metrics.items() if k != "stages"}
+    stages = {st["stage"]: st for st in metrics["stages"]}  # a later stage of a name wins
+    validation = [st["self_validation"] for st in metrics["stages"] if "self_validation" in st]
+    if validation:
+        out["self_validation"] = validation[-1]
+    shape_wise = stages.get("shape_wise", {})
+    if shape_wise.get("history"):
+        out["history"] = shape_wise["history"]
+    scans = stages.get("scans", {})
+    if scans.get("corrupt_scans"):  # E_D and transforms as the shape-wise pass left them
+        out["corrupt_scans"] = {name: {**entry, **shape_wise.get("corrupt_scans", {}).get(name, {})}
+                                for name, entry in scans["corrupt_scans"].items()}
+    if scans.get("scan_fit_choice") is not None:
+        out["scan_fit_choice"] = scans["scan_fit_choice"]
+    if "correspondence" in stages:
+        out["correspondence"] = {k: v for k, v in stages["correspondence"].items() if k != "stage"}
+    if "relabel" in stages:
+        out["relabelling"] = stages["relabel"]["passes"]
+    return out
+
+
 def outcome(shapes: np.ndarray, permutation: np.ndarray, metrics: dict) -> dict:
     """What a finished run produced, as the golden file keeps it."""
-    metrics = json.loads(json.dumps(metrics))  # as metrics.json holds it (tuples as lists, keys as strings)
+    metrics = legacy_view(json.loads(json.dumps(metrics)))  # as metrics.json holds it (tuples as lists)
     leaves = {k: v for k, v in _leaves(metrics).items()
               if not any(k.startswith(s) or f".{s}" in k or k.endswith(s) for s in _SKIPPED)}
     return {"permutation": np.asarray(permutation).tolist(), "dtype": str(shapes.dtype),
@@ -128,15 +154,16 @@ def run_case(name: str) -> dict:
 
 def fit_case(cfg):
     """(shapes, permutation, metrics) of the composed configuration ``cfg`` through the library."""
-    from rmm_torch.cli.train import evaluate, settings_of
+    from rmm_torch.cli.train import settings_of
     from rmm_torch.data import load_data
+    from rmm_torch.evaluate import evaluate
     from rmm_torch.trainer import RMMTrainer
 
     data, trainer = settings_of(cfg)
     loaded = load_data(data, trainer.dtype)
     result = RMMTrainer(trainer).fit(loaded.database)
-    metrics = evaluate(result, loaded.database, loaded.truth, cfg.metrics.specificity_samples, cfg.metrics.seed,
-                       loaded.true_permutation)
+    metrics = evaluate(result, loaded.database, loaded.truth, loaded.true_permutation, cfg.metrics.specificity_samples,
+                       cfg.metrics.seed)
     return result.shapes.numpy(), result.permutation.numpy(), metrics
 
 

@@ -50,8 +50,9 @@ def test_reference_example_run(tmp_path):
     # on these real faces the self-validation picks the model fit for the corrupt scan (README)
     assert "scan fit: both (chosen by self-validation on 6 simulated scans" in proc.stdout
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert metrics["scan_fit_choice"]["fit_method"] == "both"
-    assert "model" in metrics["corrupt_scans"]["Id_4_Exp2.off"]["fit"]
+    scans = next(st for st in metrics["stages"] if st["stage"] == "scans")
+    assert scans["scan_fit_choice"]["fit_method"] == "both"
+    assert "model" in scans["corrupt_scans"]["Id_4_Exp2.off"]["fit"]
 
 
 def test_help_is_the_projects_own():

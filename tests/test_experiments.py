@@ -30,10 +30,14 @@ def test_experiment_composes_and_runs(name, tmp_path):
     assert len(list((tmp_path / "shapes").glob("*.off"))) == 32
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["data"]["missing_rate"] == cfg.data.missing_rate
+    order = [st["stage"] for st in saved["stages"]]  # every stage that ran, in order, with its report
+    stages = {st["stage"]: st for st in saved["stages"]}
+    assert order == (["correspondence"] if cfg.trainer.vertex_correspondence else []) + ["estimate"] + (
+        ["relabel_evidence", "relabel", "estimate_again"] if cfg.trainer.relabel else []) + ["scans", "shape_wise"]
     if cfg.trainer.relabel:
-        assert "relabelling" in saved and "permutation" in saved
+        assert "permutation" in saved and stages["relabel"]["permutation"] == saved["permutation"]
         names = {f"Id_{i + 1}_Exp*" for i in range(8)}
-        for rep in saved["relabelling"]:  # what the misfit rule did, by identity name
+        for rep in stages["relabel"]["passes"]:  # what the misfit rule did, by identity name
             assert set(rep["left_alone"]) <= names and set(rep["least_misfit_labelling"]) <= names
             assert all(not drop >= 0.3 for drop in rep["left_alone"].values())
             if not rep["skipped"]:  # the misfit's shrinkage is one of its candidates, with their counts
@@ -49,7 +53,7 @@ def test_experiment_composes_and_runs(name, tmp_path):
         corr = saved["correspondence_error_mm"]
         assert corr["mean_after"] < corr["mean_before"] + 0.3 and len(corr["after"]) == 32
     if cfg.data.corrupt_rate > 0:
-        assert saved["database"].count("corrupt") and "corrupt_scans" in saved
+        assert saved["database"].count("corrupt") and stages["scans"]["corrupt_scans"]
     if cfg.data.missing_rate > 0 or cfg.data.corrupt_rate > 0:
         assert "completion_error_mm" in metrics and (tmp_path / "report" / "error_faces.png").is_file()
 

@@ -342,30 +342,36 @@ def test_flagship_demo_restores_the_permuted_and_keeps_the_correct():
     assert all(c.gain > rep.margin for rep in result.relabelling for c in rep.changes if c.accepted)
 
 
-def test_relabel_stage_works_on_the_estimate_in_place_and_leaves_it_as_it_was():
-    """The stage permutes the estimate in place (no copy of the data's size) and writes the corrupt
-    slots' fits in during a pass: with no change, the caller's estimate comes back the same tensor
+def test_relabel_stage_works_on_the_data_tensor_in_place_and_leaves_it_as_it_was():
+    """The stage permutes the data tensor in place (no copy of the data's size) and writes the corrupt
+    slots' fits in during a pass: with no change, the state's data tensor comes back the same tensor
     with the same values (stand-ins, not fits, at the corrupt slots); with a change it becomes the
     new labelling's estimate, and the input database is untouched."""
+    from rmm_torch.completion.settings import EstimateSettings
+    from rmm_torch.completion.stage import EstimateStage
     from rmm_torch.logger import RunLogger
-    from rmm_torch.completion.stage import EstimateSettings, initial_estimate
+    from rmm_torch.pipeline import FitState
     from rmm_torch.relabel.stage import relabel
+
+    def estimated(db):
+        return EstimateStage("additive", EstimateSettings(), 0, RunLogger()).run(FitState.start(db))
 
     syn = make_database(None, 10, 5, corrupt_rate=0.06, seed=3)
     db = syn.database
-    estimate = initial_estimate(db, "additive", EstimateSettings(), 0)
-    tensor, before = estimate.shapes, estimate.shapes.clone()
-    fits = {tuple(s): syn.truth[tuple(s)] for s in db.corrupt.nonzero().tolist()}
-    out = relabel(db, estimate, RelabelSettings(), 3, 0, RunLogger(), fits)
-    assert not out.changed and out.shapes is tensor and estimate.shapes is tensor
+    state = estimated(db)
+    tensor, before = state.data.values, state.data.values.clone()
+    state.evidence = {tuple(s): syn.truth[tuple(s)] for s in db.corrupt.nonzero().tolist()}
+    passes = relabel(state, RelabelSettings(), 3, 0, RunLogger())
+    assert not any(rep.changed for rep in passes) and state.data.values is tensor and not state.labels_changed
     assert torch.equal(tensor, before)
     inputs_before = db.shapes.clone()
     mixed = make_database(None, 10, 5, permuted_rate=0.3, seed=3)
-    estimate = initial_estimate(mixed.database, "additive", EstimateSettings(), 0)
-    out = relabel(mixed.database, estimate, RelabelSettings(), 3, 0, RunLogger())
-    assert out.changed and estimate.shapes is out.shapes
-    assert torch.equal(out.shapes, estimate.again(out.database))
-    assert restored_fraction(out.permutation, mixed.true_permutation) == 1.0
+    state = estimated(mixed.database)
+    passes = relabel(state, RelabelSettings(), 3, 0, RunLogger())
+    assert any(rep.changed for rep in passes) and state.labels_changed and state.database is not mixed.database
+    assert torch.equal(state.shapes, state.estimate.again(state.database))
+    assert torch.equal(state.data.registered, state.database.registered)
+    assert restored_fraction(state.permutation, mixed.true_permutation) == 1.0
     assert torch.equal(db.shapes.nan_to_num(), inputs_before.nan_to_num())
 
 

@@ -66,7 +66,7 @@ def test_relabelling_starts_from_the_rms_choice_and_the_result_uses_the_typical_
     """With relabelling, the estimate it starts from is chosen by the RMS error; with no label
     changed, the result's estimator is the typical error's choice on the same validation (no second
     one); without relabelling, the typical error's choice directly."""
-    import rmm_torch.completion.stage as initial
+    import rmm_torch.completion.estimate as initial
 
     syn = make_database(None, 10, 5, missing_rate=0.15, seed=2, performance_noise=0.25)
     db = syn.database
@@ -82,14 +82,14 @@ def test_relabelling_starts_from_the_rms_choice_and_the_result_uses_the_typical_
 
     monkeypatch.setattr(initial, "SelfValidator", counting)
     seen = []
-    import rmm_torch.trainer as trainer_module
-    real_relabel = trainer_module.relabel
+    import rmm_torch.relabel.stage as relabel_stage
+    real_relabel = relabel_stage.relabel
 
-    def spy(db_, estimate, *args, **kwargs):
-        seen.append(estimate.estimator)
-        return real_relabel(db_, estimate, *args, **kwargs)
+    def spy(state, *args, **kwargs):
+        seen.append(state.estimate.estimator)
+        return real_relabel(state, *args, **kwargs)
 
-    monkeypatch.setattr(trainer_module, "relabel", spy)
+    monkeypatch.setattr(relabel_stage, "relabel", spy)
     res = RMMTrainer(RMMConfig(relabel=True)).fit(db)
     assert seen == [rms.chosen] and not any(p.changes and any(c.accepted for c in p.changes) for p in res.relabelling)
     assert res.validation.chosen == typical.chosen and res.validation.score == "typical" and len(built) == 1

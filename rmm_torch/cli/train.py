@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import List, Optional
 
 import hydra
+import numpy as np
 import torch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
@@ -28,7 +29,10 @@ from .. import progress
 from ..config import RMMConfig
 from ..data import DataSettings, load_data
 from ..errors import DataError
+from ..evaluate import evaluate, summary
+from ..io.reference_layout import write_file_collection, write_shapes
 from ..logger import TensorBoardLogger
+from ..report import run_figures
 from ..trainer import RMMTrainer
 
 log = logging.getLogger("rmm_torch.cli")
@@ -69,75 +73,6 @@ def settings_of(cfg: DictConfig):
     return data, trainer
 
 
-def evaluate(result, db, truth, samples: int, seed: int, true_permutation=None) -> dict:
-    """metrics.json content: model quality always; errors (and, with ``true_permutation``, the
-    relabelling's outcome) against the truth when known."""
-    from ..metrics import compactness_curve, components_for, completion_errors, correspondence_errors, \
-        generalization_curve, specificity_curve
-
-    shapes = result.shapes
-    d2, d3 = shapes.shape[:2]
-    comp = compactness_curve(shapes)
-    metrics = {"database": db.describe(), "estimator": result.estimator,
-               "compactness": comp, "components_for_90": {m: components_for(c) for m, c in comp.items()},
-               "generalization": {}, "specificity": {}}
-    for mode, d in (("identity", d2), ("expression", d3)):
-        ks = sorted({1, 2, 3, 5, 8, 12, 20, 30, 50, d - 1} & set(range(1, d)))
-        if ks:
-            metrics["generalization"][mode] = generalization_curve(shapes, mode, ks)
-        metrics["specificity"][mode] = specificity_curve(shapes, mode, ks + [d] if ks else [d], samples, seed)
-    if result.validation is not None:
-        metrics["self_validation"] = result.validation.as_dict()
-    if result.history:
-        metrics["history"] = result.history
-    perm = result.permutation
-    if result.transforms:  # keyed by the result's labelling; named by the input slot
-        metrics["corrupt_scans"] = {db.slot_name(i, int(perm[i, e])): {
-            "E_D_mm2": result.data_energy.get((i, e)), "model_to_scan": result.transforms[(i, e)].as_dict(),
-            **({"fit": result.scan_fits[(i, e)]} if (i, e) in result.scan_fits else {})}
-            for (i, e) in sorted(result.transforms)}
-    if result.scan_fit_choice is not None:
-        metrics["scan_fit_choice"] = result.scan_fit_choice
-    if result.correspondence is not None:
-        metrics["correspondence"] = result.correspondence.as_dict(db)
-    if result.relabelling:
-        metrics["relabelling"] = [{
-            "skipped": rep.skipped, "margin": rep.margin, "missing_margin": rep.missing_margin,
-            "candidates": rep.evaluations, "seconds": rep.seconds,
-            "changed": {db.identity_name(c.identity): {
-                "before": c.before, "after": c.after, "E_C_gain": c.gain} for c in rep.changes if c.accepted},
-            # E_C preferred other labels for these, but their misfit did not drop enough (its drop)
-            "left_alone": {db.identity_name(i): drop for i, drop in rep.left_alone},
-            "least_misfit_labelling": [db.identity_name(i) for i in rep.misfit_moves],
-            # the misfit's shrinkage, and per candidate how many identities it left at their labels
-            "misfit_shrinkage": rep.misfit_shrinkage,
-            "misfit_agreement": {str(a): n for a, n in rep.misfit_agreement.items()}}
-            for rep in result.relabelling]
-        metrics["permutation"] = perm.tolist()
-        if true_permutation is not None:
-            from ..metrics import relabelling_outcome
-
-            # a corrupt input's scan is evidence of its label: judged like a registered one
-            metrics["relabelling_outcome"] = relabelling_outcome(perm, true_permutation, ~db.missing)
-    estimate = result.in_input_order()  # the truth is in the input labelling
-    # identity by identity: boolean indexing of the whole tensor would copy the data twice
-    if truth is not None and not all(torch.equal(estimate[i][db.registered[i]], db.shapes[i][db.registered[i]])
-                                     for i in range(d2)):
-        # vertex correspondence moved registered shapes
-        corr = correspondence_errors(estimate, db.shapes, truth, db.registered, db.faces)
-        metrics["correspondence_error_mm"] = {"before": corr["before"], "after": corr["after"],
-                                              "surface_distance": corr["surface"],
-                                              "mean_before": sum(corr["before"]) / len(corr["before"]),
-                                              "mean_after": sum(corr["after"]) / len(corr["after"])}
-    if truth is not None and (~db.registered).any():
-        from ..report import error_cdf
-
-        metrics["completion_error_mm"] = completion_errors(estimate, truth, ~db.registered)
-        unknown = ~db.registered
-        metrics["completion_error_cdf"] = error_cdf((estimate[unknown] - truth[unknown]).norm(dim=-1).numpy())
-    return metrics
-
-
 def log_meshes(logger, result, db, truth, count: int = 3) -> None:
     """A few completed shapes as TensorBoard meshes, coloured by per-vertex error (truth known) or
     by how far the result moved them from the AVS estimate (dark: 0, yellow: the 99th percentile)."""
@@ -167,6 +102,26 @@ def log_figures(logger, paths) -> None:
         logger.image(f"report/{p.stem}", mpimg.imread(str(p))[:, :, :3])
 
 
+def _fit(trainer: RMMTrainer, db, ckpt: Path, resume: bool):
+    if not resume:
+        ckpt.unlink(missing_ok=True)  # a stale checkpoint of an earlier run in this dir
+        return trainer.fit(db)
+    if not ckpt.is_file():
+        raise DataError(f"{ckpt}: no checkpoint to resume from (resume=true continues a killed run in "
+                        f"its own run dir: pass hydra.run.dir=<that dir>)")
+    return trainer.fit(db, resume_from=ckpt)
+
+
+def _write_outputs(staging: Path, result, db, metrics: dict) -> None:
+    """The model, the shapes (meshes, file collection, npz) and the metrics, into ``staging``."""
+    result.model.save(staging / "model.npz")
+    (staging / "shapes").mkdir()
+    write_shapes(staging / "shapes", result.shapes, db.faces, db.names, result.permutation)
+    write_file_collection(staging / "FileCollection.txt", db.names, result.permutation)
+    (staging / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    np.savez(staging / "shapes.npz", shapes=result.shapes.numpy(), permutation=result.permutation.numpy())
+
+
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     data_settings, trainer_cfg = settings_of(cfg)
     wanted = cfg.get("progress", "auto")
@@ -182,36 +137,17 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         ckpt = run_dir / "checkpoint.pt"
         trainer_cfg.runtime.checkpoint = str(ckpt)
         with TensorBoardLogger(staging / "tb") as logger:
-            trainer = RMMTrainer(trainer_cfg, logger)
-            if cfg.get("resume", False):
-                if not ckpt.is_file():
-                    raise DataError(f"{ckpt}: no checkpoint to resume from (resume=true continues a killed run in "
-                                    f"its own run dir: pass hydra.run.dir=<that dir>)")
-                result = trainer.fit(db, resume_from=ckpt)
-            else:
-                ckpt.unlink(missing_ok=True)  # a stale checkpoint of an earlier run in this dir
-                result = trainer.fit(db)
-            metrics = evaluate(result, db, truth, cfg.metrics.specificity_samples, cfg.metrics.seed,
-                               loaded.true_permutation)
+            result = _fit(RMMTrainer(trainer_cfg, logger), db, ckpt, bool(cfg.get("resume", False)))
+            metrics = evaluate(result, db, truth, loaded.true_permutation, cfg.metrics.specificity_samples,
+                               cfg.metrics.seed)
             metrics["data"] = OmegaConf.to_container(cfg.data, resolve=True)
-            from ..report import run_figures
-
             figures = run_figures(staging / "report", metrics, result.in_input_order().numpy(),
                                   None if truth is None else truth.numpy(), (~db.registered).numpy(),
                                   db.faces.numpy(), db.names, db.corrupt.numpy())
             logger.metrics(metrics)
             log_meshes(logger, result, db, truth)
             log_figures(logger, figures)
-        from ..io.reference_layout import write_file_collection, write_shapes
-
-        result.model.save(staging / "model.npz")
-        (staging / "shapes").mkdir()
-        write_shapes(staging / "shapes", result.shapes, db.faces, db.names, result.permutation)
-        write_file_collection(staging / "FileCollection.txt", db.names, result.permutation)
-        (staging / "metrics.json").write_text(json.dumps(metrics, indent=1))
-        import numpy as np
-
-        np.savez(staging / "shapes.npz", shapes=result.shapes.numpy(), permutation=result.permutation.numpy())
+        _write_outputs(staging, result, db, metrics)
         for entry in staging.iterdir():
             target = run_dir / entry.name
             if target.exists():
@@ -220,45 +156,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         ckpt.unlink(missing_ok=True)  # the outputs are complete: nothing left to resume
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    estimator = result.estimator
-    if result.history:  # the shape-wise pass refined the estimate (paper mode, or refine_missing / scans)
-        estimator += f" + the shape-wise pass ({len(result.history)} outer iterations)"
-    summary = [f"rmm_torch: {db.describe()}", f"  estimator: {estimator}"]
-    if result.validation is not None:
-        summary.append(f"  self-validated median completion error: {result.validation.estimated_median_error:.2f} mm")
-    if "completion_error_mm" in metrics:
-        summary.append(f"  true median completion error: {metrics['completion_error_mm']['median']:.2f} mm")
-    if result.scan_fit_choice is not None:
-        c = result.scan_fit_choice
-        summary.append(f"  scan fit: {c['chosen']} (chosen by self-validation on {len(c['probes'])} simulated scans: "
-                       + ", ".join(f"{m} {v:.2f} mm" for m, v in c["median_mm"].items()) + ")")
-    if result.correspondence is not None:
-        rep = result.correspondence
-        summary.append(f"  vertex correspondence: {rep.skipped}" if rep.skipped else
-                       f"  vertex correspondence: {len(rep.moved)} of {len(rep.disagreement)} registered shapes slid "
-                       f"towards their predictions in {len(rep.iterations)} iterations")
-    if "correspondence_error_mm" in metrics:
-        c = metrics["correspondence_error_mm"]
-        summary.append(f"  true correspondence error of the registered shapes: {c['mean_before']:.2f} -> "
-                       f"{c['mean_after']:.2f} mm")
-    if result.relabelling:
-        changed = sorted({c.identity for rep in result.relabelling for c in rep.changes if c.accepted})
-        skipped = next((rep.skipped for rep in result.relabelling if rep.skipped), "")
-        summary.append(f"  relabelling: {skipped}" if skipped else
-                       f"  relabelled identities: {len(changed)} of {db.num_identities}")
-        held = sorted({i for rep in result.relabelling for i, _ in rep.left_alone} - set(changed))
-        if held:
-            summary.append(f"  left alone: {len(held)} {'identity' if len(held) == 1 else 'identities'} for which E_C "
-                           f"preferred other labels that the shapes do not support (E_C cannot tell at this size; "
-                           f"metrics.json 'left_alone')")
-        if "relabelling_outcome" in metrics:
-            o = metrics["relabelling_outcome"]
-            summary.append(f"  against the truth: {o['restored']} of {o['permuted']} permuted identities restored, "
-                           f"{o['correct_changed']} of {o['correct']} correctly labelled ones changed")
-    summary += [f"  model:  {run_dir / 'model.npz'}", f"  shapes: {run_dir / 'shapes'}",
-                f"  figures: {run_dir / 'report'}",
-                f"  metrics: {run_dir / 'metrics.json'}", f"  TensorBoard: tensorboard --logdir {run_dir / 'tb'}"]
-    print("\n".join(summary))
+    lines = summary(result, db, metrics)
+    lines += [f"  model:  {run_dir / 'model.npz'}", f"  shapes: {run_dir / 'shapes'}",
+              f"  figures: {run_dir / 'report'}",
+              f"  metrics: {run_dir / 'metrics.json'}", f"  TensorBoard: tensorboard --logdir {run_dir / 'tb'}"]
+    print("\n".join(lines))
     return metrics
 
 

@@ -19,13 +19,13 @@ from scipy.sparse.linalg import eigsh
 from scipy.spatial import cKDTree
 
 from ..completion.validation import SelfValidator
+from ..database import Slot
 from ..errors import DataError
 from ..geometry import vertex_adjacency, vertex_normals
 from ..optim import FunctionTerm, LBFGSSettings, lbfgs_minimise
 from .problem import CorrespondenceProblem, RegisteredShape
 from .spline import Reparametrisation, SplineBasis
 
-Slot = Tuple[int, int]
 
 #: L-BFGS runs per registration and evaluations per run, each run followed by re-expansion
 REGISTRATION_RUNS = 2

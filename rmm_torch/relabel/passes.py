@@ -66,7 +66,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -163,6 +163,49 @@ class PassReport:
     def seconds_per_candidate(self) -> float:
         return self.seconds / max(self.evaluations, 1)
 
+    def as_dict(self, names: Sequence[str]) -> dict:
+        """The pass for metrics.json, identities by ``names`` [d2]: what changed (input expression
+        per position before and after, E_C gain), what E_C preferred that the misfit rule left alone
+        (the misfit's drop), the identities given their least-misfit labelling, and the misfit's
+        shrinkage with, per candidate, how many identities it left at their labels."""
+        return {"skipped": self.skipped, "margin": self.margin, "missing_margin": self.missing_margin,
+                "candidates": self.evaluations, "seconds": self.seconds,
+                "changed": {names[c.identity]: {"before": c.before, "after": c.after, "E_C_gain": c.gain}
+                            for c in self.changes if c.accepted},
+                "left_alone": {names[i]: drop for i, drop in self.left_alone},
+                "least_misfit_labelling": [names[i] for i in self.misfit_moves],
+                "misfit_shrinkage": self.misfit_shrinkage,
+                "misfit_agreement": {str(a): n for a, n in self.misfit_agreement.items()}}
+
+    def lines(self, index: int, names: Sequence[str]) -> List[str]:
+        """What pass ``index`` (1-based) did, for the log."""
+        if self.skipped:
+            return []
+        changed = self.changed
+        out = [f"relabelling pass {index}: {len(changed)} identities relabelled "
+               f"({', '.join(names[i] for i in changed[:8])}{'…' if len(changed) > 8 else ''}), {self.evaluations} "
+               f"candidates in {self.seconds:.2f} s ({1e6 * self.seconds_per_candidate:.1f} us each), margin "
+               f"{self.margin:.3g}"]
+        if self.left_alone:
+            held = ", ".join(f"{names[i]} ({drop:.2f})" for i, drop in self.left_alone[:8])
+            out.append(f"relabelling pass {index}: E_C prefers other labels for {len(self.left_alone)} identities, "
+                       f"but their shapes fit the other identities' expressions hardly better (misfit drop below "
+                       f"{self.misfit_drop:.2f}: {held}{'…' if len(self.left_alone) > 8 else ''}); E_C cannot "
+                       f"tell at this size, labels left alone")
+        if self.misfit_moves:
+            out.append(f"relabelling pass {index}: {len(self.misfit_moves)} identities took their least-misfit "
+                       f"labelling ({', '.join(names[i] for i in self.misfit_moves[:8])})")
+        return out
+
+    def scalars(self, index: int) -> List[Tuple[str, float, int]]:
+        """(tag, value, step) of pass ``index`` for the logger."""
+        if self.skipped:
+            return []
+        return [("relabel/identities_changed", len(self.changed), index),
+                ("relabel/identities_left_alone", len(self.left_alone), index),
+                ("relabel/acceptance_rate", self.acceptance_rate, index),
+                ("relabel/initial_threshold", self.tau0, index), ("relabel/margin", self.margin, index)]
+
 
 def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed: int,
                  settings: Optional[RelabelSettings] = None,
@@ -184,90 +227,12 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
             stand-in there) cannot weigh.
         shapes: [d2, d3, d1] the complete current tensor in input order (the shapes behind
             ``gram``), for the misfit rule (None: the rule is not applied).
-    Returns a :class:`PassReport`; ``permutation`` is the new labelling.
-
-    At the end of the pass every change must still clear the evidence rule against the identity's
-    labels at the start of the pass, with every other identity at its final labels; the weakest
-    change that does not is undone, one at a time, until all do (``PassReport.undone``); then every
-    change must pass the misfit rule against the others' final labels (the failing ones undone
-    together, again until all left hold: ``PassReport.left_alone``), and then each identity is
-    offered its least-misfit labelling, in rounds (``PassReport.misfit_moves``).
+    Returns a :class:`PassReport`; ``permutation`` is the new labelling. The steps, in order, are
+    :class:`_Pass`'s methods (the evidence rules: the module docstring).
     """
     settings = settings or RelabelSettings()
     check_values(settings, "relabelling")
     t0 = time.perf_counter()
-    G = gram.detach().cpu().double().numpy()
-    G4 = G.reshape(d2, d3, d2, d3)
-    delta = delta + RELATIVE_DELTA * float(np.trace(G)) / (d2 * d3)
-    current = perm.cpu().numpy().astype(np.int64).copy()
-    has_data = np.ones((d2, d3), bool) if registered is None else registered.cpu().numpy().astype(bool)
-    pinned_np = np.zeros((d2, d3), bool) if pinned is None else pinned.cpu().numpy().astype(bool)
-    pins = [np.flatnonzero(row) for row in pinned_np]  # input u pinned: position u holds input u
-
-    def energy(i):
-        missing = ~has_data[i]
-        if not missing.any():
-            return IdentityEnergy(G4, current, i, delta)
-        if STAND_INS == "consistent":
-            return ConsistentIdentityEnergy(G, current, i, delta, missing, interaction_rank)
-        return IdentityEnergy(G4, current, i, delta, missing, virtual_shapes(G, current, has_data, i))
-
-    def evidence(i, sigma):
-        """The extra E_C gain labelling ``sigma`` of identity i must show for putting missing
-        inputs at other positions than the input labels do: ``missing_margin`` or nothing."""
-        missing = ~has_data[i]
-        return missing_margin if missing.any() and not np.array_equal(missing[sigma], missing) else 0.0
-
-    def supported(i, f, base, cand, e_base, e_cand):
-        """The evidence rule: ``cand`` replaces identity i's labelling ``base`` when it lowers
-        E_C + evidence by more than ``margin`` and keeps the pinned inputs in place. The missing
-        inputs' evidence is charged against the input labels, not the current ones, so an identity
-        whose missing inputs an early pass moved (while others were still mislabelled) can move on
-        or back without paying it again. A change that moves missing inputs must also fit identity
-        i's registered shapes better."""
-        if np.array_equal(cand, base) or not np.array_equal(cand[pins[i]], pins[i]):
-            return False
-        if not (e_base + evidence(i, base)) - (e_cand + evidence(i, cand)) > margin:
-            return False
-        missing = ~has_data[i]
-        if np.array_equal(missing[cand], missing[base]):
-            return True
-        if STAND_INS == "consistent":
-            # E_C barely tells a missing input from a registered one at a similar position (a
-            # stand-in fits wherever it goes, and a misplaced shape's error lies along the
-            # expression mode, which log-det charges little); least squares does
-            return f.residual(cand) < f.residual(base)
-        # additive stand-ins: the gain must also hold with the mean shape standing in
-        zero = (np.zeros((d3, d2 * d3)), np.zeros((d3, d3)))
-        plain = IdentityEnergy(G4, current, i, delta, missing, zero)
-        return (plain(base) + evidence(i, base)) - (plain(cand) + evidence(i, cand)) > margin
-
-    def misfit_move_stands(i, f, base, cand, drop):
-        """The least-misfit labelling ``cand`` (misfit drop ``drop`` against ``base``, at least
-        ``misfit_drop``) replaces identity i's labels where E_C's evidence rule supports it; pins
-        always hold. Without E_C's gain it stands where it moves missing inputs and their registered
-        shapes' residual drops (:data:`MISSING_BY_RESIDUAL`): a stand-in is the most compact shape a
-        position can hold, so E_C prefers the labellings that put the stand-ins where the
-        identity's registered shapes are most its own (Surrey-model 20x6 harder, seed 1, identity
-        0: with its true missing shapes E_C ranks the true labelling first of 720, with stand-ins
-        245th); or where the drop reaches ``misfit_override`` (moved missing inputs still need the
-        lower residual): at small sizes E_C can prefer wrong labels where the misfit is clear (Surrey-model
-        20x6 harder, seed 6, identity 2, fully registered: E_C preferred its wrong input labels by
-        0.011, 56-113x the margin, while its true labelling was its least-misfit one, a drop of 0.67)."""
-        if supported(i, f, base, cand, f(base), f(cand)):
-            return True
-        if not np.array_equal(cand[pins[i]], pins[i]):
-            return False
-        decides = bool(MISFIT_OVERRIDE) and drop >= MISFIT_OVERRIDE
-        missing = ~has_data[i]
-        if np.array_equal(missing[cand], missing[base]):
-            return decides
-        # the residual needs the consistent stand-ins' least-squares fit
-        if STAND_INS != "consistent" or not f.residual(cand) < f.residual(base):
-            return False
-        return MISSING_BY_RESIDUAL or decides
-
-    rng = np.random.default_rng(seed)
     report = PassReport(perm.clone())
     if d3 < 2:
         report.skipped = "a single expression has nothing to relabel"
@@ -276,129 +241,255 @@ def relabel_pass(gram: torch.Tensor, perm: torch.Tensor, d2: int, d3: int, seed:
         report.skipped = (f"{d2} identities are too few to tell a label error from sampling noise "
                           f"(relabelling needs at least {MIN_IDENTITIES})")
         return report
-    swaps = max(1, int(math.floor(0.1 * d3 + 0.5)))
-    # tau_0 as the original: half the sum of |dE| under full random permutations of ~10% of identities
-    tau_ids = rng.choice(d2, size=min(max(int(math.floor(0.1 * d2 + 0.5)), 1), d2), replace=False)
-    tau0, evaluations, moves = 0.0, 0, []
-    for i in range(d2):
-        f = energy(i)
-        e0 = f(current[i])
-        if i in tau_ids:
-            tau0 += 0.5 * abs(f(rng.permutation(current[i])) - e0)
-            evaluations += 1
-        # the data's scale of one label error: |dE| of random neighbour moves on every identity
-        for _ in range(3):
-            moves.append(abs(f(neighbour(current[i], swaps, rng)) - e0))
-        evaluations += 4
-    scale = float(np.median(moves))
-    margin = settings.margin_factor * scale
-    missing_margin = MISSING_MARGIN_FACTOR * scale
-    report.tau0, report.margin, report.scale = tau0, margin, scale
-    report.missing_margin = missing_margin
-    start = current.copy()
-    stats: dict = {}
-    # cheap sweeps first: each identity to its best assignment-problem labelling, repeated until no
-    # identity moves, so that mislabelled identities agree on a consensus before the slow search
-    for _ in range(SWEEPS):
-        moved = False
-        for i in rng.permutation(d2).tolist():
-            f = energy(i)
-            e0 = f(current[i])
-            cand, e_cand, n_eval = assignment_candidates(f, current[i])
-            evaluations += n_eval + 1
-            if supported(i, f, current[i], cand, e0, e_cand):
-                current[i], moved = cand, True
-        if not moved:
-            break
-    for i in rng.permutation(d2).tolist():
-        f = energy(i)
-        best, e0, e_best, n_eval = threshold_accepting(f, current[i], tau0, rng, settings, stats)
-        evaluations += n_eval
-        accepted = supported(i, f, current[i], best, e0, e_best)
-        if accepted:
-            current[i] = best
-        report.changes.append(IdentityChange(i, start[i].tolist(), current[i].tolist(), e0, e_best, margin,
-                                             not np.array_equal(current[i], start[i]), n_eval))
-    if GROUP_MOVES:
-        # only identities with no missing (or pinned) input take part
-        current, report.group_moves, n_eval = group_moves(G4, current, has_data & ~pinned_np, delta, margin)
-        evaluations += n_eval
-    # every change must hold against the start of the pass with the others at their final labels
-    # (a sweep's or group's move can lose its gain once others moved): undo the weakest that does not
-    for _ in range(d2):
-        weakest = None
-        for i in np.flatnonzero((current != start).any(1)).tolist():
-            f = energy(i)
-            e_start, e_now = f(start[i]), f(current[i])
-            evaluations += 2
-            if not supported(i, f, start[i], current[i], e_start, e_now):
-                gain = e_start - e_now
-                if weakest is None or gain < weakest[0]:
-                    weakest = (gain, i)
-        if weakest is None:
-            break
-        current[weakest[1]] = start[weakest[1]]
-        report.undone.append(weakest[1])
+    search = _Pass(gram, perm, seed, settings, registered, interaction_rank, pinned, delta, report)
+    search.measure_scale()
+    search.sweeps()
+    search.threshold_accepting()
+    if GROUP_MOVES:  # only identities with no missing (or pinned) input take part
+        search.current, report.group_moves, n_eval = group_moves(search.G4, search.current,
+                                                                 search.has_data & ~search.pinned, search.delta,
+                                                                 search.margin)
+        search.evaluations += n_eval
+    search.undo_unsupported()
     if shapes is not None and settings.misfit_drop > 0:
+        search.misfit_rules(shapes)
+    search.finish()
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+class _Pass:
+    """One pass's state (the labelling ``current`` [d2, d3] as it goes, the start, the data's label-error
+    scale and margins) and its steps, in the order :func:`relabel_pass` runs them."""
+
+    def __init__(self, gram, perm, seed, settings, registered, interaction_rank, pinned, delta, report):
+        self.G = gram.detach().cpu().double().numpy()
+        d2, d3 = perm.shape
+        self.d2, self.d3 = d2, d3
+        self.G4 = self.G.reshape(d2, d3, d2, d3)
+        self.delta = delta + RELATIVE_DELTA * float(np.trace(self.G)) / (d2 * d3)
+        self.current = perm.cpu().numpy().astype(np.int64).copy()
+        self.start = self.current.copy()
+        self.has_data = np.ones((d2, d3), bool) if registered is None else registered.cpu().numpy().astype(bool)
+        self.pinned = np.zeros((d2, d3), bool) if pinned is None else pinned.cpu().numpy().astype(bool)
+        self.pins = [np.flatnonzero(row) for row in self.pinned]  # input u pinned: position u holds input u
+        self.settings, self.interaction_rank, self.seed, self.report = settings, interaction_rank, seed, report
+        self.device = perm.device
+        self.rng = np.random.default_rng(seed)
+        self.evaluations, self.stats = 0, {}
+        self.margin = self.missing_margin = self.tau0 = 0.0
+
+    # ------------------------------------------------------------------ energies and evidence rules
+    def energy(self, i: int):
+        """E_C as a function of identity i's labelling, the others at their current labels."""
+        missing = ~self.has_data[i]
+        if not missing.any():
+            return IdentityEnergy(self.G4, self.current, i, self.delta)
+        if STAND_INS == "consistent":
+            return ConsistentIdentityEnergy(self.G, self.current, i, self.delta, missing, self.interaction_rank)
+        return IdentityEnergy(self.G4, self.current, i, self.delta, missing,
+                              virtual_shapes(self.G, self.current, self.has_data, i))
+
+    def evidence(self, i: int, sigma: np.ndarray) -> float:
+        """The extra E_C gain labelling ``sigma`` of identity i must show for putting missing inputs at
+        other positions than the input labels do: ``missing_margin`` or nothing."""
+        missing = ~self.has_data[i]
+        return self.missing_margin if missing.any() and not np.array_equal(missing[sigma], missing) else 0.0
+
+    def supported(self, i, f, base, cand, e_base, e_cand) -> bool:
+        """The evidence rule: ``cand`` replaces identity i's labelling ``base`` when it lowers E_C +
+        evidence by more than ``margin`` and keeps the pinned inputs in place. The missing inputs'
+        evidence is charged against the input labels, not the current ones, so an identity whose missing
+        inputs an early pass moved (while others were still mislabelled) can move on or back without
+        paying it again. A change that moves missing inputs must also fit identity i's registered
+        shapes better."""
+        pins = self.pins[i]
+        if np.array_equal(cand, base) or not np.array_equal(cand[pins], pins):
+            return False
+        if not (e_base + self.evidence(i, base)) - (e_cand + self.evidence(i, cand)) > self.margin:
+            return False
+        missing = ~self.has_data[i]
+        if np.array_equal(missing[cand], missing[base]):
+            return True
+        if STAND_INS == "consistent":
+            # E_C barely tells a missing input from a registered one at a similar position (a stand-in
+            # fits wherever it goes, and a misplaced shape's error lies along the expression mode,
+            # which log-det charges little); least squares does
+            return f.residual(cand) < f.residual(base)
+        # additive stand-ins: the gain must also hold with the mean shape standing in
+        zero = (np.zeros((self.d3, self.d2 * self.d3)), np.zeros((self.d3, self.d3)))
+        plain = IdentityEnergy(self.G4, self.current, i, self.delta, missing, zero)
+        return (plain(base) + self.evidence(i, base)) - (plain(cand) + self.evidence(i, cand)) > self.margin
+
+    def misfit_move_stands(self, i, f, base, cand, drop) -> bool:
+        """The least-misfit labelling ``cand`` (misfit drop ``drop`` against ``base``, at least
+        ``misfit_drop``) replaces identity i's labels where E_C's evidence rule supports it; pins always
+        hold. Without E_C's gain it stands where it moves missing inputs and their registered shapes'
+        residual drops (:data:`MISSING_BY_RESIDUAL`): a stand-in is the most compact shape a position
+        can hold, so E_C prefers the labellings that put the stand-ins where the identity's registered
+        shapes are most its own (Surrey-model 20x6 harder, seed 1, identity 0: with its true missing
+        shapes E_C ranks the true labelling first of 720, with stand-ins 245th); or where the drop
+        reaches :data:`MISFIT_OVERRIDE` (moved missing inputs still need the lower residual): at small
+        sizes E_C can prefer wrong labels where the misfit is clear (Surrey-model 20x6 harder, seed 6,
+        identity 2, fully registered: E_C preferred its wrong input labels by 0.011, 56-113x the
+        margin, while its true labelling was its least-misfit one, a drop of 0.67)."""
+        if self.supported(i, f, base, cand, f(base), f(cand)):
+            return True
+        if not np.array_equal(cand[self.pins[i]], self.pins[i]):
+            return False
+        decides = bool(MISFIT_OVERRIDE) and drop >= MISFIT_OVERRIDE
+        missing = ~self.has_data[i]
+        if np.array_equal(missing[cand], missing[base]):
+            return decides
+        # the residual needs the consistent stand-ins' least-squares fit
+        if STAND_INS != "consistent" or not f.residual(cand) < f.residual(base):
+            return False
+        return MISSING_BY_RESIDUAL or decides
+
+    # ------------------------------------------------------------------ the steps of a pass
+    def measure_scale(self) -> None:
+        """tau_0 as the original (half the sum of |dE| under full random permutations of ~10% of
+        identities) and the data's scale of one label error (the median |dE| of random neighbour moves
+        on every identity), which sets the margins."""
+        d2, d3, rng = self.d2, self.d3, self.rng
+        swaps = max(1, int(math.floor(0.1 * d3 + 0.5)))
+        tau_ids = rng.choice(d2, size=min(max(int(math.floor(0.1 * d2 + 0.5)), 1), d2), replace=False)
+        moves = []
+        for i in range(d2):
+            f = self.energy(i)
+            e0 = f(self.current[i])
+            if i in tau_ids:
+                self.tau0 += 0.5 * abs(f(rng.permutation(self.current[i])) - e0)
+                self.evaluations += 1
+            for _ in range(3):
+                moves.append(abs(f(neighbour(self.current[i], swaps, rng)) - e0))
+            self.evaluations += 4
+        scale = float(np.median(moves))
+        self.margin = self.settings.margin_factor * scale
+        self.missing_margin = MISSING_MARGIN_FACTOR * scale
+        report = self.report
+        report.tau0, report.margin, report.scale, report.missing_margin = self.tau0, self.margin, scale, self.missing_margin
+
+    def sweeps(self) -> None:
+        """Cheap sweeps first: each identity to its best assignment-problem labelling, repeated until
+        no identity moves, so that mislabelled identities agree on a consensus before the slow search."""
+        for _ in range(SWEEPS):
+            moved = False
+            for i in self.rng.permutation(self.d2).tolist():
+                f = self.energy(i)
+                e0 = f(self.current[i])
+                cand, e_cand, n_eval = assignment_candidates(f, self.current[i])
+                self.evaluations += n_eval + 1
+                if self.supported(i, f, self.current[i], cand, e0, e_cand):
+                    self.current[i], moved = cand, True
+            if not moved:
+                break
+
+    def threshold_accepting(self) -> None:
+        """Paper Algorithm 2 for every identity, in a random order."""
+        current, start = self.current, self.start
+        for i in self.rng.permutation(self.d2).tolist():
+            f = self.energy(i)
+            best, e0, e_best, n_eval = threshold_accepting(f, current[i], self.tau0, self.rng, self.settings,
+                                                           self.stats)
+            self.evaluations += n_eval
+            if self.supported(i, f, current[i], best, e0, e_best):
+                current[i] = best
+            self.report.changes.append(IdentityChange(i, start[i].tolist(), current[i].tolist(), e0, e_best,
+                                                      self.margin, not np.array_equal(current[i], start[i]), n_eval))
+
+    def undo_unsupported(self) -> None:
+        """Every change must hold against the start of the pass with the others at their final labels
+        (a sweep's or group's move can lose its gain once others moved): undo the weakest that does not,
+        one at a time."""
+        for _ in range(self.d2):
+            weakest = None
+            for i in np.flatnonzero((self.current != self.start).any(1)).tolist():
+                f = self.energy(i)
+                e_start, e_now = f(self.start[i]), f(self.current[i])
+                self.evaluations += 2
+                if not self.supported(i, f, self.start[i], self.current[i], e_start, e_now):
+                    gain = e_start - e_now
+                    if weakest is None or gain < weakest[0]:
+                        weakest = (gain, i)
+            if weakest is None:
+                break
+            self.current[weakest[1]] = self.start[weakest[1]]
+            self.report.undone.append(weakest[1])
+
+    def misfit_rules(self, shapes: torch.Tensor) -> None:
+        """The misfit rule (module docstring): undo what E_C changed without the misfit's support, then
+        offer each identity its least-misfit labelling in rounds."""
+        report, seed = self.report, self.seed
         offsets = misfit_offsets(shapes, MISFIT_COORDINATES, seed)
-        report.misfit_drop = settings.misfit_drop
-        rows = COVARIANCE_ROWS
-        alpha, report.misfit_agreement = choose_shrinkage(offsets, has_data, start, MISFIT_SHRINKAGE,
-                                                          rows, seed)
+        report.misfit_drop = self.settings.misfit_drop
+        alpha, report.misfit_agreement = choose_shrinkage(offsets, self.has_data, self.start, MISFIT_SHRINKAGE,
+                                                          COVARIANCE_ROWS, seed)
         report.misfit_shrinkage = alpha
 
-        def misfit_table(labels):
-            return MisfitTable(offsets, has_data, labels, shrinkage=alpha, covariance_rows=rows, seed=seed)
-        # first undo what E_C changed without the misfit's support (a wrong group move can relabel
-        # most identities, and the medians would follow it): all failing changes at once, then again
-        # with the medians of what is left, until every change left holds
-        for _ in range(d2):
-            table = misfit_table(current)
+        def table(labels):
+            return MisfitTable(offsets, self.has_data, labels, shrinkage=alpha, covariance_rows=COVARIANCE_ROWS,
+                               seed=seed)
+
+        self._undo_without_misfit(table)
+        self._least_misfit_rounds(table)
+
+    def _undo_without_misfit(self, table) -> None:
+        """A wrong group move can relabel most identities, and the medians would follow it: undo all
+        failing changes at once, then again with the medians of what is left, until every change left holds."""
+        current, start = self.current, self.start
+        for _ in range(self.d2):
+            misfits = table(current)
             failing = []
             for i in np.flatnonzero((current != start).any(1)).tolist():
-                drop = table.misfit(i).drop(start[i], current[i])
-                if not drop >= settings.misfit_drop:  # nan (nothing to measure) counts as no drop
+                drop = misfits.misfit(i).drop(start[i], current[i])
+                if not drop >= self.settings.misfit_drop:  # nan (nothing to measure) counts as no drop
                     failing.append((i, drop))
             if not failing:
                 break
             for i, drop in failing:
                 current[i] = start[i]
-                report.left_alone.append((i, drop))
-        # rounds until none moves: each restored identity sharpens the medians the others are judged by
+                self.report.left_alone.append((i, drop))
+
+    def _least_misfit_rounds(self, table) -> None:
+        """Rounds until none moves: each restored identity sharpens the medians the others are judged by."""
+        current, start, report = self.current, self.start, self.report
         for _ in range(SWEEPS if MISFIT_CANDIDATES else 0):
             moved = False
-            table = misfit_table(current)
-            for i in rng.permutation(d2).tolist():
-                misfit = table.misfit(i)
+            misfits = table(current)
+            for i in self.rng.permutation(self.d2).tolist():
+                misfit = misfits.misfit(i)
                 cand = misfit.best(keep=start[i])
                 if np.array_equal(cand, current[i]) or not misfit(cand) < misfit(current[i]):
                     continue
-                f = energy(i)
-                evaluations += 2
+                f = self.energy(i)
+                self.evaluations += 2
                 drop = misfit.drop(start[i], cand)
-                if drop >= settings.misfit_drop and misfit_move_stands(i, f, start[i], cand, drop):
+                if drop >= self.settings.misfit_drop and self.misfit_move_stands(i, f, start[i], cand, drop):
                     current[i], moved = cand, True
-                    table = misfit_table(current)
+                    misfits = table(current)
                     if i not in report.misfit_moves:
                         report.misfit_moves.append(i)
             if not moved:
                 break
-    current = settle_missing(anchor_to_inputs(current, has_data, pinned_np), has_data)
-    for change in report.changes:
-        # what the pass did to the identity, measured with every other identity at its final labels
-        # (sweeps, threshold accepting and group moves together)
-        i = change.identity
-        change.after = current[i].tolist()
-        change.accepted = change.after != change.before
-        if change.accepted:
-            f = energy(i)
-            change.energy_before, change.energy_found = f(start[i]), f(current[i])
-            evaluations += 2
-    report.acceptance_rate = stats.get("accepted", 0) / max(stats.get("proposed", 0), 1)
-    report.permutation = torch.from_numpy(current).to(perm.device)
-    report.evaluations = evaluations
-    report.seconds = time.perf_counter() - t0
-    return report
+
+    def finish(self) -> None:
+        """The labelling anchored to the inputs and its missing inputs settled; what the pass did to
+        each identity, measured with every other identity at its final labels (sweeps, threshold
+        accepting and group moves together)."""
+        self.current = settle_missing(anchor_to_inputs(self.current, self.has_data, self.pinned), self.has_data)
+        report = self.report
+        for change in report.changes:
+            i = change.identity
+            change.after = self.current[i].tolist()
+            change.accepted = change.after != change.before
+            if change.accepted:
+                f = self.energy(i)
+                change.energy_before, change.energy_found = f(self.start[i]), f(self.current[i])
+                self.evaluations += 2
+        report.acceptance_rate = self.stats.get("accepted", 0) / max(self.stats.get("proposed", 0), 1)
+        report.permutation = torch.from_numpy(self.current).to(self.device)
+        report.evaluations = self.evaluations
 
 
 def anchor_to_inputs(labels: np.ndarray, judged: np.ndarray, pinned: Optional[np.ndarray] = None) -> np.ndarray:
