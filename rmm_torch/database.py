@@ -143,14 +143,7 @@ class FaceDatabase:
         self.registered = _as_tensor(self.registered, torch.bool, f"{src}: registered")
         if tuple(self.registered.shape) != (d2, d3):
             raise DataError(f"{src}: registered mask must be [{d2}, {d3}], got {tuple(self.registered.shape)}")
-        if self.names is None:
-            self.names = [[f"Id_{i + 1}_Exp{e + 1}.off" for e in range(d3)] for i in range(d2)]
-        if len(self.names) != d2 or any(len(row) != d3 for row in self.names):
-            raise DataError(f"{src}: names must be a {d2} x {d3} nested list")
-        flat = [nm for row in self.names for nm in row]
-        dup = sorted({nm for nm in flat if flat.count(nm) > 1})
-        if dup:
-            raise DataError(f"{src}: duplicate slot names {dup}")
+        self._check_names(d2, d3)
         self.faces = _as_tensor(self.faces, torch.long, f"{src}: faces")
         if self.faces.ndim != 2 or self.faces.shape[1] != 3:
             raise DataError(f"{src}: template faces must be triangles [F, 3], got {tuple(self.faces.shape)}")
@@ -159,24 +152,7 @@ class FaceDatabase:
         for i, e in self.registered.nonzero().tolist():
             if not torch.isfinite(self.shapes[i, e]).all():
                 raise DataError(f"{self.names[i][e]}: registered shape contains NaN or inf coordinates")
-        for slot, scan in self.scans.items():
-            i, e = slot
-            if not (0 <= i < d2 and 0 <= e < d3):
-                raise DataError(f"{src}: scan slot {slot} is outside the {d2} x {d3} grid")
-            if not isinstance(scan, Scan):
-                raise DataError(f"{self.names[i][e]}: scan must be a rmm_torch.Scan")
-            if self.registered[i, e]:
-                raise DataError(f"{self.names[i][e]}: slot is registered and also has a corrupt scan")
-        if self.landmark_indices is not None:
-            self.landmark_indices = _as_tensor(self.landmark_indices, torch.long, f"{src}: landmark_indices").reshape(-1)
-            bad = (self.landmark_indices < 0) | (self.landmark_indices >= n)
-            if bad.any():
-                raise DataError(f"{src}: landmark indices {self.landmark_indices[bad].tolist()} are outside 0..{n - 1}")
-            for (i, e), scan in self.scans.items():
-                if scan.landmarks is not None and scan.landmarks.shape[0] != self.landmark_indices.numel():
-                    raise DataError(
-                        f"{scan.name}: {scan.landmarks.shape[0]} landmark slots but the template has "
-                        f"{self.landmark_indices.numel()} landmark indices")
+        self._check_scans(d2, d3, n)
         if self.texcoords is not None:
             self.texcoords = _as_tensor(self.texcoords, torch.float64, f"{src}: texcoords")
             if tuple(self.texcoords.shape) != (n, 2):
@@ -193,6 +169,38 @@ class FaceDatabase:
                 setattr(self, attr, value)
         self._check_coverage()
         self._check_units()
+
+    def _check_names(self, d2: int, d3: int) -> None:
+        if self.names is None:
+            self.names = [[f"Id_{i + 1}_Exp{e + 1}.off" for e in range(d3)] for i in range(d2)]
+        if len(self.names) != d2 or any(len(row) != d3 for row in self.names):
+            raise DataError(f"{self.source}: names must be a {d2} x {d3} nested list")
+        flat = [nm for row in self.names for nm in row]
+        dup = sorted({nm for nm in flat if flat.count(nm) > 1})
+        if dup:
+            raise DataError(f"{self.source}: duplicate slot names {dup}")
+
+    def _check_scans(self, d2: int, d3: int, n: int) -> None:
+        """The scans' slots and the template landmarks their landmarks refer to."""
+        src = self.source
+        for slot, scan in self.scans.items():
+            i, e = slot
+            if not (0 <= i < d2 and 0 <= e < d3):
+                raise DataError(f"{src}: scan slot {slot} is outside the {d2} x {d3} grid")
+            if not isinstance(scan, Scan):
+                raise DataError(f"{self.names[i][e]}: scan must be a rmm_torch.Scan")
+            if self.registered[i, e]:
+                raise DataError(f"{self.names[i][e]}: slot is registered and also has a corrupt scan")
+        if self.landmark_indices is None:
+            return
+        self.landmark_indices = _as_tensor(self.landmark_indices, torch.long, f"{src}: landmark_indices").reshape(-1)
+        bad = (self.landmark_indices < 0) | (self.landmark_indices >= n)
+        if bad.any():
+            raise DataError(f"{src}: landmark indices {self.landmark_indices[bad].tolist()} are outside 0..{n - 1}")
+        for scan in self.scans.values():
+            if scan.landmarks is not None and scan.landmarks.shape[0] != self.landmark_indices.numel():
+                raise DataError(f"{scan.name}: {scan.landmarks.shape[0]} landmark slots but the template has "
+                                f"{self.landmark_indices.numel()} landmark indices")
 
     # ------------------------------------------------------------------ derived masks
     @property

@@ -237,23 +237,14 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
     with more, random non-negative mixtures (low-rank expression mode).
 
     ``spatial_variation`` > 0 is the **harder variant** (:func:`spatial_expression_variation`):
-    expressions that also differ per identity in space, outside the span of the B blendshapes, so
-    a method cannot rely on every shape's unpredictable part lying in a small fixed subspace.
-
-    The faces are evaluated a block of identities at a time (about 128 MB of float64), straight
-    into the result, so a FaceScape-sized float32 tensor needs little more than itself.
+    expressions that also differ per identity in space, outside the span of the B blendshapes.
+    Evaluated a block of identities at a time (about 128 MB of float64) straight into the result.
     """
     rng = np.random.default_rng(seed)
     K, n, _ = source.identity_basis.shape
     B = source.blendshapes.shape[0]
     z = rng.normal(size=(identities, K))
-    W = np.zeros((expressions, B))
-    for e in range(1, expressions):
-        if expressions - 1 <= B:
-            W[e, (e - 1) % B] = 1.0
-            W[e] += 0.15 * np.abs(rng.normal(size=B))
-        else:
-            W[e] = rng.dirichlet(np.full(B, 0.5)) * rng.uniform(1.0, 2.0)
+    W = _expression_mixes(expressions, B, rng)
     k_mod = min(modulating_modes, K)
     A = rng.normal(size=(k_mod, B, B))
     a = identity_dependence
@@ -273,6 +264,19 @@ def draw_tensor(source: FaceModelSource, identities: int, expressions: int, seed
             displacement = _apply_spatial(displacement, W, spatial, spatial_variation, block)
         out[block] = ids[:, None] + displacement
     return out
+
+
+def _expression_mixes(expressions: int, B: int, rng: np.random.Generator) -> np.ndarray:
+    """[d3, B] blendshape mixes: expression 0 neutral, then mostly one blendshape each (d3 - 1 <= B)
+    or random non-negative mixtures."""
+    W = np.zeros((expressions, B))
+    for e in range(1, expressions):
+        if expressions - 1 <= B:
+            W[e, (e - 1) % B] = 1.0
+            W[e] += 0.15 * np.abs(rng.normal(size=B))
+        else:
+            W[e] = rng.dirichlet(np.full(B, 0.5)) * rng.uniform(1.0, 2.0)
+    return W
 
 
 def make_database(source: Optional[FaceModelSource] = None, identities: int = 10, expressions: int = 5,

@@ -22,6 +22,17 @@ projector L on the N = d2 d3 slot index, and the EM fixed point x_u = (L x)_u so
 HOOI) until they settle. Everything is linear in the registered shapes, so the whole fit runs on
 their N_obs x N_obs Gram matrix: the result is a weight matrix W [N, N_obs] with
 completed = W @ registered, and costs O(N^2 N_obs) per outer step, independent of n.
+
+Large databases (:func:`interaction_unknown_weights`): H and the projection are Kronecker products
+(kron(C2, C3), kron(Q2, Q3)), so H W is a double centring, the mode covariances of the fitted tensor
+come from (H W G) and H W, and only the unknown rows of the fixed-point map L are formed. W's
+registered rows are unit rows and are never stored: the mode covariances are summed over blocks of
+W's columns, so the memory is the Gram matrix plus O(U N_obs), and each iteration costs
+O(U N_obs^2 + d2 d3 N_obs (d2 + d3)). Above LOW_RANK_EM_ABOVE registered shapes (and from
+LOW_RANK_EM_UNKNOWN unknown slots), the Gram matrix is replaced by its top k eigenpairs
+(:func:`gram_factor`, once): it enters the EM only through the two mode covariances, whose leading
+subspaces the fit keeps, and with W G W' = (W V) diag(lam) (W V)' an iteration costs
+O(U N_obs k + d2 d3 k (d2 + d3)); exact where the Gram matrix has rank <= k.
 """
 from __future__ import annotations
 
@@ -76,19 +87,13 @@ def interaction_weights(registered: torch.Tensor, gram: torch.Tensor, ranks, max
         _, P2 = sorted_eigh(torch.einsum("aebe->ab", K))
         _, P3 = sorted_eigh(torch.einsum("iaib->ab", K))
         P2, P3 = P2[:, :r2], P3[:, :r3]
-        proj = torch.kron(P2 @ P2.T, P3 @ P3.T)
-        if r1 > 0:  # coordinate-mode projection, expressed on the slot side through the residual Gram
-            _, V = sorted_eigh(Kf)
-            proj = proj @ (V[:, :r1] @ V[:, :r1].T)
+        # the coordinate-mode projection, expressed on the slot side through the residual Gram
+        _, V = sorted_eigh(Kf)
+        proj = torch.kron(P2 @ P2.T, P3 @ P3.T) @ (V[:, :r1] @ V[:, :r1].T)
         L = M_add + proj @ H
         if u.numel() == 0:
             return W
-        A = torch.eye(u.numel(), dtype=torch.float64) - L[u][:, u]
-        rhs = L[u][:, obs]
-        try:
-            Wu = torch.linalg.solve(A, rhs)
-        except RuntimeError:  # not identifiable at these ranks: minimum-norm solution
-            Wu = torch.linalg.lstsq(A, rhs, driver="gelsd").solution
+        Wu = _fixed_point(L[u], u, obs)
         delta = Wu - W[u]
         change = float(torch.einsum("ua,ab,ub->", delta, gram, delta) / (scale * u.numel()))
         W = W.clone()
@@ -158,20 +163,9 @@ def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2
                                 max_outer: int = 20, tol: float = 1e-7, start: Optional[torch.Tensor] = None,
                                 low_rank_above: int = LOW_RANK_EM_ABOVE) -> Tuple[torch.Tensor, torch.Tensor]:
     """(unknown slots u long [U], their completion weights [U, N_obs]) of the additive + rank-(r2, r3)
-    interaction model, by the EM of :func:`interaction_weights`.
-
-    H and the projection are Kronecker products (kron(C2, C3), kron(Q2, Q3)), so H W is a double
-    centring, the mode covariances of the fitted tensor come from (H W G) and H W, and only the
-    unknown rows of the fixed-point map L are formed. W's registered rows are unit rows and are
-    never stored: the mode covariances are summed over blocks of W's columns, so the memory is the
-    Gram matrix plus O(U N_obs), and each iteration costs O(U N_obs^2 + d2 d3 N_obs (d2 + d3)).
-    ``start``: full weights [N, N_obs] to start from (default: the additive fit's).
-
-    Above ``low_rank_above`` registered shapes (and from LOW_RANK_EM_UNKNOWN unknown slots; 0:
-    always), the Gram matrix is replaced by its top k eigenpairs (:func:`gram_factor`, once): it
-    enters the EM only through the two mode covariances, whose leading subspaces the fit keeps, and
-    with W G W' = (W V) diag(lam) (W V)' an iteration costs O(U N_obs k + d2 d3 k (d2 + d3)) instead
-    of O(U N_obs^2 + d2 d3 N_obs (d2 + d3)); exact where the Gram matrix has rank <= k.
+    interaction model, by the EM of :func:`interaction_weights` without N x N matrices (module
+    docstring, "Large databases"). ``start``: full weights [N, N_obs] to start from (default: the
+    additive fit's); ``low_rank_above``: from this many registered shapes the Gram factor is used.
     """
     registered = registered.to(torch.bool)
     d2, d3 = registered.shape
@@ -179,62 +173,28 @@ def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2
     u = (~obs).nonzero().squeeze(1)
     obs_rows = obs.nonzero().squeeze(1)
     n_obs = obs_rows.numel()
-    dtype = torch.float64
-    Wu = start[u].to(dtype) if start is not None else _additive_unknown_rows(registered, u)
+    Wu = start[u].to(torch.float64) if start is not None else _additive_unknown_rows(registered, u)
     if u.numel() == 0:
         return u, Wu
-    C2, C3 = _centring(d2, dtype), _centring(d3, dtype)
+    C2, C3 = _centring(d2), _centring(d3)
     a_u, e_u = u // d3, u % d3
-    base = -(C2[a_u][:, :, None] * C3[e_u][:, None, :]).reshape(u.numel(), -1)  # rows u of -kron(C2, C3)
-    base[torch.arange(u.numel()), u] += 1.0  # rows u of M_add = I - H
+    base = _unknown_rows_of_additive_map(C2, C3, u, d3)
     low_rank = n_obs > low_rank_above and u.numel() >= min(LOW_RANK_EM_UNKNOWN, low_rank_above)
     if low_rank:
-        t0 = time.perf_counter()
-        V, lam, left_out = gram_factor(gram, LOW_RANK_EM_COMPONENTS)
-        progress.log_timing(log, "interaction EM: top %d eigenpairs of the %d x %d Gram matrix (%.2g of its trace left out) "
-                  "in %.1f s", lam.numel(), n_obs, n_obs, left_out, time.perf_counter() - t0)
+        V, lam = _logged_gram_factor(gram)
         WuV = Wu @ V  # [U, k]: W G W' = (W V) diag(lam) (W V)', the registered rows of W V are V's
         flops = float(u.numel()) * n_obs * lam.numel() + float(d2 * d3) * lam.numel() * (d2 + d3)
     else:
         WGu = Wu @ gram
         flops = float(u.numel()) * n_obs ** 2 + float(d2 * d3) * n_obs * (d2 + d3)
-    scale = torch.diagonal(gram).mean().clamp_min(1e-300)
-    prev_change = math.inf
+    scale, prev_change = torch.diagonal(gram).mean().clamp_min(1e-300), math.inf
     for it in progress.bar(range(max_outer), desc=f"interaction EM ({r2}, {r3})", unit="iteration", flops=flops):
         if low_rank:
-            WV = torch.zeros(d2 * d3, lam.numel(), dtype=dtype)
-            WV[obs_rows] = V
-            WV[u] = WuV
-            Z = _double_centre(WV, d2, d3).view(d2, d3, -1)  # H W V
-            Zl = Z * lam
-            D2 = torch.einsum("aej,bej->ab", Zl, Z)
-            D3 = torch.einsum("aej,afj->ef", Zl, Z)
+            D2, D3 = _low_rank_covariances(V, lam, WuV, u, obs_rows, d2, d3)
         else:
-            D2 = torch.zeros(d2, d2, dtype=dtype)
-            D3 = torch.zeros(d3, d3, dtype=dtype)
-            for cols in column_blocks(2 * d2 * d3, n_obs):
-                width = cols.stop - cols.start
-                Wc = torch.zeros(d2 * d3, width, dtype=dtype)
-                Wc[obs_rows[cols], torch.arange(width)] = 1.0
-                Wc[u] = Wu[:, cols]
-                WGc = torch.zeros(d2 * d3, width, dtype=dtype)
-                WGc[obs_rows] = gram[:, cols]
-                WGc[u] = WGu[:, cols]
-                R = _double_centre(Wc, d2, d3).view(d2, d3, -1)
-                RG = _double_centre(WGc, d2, d3).view(d2, d3, -1)
-                D2 += torch.einsum("aek,bek->ab", RG, R)
-                D3 += torch.einsum("aek,afk->ef", RG, R)
-        _, P2 = sorted_eigh(D2)
-        _, P3 = sorted_eigh(D3)
-        Q2 = P2[:, :r2] @ P2[:, :r2].T @ C2
-        Q3 = P3[:, :r3] @ P3[:, :r3].T @ C3
-        Lu = base + (Q2[a_u][:, :, None] * Q3[e_u][:, None, :]).reshape(u.numel(), -1)
-        A = torch.eye(u.numel(), dtype=dtype) - Lu[:, u]
-        rhs = Lu[:, obs]
-        try:
-            Wu_new = torch.linalg.solve(A, rhs)
-        except RuntimeError:  # not identifiable at these ranks: minimum-norm solution
-            Wu_new = torch.linalg.lstsq(A, rhs, driver="gelsd").solution
+            D2, D3 = _blocked_covariances(gram, Wu, WGu, u, obs_rows, d2, d3)
+        Q2, Q3 = (_top_projector(D, r) @ C for D, r, C in ((D2, r2, C2), (D3, r3, C3)))
+        Wu_new = _fixed_point(base + (Q2[a_u][:, :, None] * Q3[e_u][:, None, :]).reshape(u.numel(), -1), u, obs)
         if low_rank:
             WuV_new = Wu_new @ V
             step = WuV_new - WuV
@@ -249,3 +209,66 @@ def interaction_unknown_weights(registered: torch.Tensor, gram: torch.Tensor, r2
             break
         prev_change = change
     return u, Wu
+
+
+def _unknown_rows_of_additive_map(C2: torch.Tensor, C3: torch.Tensor, u: torch.Tensor, d3: int) -> torch.Tensor:
+    """Rows ``u`` [U, N] of M_add = I - kron(C2, C3), the additive fit's part of the fixed-point map."""
+    base = -(C2[u // d3][:, :, None] * C3[u % d3][:, None, :]).reshape(u.numel(), -1)
+    base[torch.arange(u.numel()), u] += 1.0
+    return base
+
+
+def _top_projector(D: torch.Tensor, r: int) -> torch.Tensor:
+    """P P' of the top r eigenvectors P of the symmetric D."""
+    P = sorted_eigh(D)[1][:, :r]
+    return P @ P.T
+
+
+def _logged_gram_factor(gram: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    t0 = time.perf_counter()
+    V, lam, left_out = gram_factor(gram, LOW_RANK_EM_COMPONENTS)
+    progress.log_timing(log, "interaction EM: top %d eigenpairs of the %d x %d Gram matrix (%.2g of its trace "
+                        "left out) in %.1f s", lam.numel(), gram.shape[0], gram.shape[0], left_out,
+                        time.perf_counter() - t0)
+    return V, lam
+
+
+def _fixed_point(Lu: torch.Tensor, u: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """The unknown rows' weights [U, N_obs] of the EM fixed point x_u = (L x)_u, from L's rows ``Lu`` [U, N]."""
+    A = torch.eye(u.numel(), dtype=Lu.dtype) - Lu[:, u]
+    rhs = Lu[:, obs]
+    try:
+        return torch.linalg.solve(A, rhs)
+    except RuntimeError:  # not identifiable at these ranks: minimum-norm solution
+        return torch.linalg.lstsq(A, rhs, driver="gelsd").solution
+
+
+def _low_rank_covariances(V, lam, WuV, u, obs_rows, d2: int, d3: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Mode covariances (D2 [d2, d2], D3 [d3, d3]) of H W G W' H from the Gram factor G = V diag(lam) V'."""
+    WV = torch.zeros(d2 * d3, lam.numel(), dtype=torch.float64)
+    WV[obs_rows] = V
+    WV[u] = WuV
+    Z = _double_centre(WV, d2, d3).view(d2, d3, -1)  # H W V
+    Zl = Z * lam
+    return torch.einsum("aej,bej->ab", Zl, Z), torch.einsum("aej,afj->ef", Zl, Z)
+
+
+def _blocked_covariances(gram, Wu, WGu, u, obs_rows, d2: int, d3: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Mode covariances (D2, D3) of H W G W' H, summed over blocks of W's columns (W's registered
+    rows are unit rows, never stored)."""
+    dtype = torch.float64
+    D2 = torch.zeros(d2, d2, dtype=dtype)
+    D3 = torch.zeros(d3, d3, dtype=dtype)
+    for cols in column_blocks(2 * d2 * d3, obs_rows.numel()):
+        width = cols.stop - cols.start
+        Wc = torch.zeros(d2 * d3, width, dtype=dtype)
+        Wc[obs_rows[cols], torch.arange(width)] = 1.0
+        Wc[u] = Wu[:, cols]
+        WGc = torch.zeros(d2 * d3, width, dtype=dtype)
+        WGc[obs_rows] = gram[:, cols]
+        WGc[u] = WGu[:, cols]
+        R = _double_centre(Wc, d2, d3).view(d2, d3, -1)
+        RG = _double_centre(WGc, d2, d3).view(d2, d3, -1)
+        D2 += torch.einsum("aek,bek->ab", RG, R)
+        D3 += torch.einsum("aek,afk->ef", RG, R)
+    return D2, D3

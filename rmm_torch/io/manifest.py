@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -43,6 +43,22 @@ def _read_landmark_points(path: Path) -> np.ndarray:
     return pts
 
 
+def _cells(path: Path, rows: List[dict]) -> Tuple[List[str], List[str], Dict[Tuple[int, int], Tuple[int, dict]]]:
+    """(identity names, expression names in first-seen order, {slot: (line number, row)})."""
+    need = {"identity", "expression", "shape"}
+    if not rows or not need.issubset(rows[0].keys()):
+        raise DataError(f"{path}: needs a header with columns identity, expression, shape[, scan, landmarks]")
+    ids = list(dict.fromkeys(r["identity"] for r in rows))
+    exps = list(dict.fromkeys(r["expression"] for r in rows))
+    cells = {}
+    for k, r in enumerate(rows, start=2):
+        key = (ids.index(r["identity"]), exps.index(r["expression"]))
+        if key in cells:
+            raise DataError(f"{path}:{k}: ({r['identity']}, {r['expression']}) is listed twice")
+        cells[key] = (k, r)
+    return ids, exps, cells
+
+
 def load_manifest(path, landmark_indices: Optional[str] = None, texcoords: Optional[str] = None) -> FaceDatabase:
     """Read a database from a CSV manifest (see module docstring)."""
     path = Path(path)
@@ -51,22 +67,8 @@ def load_manifest(path, landmark_indices: Optional[str] = None, texcoords: Optio
     root = path.parent
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    need = {"identity", "expression", "shape"}
-    if not rows or not need.issubset(rows[0].keys()):
-        raise DataError(f"{path}: needs a header with columns identity, expression, shape[, scan, landmarks]")
-    ids, exps = [], []
-    for r in rows:
-        if r["identity"] not in ids:
-            ids.append(r["identity"])
-        if r["expression"] not in exps:
-            exps.append(r["expression"])
+    ids, exps, cells = _cells(path, rows)
     d2, d3 = len(ids), len(exps)
-    cells = {}
-    for k, r in enumerate(rows, start=2):
-        key = (ids.index(r["identity"]), exps.index(r["expression"]))
-        if key in cells:
-            raise DataError(f"{path}:{k}: ({r['identity']}, {r['expression']}) is listed twice")
-        cells[key] = (k, r)
     names = [[f"{ids[i]}_{exps[e]}.off" for e in range(d3)] for i in range(d2)]
     vertices, scans = {}, {}
     faces = template_from = None

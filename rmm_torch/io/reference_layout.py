@@ -17,7 +17,7 @@ import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -142,10 +142,9 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
                           dtype: str = "float64", threads: Optional[int] = None) -> FaceDatabase:
     """Read a database in the original tool's folder layout (see module docstring).
 
-    Optional files (corrupt collection, landmarks, texture coordinates) may be absent; the
-    landmark file is required when corrupt scans exist. ``dtype`` (``float64`` or ``float32``)
-    is the shapes' dtype; meshes are read by ``threads`` threads (default min(8, cores)) straight
-    into the preallocated shape tensor.
+    Optional files (corrupt collection, landmarks, texture coordinates) may be absent; the landmark
+    file is required when corrupt scans exist. ``dtype``: the shapes' (``float64`` or ``float32``);
+    meshes are read by ``threads`` threads (default min(8, cores)) into the shape tensor.
     """
     if dtype not in ("float64", "float32"):
         raise ValueError(f"dtype must be 'float64' or 'float32', got '{dtype}'")
@@ -154,19 +153,63 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
         raise DataError(f"{folder}: database folder does not exist")
     d2, d3, flat = read_file_collection(folder / collection)
     names = [[flat[e * d2 + i] for e in range(d3)] for i in range(d2)]
-
-    corrupt_slots = {}
     corr_path = folder / corrupt_collection if corrupt_collection else None
-    if corr_path is not None and corr_path.is_file():
-        for geom, scan_file, lmk_file in read_corrupt_collection(corr_path):
-            if geom not in flat:
-                raise DataError(f"{corr_path}: '{geom}' is not a name in {collection}")
-            s = flat.index(geom)
-            if (s % d2, s // d2) in corrupt_slots:
-                raise DataError(f"{corr_path}: '{geom}' is listed twice")
-            corrupt_slots[(s % d2, s // d2)] = (scan_file, lmk_file)
+    corrupt_slots = _corrupt_slots(corr_path, collection, flat, d2) if corr_path and corr_path.is_file() else {}
+    files = _registered_files(folder, flat, d2, corrupt_slots, corrupt_collection)
+    if not files:
+        raise DataError(f"{folder / collection}: none of the listed shape files exists")
+    shapes, registered, faces = _read_registered(files, d2, d3, np.float32 if dtype == "float32" else np.float64,
+                                                 threads)
+    n = shapes.shape[2]
+    lmk_idx = None
+    if landmarks and (folder / landmarks).is_file():
+        lmk_idx = _indices(folder / landmarks, n)
+    scans = {}
+    for (i, e), (scan_file, lmk_file) in corrupt_slots.items():
+        if lmk_idx is None:
+            raise DataError(f"{corr_path}: corrupt scans need the template landmark file "
+                            f"'{landmarks}' in {folder}, which is absent")
+        if lmk_idx.size != len(LANDMARK_NAMES):
+            raise DataError(f"{folder / landmarks}: {lmk_idx.size} indices, but .tlmk scans need "
+                            f"{len(LANDMARK_NAMES)} (one per canonical landmark)")
+        sv, sf = read_mesh(folder / scan_file)
+        scans[(i, e)] = Scan(sv, sf, read_tlmk(folder / lmk_file), name=scan_file)
+    tex = None
+    if texcoords and (folder / texcoords).is_file():
+        tex = torch.from_numpy(read_texcoords(folder / texcoords, n))
+    boundaries = {attr: torch.from_numpy(_indices(folder / file, n))
+                  for attr, file in (("outer_boundary", outer_boundary), ("inner_boundary", inner_boundary))
+                  if file and (folder / file).is_file()}
+    return FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(registered), torch.from_numpy(faces),
+                        scans, None if lmk_idx is None else torch.from_numpy(lmk_idx), tex, names,
+                        source=str(folder), **boundaries)
 
-    files = []  # (slot, path) of every registered file on disk, in file order
+
+def _indices(path: Path, n: int) -> np.ndarray:
+    """A vertex index file, every index checked against the n template vertices."""
+    idx = read_index_file(path)
+    if idx.size and (idx >= n).any():
+        raise DataError(f"{path}: vertex index {int(idx.max())} is outside 0..{n - 1}")
+    return idx
+
+
+def _corrupt_slots(corr_path: Path, collection: str, flat: List[str],
+                   d2: int) -> Dict[Tuple[int, int], Tuple[str, str]]:
+    """{(identity, expression): (scan file, landmark file)} of the corrupt collection's entries."""
+    corrupt_slots = {}
+    for geom, scan_file, lmk_file in read_corrupt_collection(corr_path):
+        if geom not in flat:
+            raise DataError(f"{corr_path}: '{geom}' is not a name in {collection}")
+        s = flat.index(geom)
+        if (s % d2, s // d2) in corrupt_slots:
+            raise DataError(f"{corr_path}: '{geom}' is listed twice")
+        corrupt_slots[(s % d2, s // d2)] = (scan_file, lmk_file)
+    return corrupt_slots
+
+
+def _registered_files(folder: Path, flat: List[str], d2: int, corrupt_slots, corrupt_collection) -> list:
+    """[(slot, path)] of every registered file on disk, in file order."""
+    files = []
     for s, name in enumerate(flat):
         i, e = s % d2, s // d2
         path = folder / name
@@ -178,13 +221,14 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
             log.info("%s: not on disk, treated as a missing shape", path)
             continue
         files.append(((i, e), path))
-    if not files:
-        raise DataError(f"{folder / collection}: none of the listed shape files exists")
+    return files
 
-    template, faces = files[0][1], None
+
+def _read_registered(files, d2: int, d3: int, np_dtype, threads: Optional[int]):
+    """(shapes [d2, d3, n, 3], registered [d2, d3], faces [F, 3]) read by threads, the first file the template."""
+    template = files[0][1]
     first, faces = read_mesh(template)
     n = first.shape[0]
-    np_dtype = np.float32 if dtype == "float32" else np.float64
     shapes = np.full((d2, d3, n, 3), np.nan, dtype=np_dtype)  # read straight into the database tensor
     registered = np.zeros((d2, d3), dtype=bool)
 
@@ -204,40 +248,7 @@ def load_reference_layout(folder, collection: str = "FileCollection.txt",
         # results in file order, so the first bad file in the collection is the one reported
         for _ in progress.bar(pool.map(read_into, files), total=len(files), desc="reading shapes", unit="file"):
             pass
-
-    lmk_idx = None
-    if landmarks and (folder / landmarks).is_file():
-        lmk_idx = read_index_file(folder / landmarks)
-        if (lmk_idx >= n).any():
-            raise DataError(f"{folder / landmarks}: vertex index {int(lmk_idx.max())} is outside 0..{n - 1}")
-
-    scans = {}
-    for (i, e), (scan_file, lmk_file) in corrupt_slots.items():
-        if lmk_idx is None:
-            raise DataError(f"{corr_path}: corrupt scans need the template landmark file "
-                            f"'{landmarks}' in {folder}, which is absent")
-        if lmk_idx.size != len(LANDMARK_NAMES):
-            raise DataError(f"{folder / landmarks}: {lmk_idx.size} indices, but .tlmk scans need "
-                            f"{len(LANDMARK_NAMES)} (one per canonical landmark)")
-        sv, sf = read_mesh(folder / scan_file)
-        lm = read_tlmk(folder / lmk_file)
-        scans[(i, e)] = Scan(sv, sf, lm, name=scan_file)
-
-    tex = None
-    if texcoords and (folder / texcoords).is_file():
-        tex = read_texcoords(folder / texcoords, n)
-
-    boundaries = {}
-    for attr, file in (("outer_boundary", outer_boundary), ("inner_boundary", inner_boundary)):
-        if file and (folder / file).is_file():
-            idx = read_index_file(folder / file)
-            if idx.size and (idx >= n).any():
-                raise DataError(f"{folder / file}: vertex index {int(idx.max())} is outside 0..{n - 1}")
-            boundaries[attr] = torch.from_numpy(idx)
-
-    return FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(registered), torch.from_numpy(faces),
-                        scans, None if lmk_idx is None else torch.from_numpy(lmk_idx),
-                        None if tex is None else torch.from_numpy(tex), names, source=str(folder), **boundaries)
+    return shapes, registered, faces
 
 
 def write_file_collection(path, names: Sequence[Sequence[str]], permutation=None) -> None:

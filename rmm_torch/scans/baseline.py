@@ -21,15 +21,11 @@ def halrtc_mm(db: FaceDatabase, variance: float = 0.95, alternations: int = 8, r
     2. a :class:`~rmm_torch.model.MultilinearModel` of that tensor keeping ``variance`` of each
        mode's variance;
     3. per corrupt slot (i, e) with a scan: start at the slot's own training coefficients
-       (U_id[i], U_exp[e]: the model's version of HaLRTC's estimate, a better start than the mean
-       face, measured), a rigid (``scale``: similarity) alignment of its landmarks to the scan's,
-       then ``alternations`` rounds of fitting the identity
-       coefficients with the expression fixed and the expression coefficients with the identity
-       fixed (the model is linear in each), each a MAP fit (:func:`rmm_torch.scans.fit_subspace`:
-       ``rounds`` of ICP + truncated nearest neighbours, point-to-point in the first half of the
-       alternations and point-to-plane after, which pulls the mean face in from several mm and
-       then fits the surface; the scan's landmarks as a term; Gaussian prior = the training
-       coefficients' mean and spread).
+       (U_id[i], U_exp[e]), a rigid (``scale``: similarity) alignment of its landmarks to the
+       scan's, then ``alternations`` rounds of fitting the identity coefficients with the
+       expression fixed and the reverse (the model is linear in each), each a MAP fit
+       (:func:`rmm_torch.scans.fit_subspace`, ``rounds`` of ICP; point-to-point in the first half
+       of the alternations, point-to-plane after; prior: the training coefficients' spread).
 
     Returns:
         [d2, d3, n, 3]: registered slots unchanged, missing slots from HaLRTC, corrupt slots the fits.
@@ -37,7 +33,6 @@ def halrtc_mm(db: FaceDatabase, variance: float = 0.95, alternations: int = 8, r
         DataError: a corrupt slot's scan has fewer than 3 landmarks, or the database has no
             template landmark indices.
     """
-
     completed = halrtc(db, **halrtc_options)
     if not db.scans:
         return completed

@@ -36,20 +36,16 @@ def residual_subspace(db: FaceDatabase, components: int = SUBSPACE_COMPONENTS, r
     R = P X_obs with P = I - Q Q^T the projector off the additive design's column space (Q its
     orthonormal basis [N_obs, d2 + d3 - 1]); from P G P, G the Gram matrix (O(N_obs^2 d1)),
     directions u_k = R^T v_k / s_k and variances s_k^2 / dof, dof = N_obs minus the additive
-    fit's rank (the residuals' degrees of freedom, so the variances are unbiased). Used as the
-    Gaussian prior of a scan fit (:func:`rmm_torch.scans.fit_subspace`).
+    fit's rank (so the variances are unbiased): the Gaussian prior of :func:`fit_subspace`.
 
-    Memory: the one N_obs^2 Gram matrix, projected in place (rank-r updates, never the N_obs^2
-    projector). Time beyond the Gram matrix: a dense eigendecomposition up to ``dense_up_to``
-    registered shapes, else the top ``components`` eigenpairs by Lanczos (scipy ``eigsh``,
-    O(N_obs^2) per iteration instead of O(N_obs^3)). ``centred``: (mean, Gram matrix) of the
-    registered shapes from :func:`registered_gram`, when already computed; the Gram matrix is
-    consumed (projected in place).
+    Memory: the one N_obs^2 Gram matrix, projected in place. Time beyond it: a dense
+    eigendecomposition up to ``dense_up_to`` registered shapes, else the top ``components``
+    eigenpairs by Lanczos (O(N_obs^2) per iteration). ``centred``: (mean, Gram matrix) from
+    :func:`registered_gram` when already computed; the Gram matrix is then consumed.
 
-    Returns:
-        (basis [K, n, 3] orthonormal over the 3n coordinates, variances [K] in mm^2), K <= ``components``,
-        only directions holding more than ``rel_tol`` of the registered shapes' total variation (the
-        rest is rounding); K = 0 when nothing is left (e.g. exactly additive data).
+    Returns (basis [K, n, 3] orthonormal over the 3n coordinates, variances [K] in mm^2): the
+    directions holding more than ``rel_tol`` of the total variation, K <= ``components`` (0 on
+    exactly additive data).
     """
     d2, d3, n, _ = db.shapes.shape
     registered = db.registered.reshape(-1)
