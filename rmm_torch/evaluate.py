@@ -76,9 +76,8 @@ def summary(result: RMMResult, db: FaceDatabase, metrics: Optional[dict] = None)
                      f"  vertex correspondence: {len(rep.moved)} of {len(rep.disagreement)} registered shapes slid "
                      f"towards their predictions in {len(rep.iterations)} iterations")
     if "correspondence_error_mm" in metrics:
-        c = metrics["correspondence_error_mm"]
-        lines.append(f"  true correspondence error of the registered shapes: {c['mean_before']:.2f} -> "
-                     f"{c['mean_after']:.2f} mm")
+        lines.append("  true correspondence error of the registered shapes: {mean_before:.2f} -> {mean_after:.2f} mm"
+                     .format(**metrics["correspondence_error_mm"]))
     if result.relabelling:
         lines += _relabelling_lines(result, db, metrics)
     if result.stage_seconds:
@@ -96,7 +95,7 @@ def _relabelling_lines(result: RMMResult, db: FaceDatabase, metrics: dict) -> Li
                      f"preferred other labels that the shapes do not support (E_C cannot tell at this size; "
                      f"metrics.json 'left_alone')")
     if "relabelling_outcome" in metrics:
-        o = metrics["relabelling_outcome"]
-        lines.append(f"  against the truth: {o['restored']} of {o['permuted']} permuted identities restored, "
-                     f"{o['correct_changed']} of {o['correct']} correctly labelled ones changed")
+        lines.append("  against the truth: {restored} of {permuted} permuted identities restored, "
+                     "{correct_changed} of {correct} correctly labelled ones changed"
+                     .format(**metrics["relabelling_outcome"]))
     return lines

@@ -219,14 +219,10 @@ class MultilinearModel(nn.Module):
 
     @classmethod
     def load(cls, path) -> "MultilinearModel":
+        from .io.atomic import read_npz
+
         path = Path(path)
-        if not path.is_file():
-            raise DataError(f"{path}: model file does not exist")
-        try:
-            z = np.load(path, allow_pickle=False)
-            arr = {k: z[k] for k in z.files}
-        except Exception as exc:
-            raise DataError(f"{path}: not a readable model .npz ({exc})") from None
+        arr = read_npz(path, "model file")
         keys = ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces")
         absent = [k for k in keys if k not in arr]
         if absent:

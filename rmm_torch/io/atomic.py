@@ -1,4 +1,4 @@
-"""Write folders atomically: everything or nothing."""
+"""Files and folders written atomically (everything or nothing), and npz archives read with one clear error."""
 from __future__ import annotations
 
 import contextlib
@@ -6,6 +6,11 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Dict
+
+import numpy as np
+
+from ..errors import DataError
 
 
 @contextlib.contextmanager
@@ -57,3 +62,16 @@ def atomic_write_bytes(path, data: bytes) -> None:
     """Write a file via a temporary file and rename."""
     with atomic_write(path) as fh:
         fh.write(data)
+
+
+def read_npz(path, what: str) -> Dict[str, np.ndarray]:
+    """Every array of the .npz archive at ``path`` (no pickles); a missing or unreadable file is a
+    :class:`DataError` naming it as ``what`` (e.g. "model file")."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: {what} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise DataError(f"{path}: not a readable {what} ({exc})") from None

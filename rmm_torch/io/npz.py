@@ -7,7 +7,7 @@ import numpy as np
 
 from ..database import FaceDatabase, Scan
 from ..errors import DataError
-from .atomic import atomic_write
+from .atomic import atomic_write, read_npz
 
 
 def save_npz(db: FaceDatabase, path) -> None:
@@ -35,13 +35,7 @@ def save_npz(db: FaceDatabase, path) -> None:
 def load_npz(path) -> FaceDatabase:
     """Load a database written by :func:`save_npz`."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: file does not exist")
-    try:
-        z = np.load(path, allow_pickle=False)
-        arr = {k: z[k] for k in z.files}
-    except Exception as exc:
-        raise DataError(f"{path}: not a readable .npz file ({exc})") from None
+    arr = read_npz(path, ".npz file")
     for key in ("shapes", "registered", "faces"):
         if key not in arr:
             raise DataError(f"{path}: key '{key}' is absent")

@@ -64,13 +64,17 @@ def read_file_collection(path) -> Tuple[int, int, List[str]]:
     return d2, d3, names
 
 
+def _numbers(path: Path, parse, dtype, what: str) -> np.ndarray:
+    """The file's tokens parsed by ``parse`` into a flat array; else a DataError saying it ``what``."""
+    try:
+        return np.array([parse(t) for t in _tokens(path)], dtype=dtype)
+    except ValueError:
+        raise DataError(f"{path}: {what}") from None
+
+
 def read_index_file(path) -> np.ndarray:
     path = Path(path)
-    tok = _tokens(path)
-    try:
-        idx = np.array([int(t) for t in tok], dtype=np.int64)
-    except ValueError:
-        raise DataError(f"{path}: must contain whitespace-separated non-negative integers") from None
+    idx = _numbers(path, int, np.int64, "must contain whitespace-separated non-negative integers")
     if (idx < 0).any():
         raise DataError(f"{path}: negative vertex index {int(idx[idx < 0][0])}")
     return idx
@@ -78,11 +82,7 @@ def read_index_file(path) -> np.ndarray:
 
 def read_texcoords(path, n: int) -> np.ndarray:
     path = Path(path)
-    tok = _tokens(path)
-    try:
-        vals = np.array([float(t) for t in tok], dtype=np.float64)
-    except ValueError:
-        raise DataError(f"{path}: must contain numbers 'u v' per line") from None
+    vals = _numbers(path, float, np.float64, "must contain numbers 'u v' per line")
     if vals.size != 2 * n:
         raise DataError(f"{path}: {vals.size} numbers for {n} vertices (need 2 per vertex)")
     return vals.reshape(n, 2)
