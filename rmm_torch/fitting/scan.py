@@ -39,6 +39,10 @@ from ..scans.alignment import PreparedScan
 from .common import Fit, _check_prior, _jacobian, _lm_solve, _normal_equations, _prior, _prior_terms, _step
 from .registered import fit_registered
 
+# The coefficient prior's weight of a fit from the mean face (the training coefficients' spread):
+# strong, since a new face's scan alone lets the coefficients wander where it has holes (docs/fitting.md);
+# the corrupt-scan stage, which starts at a slot's own coefficients, uses scans.fit.MODEL_PRIOR_WEIGHT.
+PRIOR_WEIGHT = 10.0
 # The landmarks' Cauchy scale, in landmark_sigma: a landmark 3 sigma off counts half, a wrong one little.
 LM_CAUCHY = 3.0
 
@@ -115,7 +119,7 @@ class _ScanTerms:
 
 
 def fit_scan(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Sequence[int]] = None, *,
-             prior_weight: float = 10.0, noise: Optional[float] = None, iterations: int = 15, rho: float = RHO,
+             prior_weight: float = PRIOR_WEIGHT, noise: Optional[float] = None, iterations: int = 15, rho: float = RHO,
              landmark_sigma: float = 2.0, scale: bool = False, transform: Optional[Similarity] = None,
              normal_agreement: float = 0.5, outlier_sigmas: float = 3.0, tangential_weight: float = 0.0,
              start: Optional[Fit] = None, refine_pose: bool = True, tolerance_mm: float = 0.01,
@@ -339,7 +343,7 @@ def _pairs(prepared: PreparedScan, x: torch.Tensor, faces: np.ndarray, T: Simila
 
 
 def fit_scan_nearest(model: MultilinearModel, scan: Scan, landmark_indices: Optional[Sequence[int]] = None, *,
-                     prior_weight: float = 10.0, iterations: int = 15) -> Fit:
+                     prior_weight: float = PRIOR_WEIGHT, iterations: int = 15) -> Fit:
     """The plain baseline :func:`fit_scan` is measured against: landmark alignment, then rounds of a
     rigid point-to-point Procrustes step and alternating least-squares solves of the coefficients to
     each model vertex's nearest scan point, every pair kept (no truncation, no rejection), noise 1 mm."""

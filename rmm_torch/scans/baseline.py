@@ -7,13 +7,14 @@ import torch
 from ..completion.baselines import halrtc
 from ..database import FaceDatabase
 from ..errors import DataError
+from ..energies.data_term import RHO
 from ..model import MultilinearModel
 from .alignment import PreparedScan, landmark_alignment
 from .subspace import fit_subspace
 
 
 def halrtc_mm(db: FaceDatabase, variance: float = 0.95, alternations: int = 8, rounds: int = 3,
-              rho: float = 5.0, scale: bool = False, **halrtc_options) -> torch.Tensor:
+              rho: float = RHO, scale: bool = False, **halrtc_options) -> torch.Tensor:
     """HaLRTC+MM (paper section 5.2): the corrupt slots completed with a multilinear model fitted
     to their scans.
 
