@@ -47,7 +47,7 @@ def test_reference_example_run(tmp_path):
     proc = run(["data=reference_layout", f"data.root={EXAMPLE}", "metrics.specificity_samples=100"], tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert len(list((tmp_path / "run" / "shapes").glob("*.off"))) == 12
-    # on these real faces the self-validation picks the model fit for the corrupt scan (README)
+    # on these real faces the self-validation picks the model fit for the corrupt scan (docs/scans.md)
     assert "scan fit: both (chosen by self-validation on 6 simulated scans" in proc.stdout
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     scans = next(st for st in metrics["stages"] if st["stage"] == "scans")

@@ -130,7 +130,7 @@ def test_model_fit_of_the_estimate_reaches_the_scan(method):
     the slot's own coefficients, the prior centred there), "both" follows it with the subspace
     fit: the fit lies on the scan (median point-to-plane distance at the scan's 0.3 mm noise),
     beats AVS, and reports what it did. (On these built-in faces it does not beat ignoring the
-    scan, which the default subspace fit does: README, "Corrupt scans".)"""
+    scan, which the default subspace fit does: docs/scans.md.)"""
     syn = make_database(None, 10, 5, corrupt_rate=0.1, seed=2, performance_noise=0.25)
     db = syn.database
     avs = valid_region_errors(baselines.avs(db).reshape(syn.truth.shape), syn.truth, syn.valid)["median"]
@@ -341,7 +341,7 @@ def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
     # the built-in face's scans are sparse: the noise rule keeps the surface fit from following
     # their sampling, and without it (a noise of 0) the fit moves
     assert all(r["surface"]["movement_mm"] == 0.0 for r in surfaced.scan_fits.values())
-    import rmm_torch.scans.stage as stage
+    import rmm_torch.scans.fit as stage
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(stage, "scan_noise", lambda scan: 0.0)
@@ -355,7 +355,7 @@ def test_scan_reports_and_the_frame_of_the_fitted_corrupt_slots():
 def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces():
     """``scans.fit_method: auto`` hides registered shapes, simulates scans of them and keeps the
     candidate that reconstructs them best. On the built-in faces that is the subspace fit (the
-    model fit is 10x worse there: README); the run then equals one with that method named, the
+    model fit is 10x worse there: docs/scans.md); the run then equals one with that method named, the
     probes are spread over distinct identities, the choice is seeded, and the database's own
     corrupt scans are never read by it."""
     from rmm_torch.scans.stage import ScanSettings
@@ -390,7 +390,7 @@ def test_auto_fit_method_is_chosen_by_self_validation_on_the_databases_own_faces
 def test_model_prior_weight_holds_the_model_fit_at_the_slots_own_coefficients(monkeypatch):
     """MODEL_PRIOR_WEIGHT is the model fit's prior weight: a strong prior (centred at the slot's own
     coefficients) keeps the fit near the estimate, a weak one lets it follow the scan."""
-    import rmm_torch.scans.stage as stage
+    import rmm_torch.scans.fit as stage
 
     syn = make_database(None, 10, 5, corrupt_rate=0.1, seed=2, performance_noise=0.25)
     cfg = dict(outer_iterations=0, estimate={"validation_folds": 3})
@@ -405,7 +405,7 @@ def test_model_prior_weight_holds_the_model_fit_at_the_slots_own_coefficients(mo
 @needs_sfm
 @pytest.mark.slow
 def test_harder_surrey_corrupt_slots_reach_seventy_percent_of_ignoring_their_scans():
-    """Surrey 30 x 7, harder variant, 10% corrupt (seed 1), the benchmark's cell (README, "Corrupt
+    """Surrey 30 x 7, harder variant, 10% corrupt (seed 1), the benchmark's cell (docs/scans.md, "Corrupt
     scans"): the corrupt slots' median valid-region error is at most 0.7 x the scan-free
     completion's (#21). With the model fit's prior weight 10 (the default until 2026-12-21) it was
     0.74 x (2.82 against 3.79 mm); at 1, 0.68 x."""

@@ -134,7 +134,7 @@ def test_where_the_additive_fit_is_kept_no_rank_beats_it_over_other_draws_of_the
     additive fit. Those are 7 shapes: over 10 other draws of as many missing shapes from the same
     faces (the truth written back) no rank of the grid beats the additive fit's mean error by 10%,
     and the default's estimate lies within 25% of the additive fit's median error over the draws
-    (README, item 6; ``scripts/bench_completion_choice.py --resample``)."""
+    (docs/completion.md; ``scripts/bench_completion_choice.py --resample``)."""
     from rmm_torch.completion import rank_grid, registered_gram
     from rmm_torch.synthetic import load_sfm, redrawn_missing
 

@@ -131,7 +131,7 @@ def test_validator_on_identities_equals_validator_on_that_subdatabase():
 
 
 def test_large_database_validates_on_a_subset(monkeypatch):
-    import rmm_torch.completion.stage as stage
+    import rmm_torch.completion.estimate as stage
     from rmm_torch import RMMConfig, RMMTrainer
 
     syn = _db(seed=8, d2=30, d3=4, missing=0.1)
