@@ -47,6 +47,11 @@ from rmm_torch.correspondence import LocalSpline, SplineBasis
 from rmm_torch.metrics import compactness_curve, components_for, correspondence_errors, generalization_curve, surface_distance
 from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
 
+from _constants import set_constant
+
+CORRESPONDENCE_MODULES = ("rmm_torch.correspondence.stage", "rmm_torch.correspondence.prediction",
+                          "rmm_torch.correspondence.problem", "rmm_torch.correspondence.spline")
+
 
 def evaluation_cost(source, repeat: int = 20) -> dict:
     p = torch.from_numpy(source.texcoords)
@@ -229,7 +234,8 @@ def main(argv=None):
                     "30%% of its registered shapes drifted by up to 7 mm, and both criteria timed")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a correspondence setting for every run (e.g. threshold=2.5), repeatable")
+                    help="a correspondence setting for every run (e.g. threshold=2.5), or one of its "
+                    "constants in upper case (e.g. BLEND=1, SUSPECT=0); repeatable")
     ap.add_argument("--out", default="bench_correspondence")
     ap.add_argument("--bound", action="store_true", help="no correction: what registration to the prediction can reach")
     args = ap.parse_args(argv)
@@ -245,6 +251,8 @@ def main(argv=None):
                 overrides[key] = float(value)
             except ValueError:
                 overrides[key] = value
+    for key in [k for k in overrides if k.isupper()]:  # a constant, not a setting
+        set_constant(CORRESPONDENCE_MODULES, key, overrides.pop(key))
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     source = load_sfm(args.sfm) if args.sfm else builtin_face_model()
     out = Path(args.out)

@@ -22,6 +22,7 @@ import logging
 import torch
 
 from rmm_torch.completion import SelfValidator
+from rmm_torch.correspondence import paper
 from rmm_torch.correspondence import CorrespondenceProblem, CorrespondenceSettings, optimise_correspondence
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
 from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
@@ -64,7 +65,8 @@ def main(argv=None):
           f"performance noise {args.performance_noise}")
 
     operator = bilaplacian_operator(db.faces, n)
-    settings = CorrespondenceSettings(w_reg=0.0, sub_runs=args.sub_runs)
+    paper.SUB_RUNS = args.sub_runs  # the paper criterion's sub-runs per visit, a module constant
+    settings = CorrespondenceSettings(w_reg=0.0)
     problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None, settings)
     cache = GramCache(db.shapes.reshape(d2, d3, -1))
     print("\n| shape | kind | error before | error after (E_C alone) | E_C before | E_C after |\n|---|---|---|---|---|---|")

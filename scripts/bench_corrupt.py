@@ -46,7 +46,7 @@ METHODS = ("avs", "halrtc_mm", "ignored", "default", "subspace", "model_fit", "b
 
 
 def override_config(name, **config):
-    """``default:auto_probes=10:same_frame_mm=2`` -> that method's RMMConfig(**config) with those scan
+    """``default:rho=8:icp_iterations=10`` -> that method's RMMConfig(**config) with those scan
     settings (methods default, model_fit, both); None for a name without settings."""
     import yaml
 

@@ -13,7 +13,7 @@ database's frame (no motion), as the example's real scan is. Methods:
     ignored    RMMConfig(use_scans=False): the slot completed as if missing
     default    RMMConfig(): alignment, ICP, the scan fit chosen by self-validation on the other
                registered shapes (scans.fit_method "auto"); the frame judged per scan ("auto")
-    subspace   RMMConfig(scans={"fit_method": "subspace"}): the subspace fit (the default until 2026-12-17)
+    subspace   RMMConfig(scans={"fit_method": "subspace"}): the subspace fit alone
     scan_frame RMMConfig(scans={"frame": "scan"}): the same, always mapped back by the transform
     surface    RMMConfig(scans={"surface": True}): the default plus the surface fit
     halrtc_mm  rmm_torch.baselines.halrtc_mm (paper section 5.2)
@@ -80,7 +80,7 @@ def oracle(name, completion, i, e, truth, normals, valid):
 
 
 def reconstruct(name, db, i, e, iterations):
-    overridden = override_config(name)  # default:auto_probes=10 -> the default with those scan settings
+    overridden = override_config(name)  # default:rho=8 -> the default with those scan settings
     if overridden is not None:
         return RMMTrainer(overridden).fit(db).shapes[i, e]
     if name == "halrtc_mm":

@@ -13,6 +13,7 @@ along the surface, as "total (n normal, t tangential)" (mm). Methods as in bench
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 
@@ -30,11 +31,28 @@ CONFIGS = {
     "scan_frame": dict(scans={"frame": "scan"}),
     "surface": dict(scans={"surface": True}),
     "surface_only": dict(scans={"fit": False, "surface": True}),
-    "surface_no_noise_rule": dict(scans={"surface": True, "surface_noise": 0.0}),
+    "surface_no_noise_rule": dict(scans={"surface": True}),  # with the noise rule off (NO_NOISE_RULE)
     "rmm": dict(completion="rmm"),
     "model_fit": dict(scans={"fit_method": "model"}),
     "both": dict(scans={"fit_method": "both"}),
 }
+
+#: the configurations whose surface fit runs without the discrepancy rule (a scan noise of 0)
+NO_NOISE_RULE = ("surface_no_noise_rule",)
+
+
+@contextlib.contextmanager
+def _noise_rule(on: bool):
+    """The surface fit's discrepancy rule on (as the library runs it) or off (a scan noise of 0)."""
+    import rmm_torch.scans.fit as scan_fit
+
+    kept = scan_fit.scan_noise
+    if not on:
+        scan_fit.scan_noise = lambda scan: 0.0
+    try:
+        yield
+    finally:
+        scan_fit.scan_noise = kept
 
 
 def monotone_map(scan_vertices: np.ndarray, shape: np.ndarray) -> np.ndarray:
@@ -81,7 +99,8 @@ def main():
     truth = scan.vertices.to(torch.float64)
     normals = torch.from_numpy(vertex_normals(truth.numpy(), scan.faces.numpy()))
     for name in args.methods.split(","):
-        shape = RMMTrainer(RMMConfig(**CONFIGS[name])).fit(db).shapes[slot][ids]
+        with _noise_rule(name not in NO_NOISE_RULE):
+            shape = RMMTrainer(RMMConfig(**CONFIGS[name])).fit(db).shapes[slot][ids]
         d = shape - truth
         along = (d * normals).sum(1, keepdim=True)
         print(f"{name:>13}: {float(d.norm(dim=1).mean()):.3f} (n{float(along.abs().mean()):.2f} "

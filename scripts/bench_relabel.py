@@ -103,6 +103,8 @@ def main():
     ap.add_argument("--rates", default="0.05,0.1,0.25,0.5,1.0")
     ap.add_argument("--mixed", default="0.1:0.5", help="missing:permuted cases, comma-separated ('' for none)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--spatial-variation", type=float, default=0.0,
+                    help="1: the harder generator (expressions that also differ per identity in space)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     source = load_sfm(args.sfm)
@@ -121,7 +123,7 @@ def main():
     for s, miss, rate in cases:
         d2, d3 = (int(v) for v in s.split("x"))
         syn = make_database(source, d2, d3, missing_rate=miss, permuted_rate=rate, seed=args.seed,
-                            performance_noise=0.25)
+                            performance_noise=0.25, spatial_variation=args.spatial_variation)
         db = syn.database
         t = time.perf_counter()
         result = RMMTrainer(RMMConfig(relabel=True, seed=args.seed)).fit(db)

@@ -23,6 +23,10 @@ from rmm_torch import RMMConfig, RMMTrainer
 from rmm_torch.metrics import relabelling_outcome
 from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
 
+from _constants import set_constant
+
+RELABEL_MODULES = ("rmm_torch.relabel.passes", "rmm_torch.relabel.search", "rmm_torch.relabel.misfit")
+
 CASES = (("registered", 0.0, 0.0), ("10% missing", 0.1, 0.0), ("10% missing + 5% corrupt", 0.1, 0.05))
 
 
@@ -34,7 +38,8 @@ def main():
     ap.add_argument("--permuted", type=float, default=0.25)
     ap.add_argument("--builtin", action="store_true", help="the package's own faces instead of the Surrey model")
     ap.add_argument("--relabelling", action="append", default=[], metavar="KEY=VALUE",
-                    help="a relabelling setting for every fit (repeatable)")
+                    help="a relabelling setting for every fit, or one of its constants in upper case "
+                    "(e.g. MISFIT_OVERRIDE=0.6); repeatable")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     overrides = {}
@@ -42,7 +47,10 @@ def main():
         key, sep, value = item.partition("=")
         if not sep or not key:
             ap.error(f"--relabelling takes KEY=VALUE, got {item!r}")
-        overrides[key] = yaml.safe_load(value)
+        if key.isupper():  # a constant, not a setting
+            set_constant(RELABEL_MODULES, key, yaml.safe_load(value))
+        else:
+            overrides[key] = yaml.safe_load(value)
     source = builtin_face_model() if args.builtin else load_sfm(args.sfm)
     print(f"{'set':>6} {'variant':>8} {'case':>26} {'restored':>10} {'correct changed':>16}", flush=True)
     for spec in args.sets.split(","):

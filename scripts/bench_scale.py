@@ -11,7 +11,7 @@ runs the stages of ``completion=auto`` (what ``RMMTrainer.fit`` runs on such a d
 scans, no relabelling, no shape-wise pass) one by one:
 
 * database: ``FaceDatabase`` construction and checks;
-* self-validation: the seeded identity subset (``estimate.validation_max_shapes``), its Gram
+* self-validation: the seeded identity subset (``completion.validation.VALIDATION_MAX_SHAPES``), its Gram
   matrix and the rank search;
 * completion: the whole database's Gram matrix (streamed), the interaction EM at the chosen
   ranks, the unknown shapes;
@@ -52,6 +52,7 @@ import torch
 
 from rmm_torch import FaceDatabase
 from rmm_torch.completion import SelfValidator, complete, validation_identities
+from rmm_torch.completion.validation import VALIDATION_MAX_SHAPES
 from rmm_torch.model import MultilinearModel
 from rmm_torch.completion.stage import EstimateSettings
 from rmm_torch.synthetic import removable_mask, builtin_face_model, draw_tensor
@@ -118,7 +119,7 @@ def run_one(args) -> dict:
     report, errors = None, None
     if not args.fit_only:
         settings = EstimateSettings()
-        identities = validation_identities(db.registered, settings.validation_max_shapes, 0)
+        identities = validation_identities(db.registered, VALIDATION_MAX_SHAPES, 0)
         validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, 0,
                                   settings.validation_margin, identities, settings.validation_score)
         report = validator.choose()
