@@ -63,5 +63,5 @@ hydra:
         rmm-train data=sfm data.path=../shared/data/sfm_face_3448.npz data.missing_rate=0.25
         rmm-train -m experiment=missing data.missing_rate=0.1,0.3 && rmm-report multirun/*/*/*
 
-      Settings are documented in the README and in rmm_torch.RMMConfig; bad values end with
+      Every setting with its default and one line of documentation: rmm-train --cfg job. Bad values end with
       'rmm-train: error: ...' and exit code 2.

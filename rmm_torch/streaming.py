@@ -2,7 +2,7 @@
 
 Gram-space stages (completion, self-validation, the model's mode covariances and core) need only
 sums over the 3n coordinates, so they gather all shapes' values at a block of coordinates at a
-time and never a copy of the whole data tensor (README, Scale).
+time and never a copy of the whole data tensor (docs/scale.md).
 """
 from __future__ import annotations
 
