@@ -80,7 +80,8 @@ def correspondence_errors(estimate: torch.Tensor, inputs: torch.Tensor, truth: t
     mean distance of the input / the estimate to the true corresponding vertex; ``moved``: mean
     distance of the estimate from its input (mm); with ``faces`` also ``surface`` and
     ``surface_max``: mean and largest distance of the estimate's vertices from the input's mesh
-    surface (:func:`surface_distance`).
+    surface (:func:`surface_distance`). A slot the method left as it was is not aligned: its numbers
+    are exact (0 moved), not the ICP's rounding.
     """
     from .database import Scan
     from .geometry import Similarity, fit_similarity
@@ -90,7 +91,12 @@ def correspondence_errors(estimate: torch.Tensor, inputs: torch.Tensor, truth: t
     if faces is not None:
         out["surface"], out["surface_max"] = [], []
     for i, e in slots.nonzero().tolist():
-        if faces is None:
+        if torch.equal(estimate[i, e], inputs[i, e]):  # not moved: nothing to align (the ICP's own rounding aside)
+            v = inputs[i, e]
+            if faces is not None:
+                out["surface"].append(0.0)
+                out["surface_max"].append(0.0)
+        elif faces is None:
             v = fit_similarity(estimate[i, e], inputs[i, e], scale=False).apply(estimate[i, e])
         else:
             surface = PreparedScan(Scan(inputs[i, e], faces))
