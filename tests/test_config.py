@@ -104,16 +104,20 @@ def test_bad_settings_are_a_data_error_naming_them(override, message):
 def test_cli_bad_setting_is_one_line_and_exit_2(tmp_path):
     """Out-of-range values (the settings' own checks) and what Hydra cannot compose (a wrong type,
     an unknown key or option: Hydra's multi-line report and exit 1 before) alike."""
-    for args, message in ((["data.missing_rate=1.5"], "data.missing_rate"), (["data=reference_layout"], "data.root"),
-                          (["trainer.seed=abc"], "'abc' of type 'str' could not be converted to Integer"),
-                          (["trainer.nosuch=1"], "Key 'nosuch' not in 'RMMConfig'"),
-                          (["trainer.relabelling.misfit_override=0.3"], "trainer.relabelling.misfit_override"),
-                          (["experiment=nosuch"], "correspondence, corrupt, full, missing, relabel")):
-        proc = subprocess.run([sys.executable, "-m", "rmm_torch.cli.train", *args, f"hydra.run.dir={tmp_path}"],
-                              capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 2, proc.stderr
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert len(lines) == 1 and lines[0].startswith("rmm-train: error: ") and message in lines[0], proc.stderr
+    cases = ((["data.missing_rate=1.5"], "data.missing_rate"), (["data=reference_layout"], "data.root"),
+             (["trainer.seed=abc"], "'abc' of type 'str' could not be converted to Integer"),
+             (["trainer.nosuch=1"], "Key 'nosuch' not in 'RMMConfig'"),
+             (["trainer.relabelling.misfit_override=0.3"], "trainer.relabelling.misfit_override"),
+             (["experiment=nosuch"], "correspondence, corrupt, full, missing, relabel"))
+    # all at once: each process spends its time importing torch and Hydra
+    procs = [subprocess.Popen([sys.executable, "-m", "rmm_torch.cli.train", *args, f"hydra.run.dir={tmp_path / str(k)}"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k, (args, _) in enumerate(cases)]
+    for proc, (args, message) in zip(procs, cases):
+        _, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 2, stderr
+        lines = [line for line in stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("rmm-train: error: ") and message in lines[0], stderr
 
 
 def test_one_logger_receives_the_events():

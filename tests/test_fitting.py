@@ -249,7 +249,7 @@ def test_rmm_fit_writes_the_fit_of_a_scan_and_of_a_registered_mesh(tmp_path, fac
     assert float(np.linalg.norm(v - X[3, 1].numpy(), axis=1).mean()) < 0.5
 
 
-def test_rmm_fit_bad_input_is_one_line_and_exit_2(tmp_path, faces_and_model):
+def test_rmm_fit_bad_input_is_one_line_and_exit_2(tmp_path, faces_and_model, capsys):
     from rmm_torch.io.mesh import write_mesh
 
     src, X, model = faces_and_model
@@ -263,11 +263,19 @@ def test_rmm_fit_bad_input_is_one_line_and_exit_2(tmp_path, faces_and_model):
          "no.tlmk: landmark file does not exist"),
         ((tmp_path / "model.npz", tmp_path / "face.off", "--prior-weight", "-2"), "--prior-weight"),
     ]
-    for args, message in cases:
-        r = _rmm_fit(*args, "--out", tmp_path / "out", cwd=tmp_path)
-        assert r.returncode == 2, (args, r.stderr)
-        assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-        assert not (tmp_path / "out").exists()
+    from rmm_torch.cli.fit import main
+
+    dtype = torch.get_default_dtype()
+    try:  # in this process: the entry point's own start-up is tested by the runs above and below
+        for args, message in cases:
+            with pytest.raises(SystemExit) as exit_info:
+                main([str(a) for a in (*args, "--out", tmp_path / "out")])
+            err = capsys.readouterr().err
+            assert exit_info.value.code == 2, (args, err)
+            assert message in err and len(err.strip().splitlines()) == 1, err
+            assert not (tmp_path / "out").exists()
+    finally:
+        torch.set_default_dtype(dtype)  # main sets the process's default, as a CLI may
 
 
 @needs_example

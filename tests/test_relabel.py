@@ -531,7 +531,9 @@ def test_thin_surrey_database_with_scans_restores_with_the_fixed_shrinkage():
 
     syn = make_database(load_sfm(SFM), 12, 6, missing_rate=0.1, corrupt_rate=0.05, permuted_rate=0.25, seed=1,
                         performance_noise=0.25, spatial_variation=1.0)
-    result = RMMTrainer(RMMConfig(relabel=True, seed=1, runtime={"threads": 1})).fit(syn.database)
+    # the subspace fit named, not chosen: the same outcome (measured) at a third of the time
+    result = RMMTrainer(RMMConfig(relabel=True, seed=1, runtime={"threads": 1},
+                                  scans={"fit_method": "subspace"})).fit(syn.database)
     outcome = relabelling_outcome(result.permutation, syn.true_permutation, ~syn.database.missing)
     assert all(rep.misfit_shrinkage == 0.5 for rep in result.relabelling if not rep.skipped)
     assert outcome["restored"] >= 2 and outcome["correct_changed"] == 0
@@ -552,7 +554,9 @@ def test_identity_whose_stand_ins_hide_its_labels_is_restored_by_misfit_and_resi
     syn = make_database(load_sfm(SFM), 20, 6, missing_rate=0.1, corrupt_rate=0.05, permuted_rate=0.25, seed=1,
                         performance_noise=0.25, spatial_variation=1.0)
     assert syn.database.missing[0].tolist() == [True, False, True, False, False, False]
-    result = RMMTrainer(RMMConfig(relabel=True, seed=1, runtime={"threads": 1})).fit(syn.database)
+    # the subspace fit named, not chosen: the same outcome (measured) at less than half the time
+    result = RMMTrainer(RMMConfig(relabel=True, seed=1, runtime={"threads": 1},
+                                  scans={"fit_method": "subspace"})).fit(syn.database)
     outcome = relabelling_outcome(result.permutation, syn.true_permutation, ~syn.database.missing)
     assert outcome["permuted"] == 5 and outcome["restored"] == 5 and outcome["correct_changed"] == 0
     assert 0 in result.relabelling[0].misfit_moves
