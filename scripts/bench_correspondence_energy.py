@@ -23,7 +23,7 @@ import torch
 
 from rmm_torch.completion import SelfValidator
 from rmm_torch.correspondence import paper
-from rmm_torch.correspondence import CorrespondenceProblem, CorrespondenceSettings, optimise_correspondence
+from rmm_torch.correspondence import CorrespondenceProblem, optimise_correspondence
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
 from rmm_torch.synthetic import builtin_face_model, load_sfm, make_database
 
@@ -66,15 +66,14 @@ def main(argv=None):
 
     operator = bilaplacian_operator(db.faces, n)
     paper.SUB_RUNS = args.sub_runs  # the paper criterion's sub-runs per visit, a module constant
-    settings = CorrespondenceSettings(w_reg=0.0)
-    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None, settings)
+    problem = CorrespondenceProblem(db.texcoords, db.faces, db.shapes[0, 0], None, None)
     cache = GramCache(db.shapes.reshape(d2, d3, -1))
     print("\n| shape | kind | error before | error after (E_C alone) | E_C before | E_C after |\n|---|---|---|---|---|---|")
     chosen = drifted.nonzero().tolist()[:args.shapes] + (~drifted).nonzero().tolist()[:args.shapes]
     for i, e in chosen:
         state = problem.shape(db.shapes[i, e], operator)
         info = optimise_correspondence(state, problem, ShapeCompactness(cache, i, e), Smoothness(operator),
-                                       cache.excluded_mean(i, e).view(n, 3))
+                                       cache.excluded_mean(i, e).view(n, 3), energy_scale=True, w_reg=0.0)  # E_C alone
         after = state.vertices(problem.param)
         kind = "drifted" if drifted[i, e] else "undrifted"
         print(f"| {db.slot_name(i, e)} | {kind} | {error(db.shapes[i, e], truth[i, e]):.3f} | "

@@ -135,7 +135,8 @@ def test_one_visit_lowers_the_energy_and_keeps_constraints():
     state = problem.shape(db.shapes[i, e], operator)
     cache = GramCache(db.shapes.reshape(10, 5, -1))
     info = optimise_correspondence(state, problem, ShapeCompactness(cache, i, e), Smoothness(operator),
-                                   cache.excluded_mean(i, e).view(n, 3))
+                                   cache.excluded_mean(i, e).view(n, 3), energy_scale=True,
+                                   w_reg=CorrespondenceSettings().w_reg)
     assert info["energy_after"] < info["energy_before"]
     delta = problem.param(state.z)
     assert (delta[problem.outer].abs() <= 0.1).all()

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from typing import List, Optional
 
 from ..settings import setting
-from .validation import VALIDATION_SCORES
+from .validation import FOLDS, FRACTION, MARGIN, VALIDATION_SCORES
 
 
 @dataclass
@@ -13,9 +13,9 @@ class EstimateSettings:
     """The initial estimate: the interaction's ranks where they are fixed, and the self-validation."""
 
     ranks: Optional[List[int]] = setting(None, "(r2, r3) interaction ranks for completion=interaction")
-    validation_folds: int = setting(5, "self-validation folds", ge=1)
-    validation_fraction: float = setting(0.05, "share of the slots each fold hides", gt=0.0, lt=1.0)
-    validation_margin: float = setting(0.05, "an interaction must beat the additive fit's validated error by "
+    validation_folds: int = setting(FOLDS, "self-validation folds", ge=1)
+    validation_fraction: float = setting(FRACTION, "share of the slots each fold hides", gt=0.0, lt=1.0)
+    validation_margin: float = setting(MARGIN, "an interaction must beat the additive fit's validated error by "
                                              "this share to be chosen", ge=0.0, lt=1.0)
-    validation_score: str = setting("typical", "what ranks the estimators: typical (the best-predicted 3/4 of "
+    validation_score: str = setting(VALIDATION_SCORES[0], "what ranks the estimators: typical (the best-predicted 3/4 of "
                                                 "hidden shapes) or rms (all of them)", choices=VALIDATION_SCORES)

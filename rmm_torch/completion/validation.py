@@ -16,7 +16,17 @@ from ..database import FaceDatabase
 from ..streaming import centred_gram, column_blocks
 from .estimators import Estimator, apply_weights
 
-def validation_folds(registered: torch.Tensor, folds: int = 10, fraction: float = 0.05, seed: int = 0
+# The self-validation's defaults (the settings estimate.validation_* take them; docs/completion.md):
+#: folds, each hiding FRACTION of the registered slots: 5 x 5% hides a quarter of them in all
+FOLDS = 5
+FRACTION = 0.05
+#: an interaction must beat the additive fit's validated error by this share to be chosen
+MARGIN = 0.05
+#: what the self-validation can rank estimators by (SelfValidator.score)
+VALIDATION_SCORES = ("typical", "rms")
+
+
+def validation_folds(registered: torch.Tensor, folds: int = FOLDS, fraction: float = FRACTION, seed: int = 0
                      ) -> List[torch.Tensor]:
     """Seeded folds of registered slots to hide (bool [d2, d3] each).
 
@@ -89,9 +99,6 @@ def rank_grid(d2: int, d3: int, max_rank: int = 24) -> Tuple[List[int], List[int
     return grid2, list(range(1, d3))
 
 
-#: what the self-validation can rank estimators by (SelfValidator.score)
-VALIDATION_SCORES = ("typical", "rms")
-
 
 #: the share of hidden shapes, best predicted first, whose errors make the typical error
 TYPICAL_SHARE = 0.75
@@ -120,8 +127,8 @@ class ValidationReport:
 class SelfValidator:
     """k-fold hide-and-complete validation of linear estimators on one database."""
 
-    def __init__(self, db: FaceDatabase, folds: int = 5, fraction: float = 0.05, seed: int = 0, margin: float = 0.05,
-                 identities: Optional[torch.Tensor] = None, score: str = "typical"):
+    def __init__(self, db: FaceDatabase, folds: int = FOLDS, fraction: float = FRACTION, seed: int = 0,
+                 margin: float = MARGIN, identities: Optional[torch.Tensor] = None, score: str = VALIDATION_SCORES[0]):
         """``identities``: long [S] the identities to validate on (all their expressions), e.g. a
         subset of a large database (:func:`validation_identities`); default all. Slots (i, e)
         in ``hide`` masks, ``registered`` and ``obs_index`` are then positions in that subset.

@@ -21,8 +21,8 @@ HISTORY = 5
 
 
 def optimise_correspondence(state: RegisteredShape, problem: CorrespondenceProblem, compactness_term,
-                            smoothness_term, excluded_mean: torch.Tensor, energy_scale: bool = True,
-                            w_reg: float = 20.0) -> dict:
+                            smoothness_term, excluded_mean: torch.Tensor, energy_scale: bool,
+                            w_reg: float) -> dict:
     """One visit of a registered shape: :data:`SUB_RUNS` L-BFGS sub-runs of E_C + ``w_reg`` E_R over z,
     each followed by re-expansion of the local spline where the parameters moved, acceptance only
     if the energy went down, and a rigid re-alignment (rotation + translation) of the shape to
