@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from .database import LANDMARK_NAMES, FaceDatabase, Scan
 from .errors import DataError
-from .geometry import Similarity, boundary_loops
+from .geometry import Similarity, boundary_loops, vertex_normals
 
 
 @dataclass
@@ -54,6 +54,7 @@ class SyntheticDatabase:
     source: str
     valid: Dict[Tuple[int, int], torch.Tensor] = field(default_factory=dict)  # corrupt slot -> bool [n] valid region
     drifted: Optional[torch.Tensor] = None  # bool [d2, d3]: registered shapes with simulated correspondence drift
+    bad: Dict[Tuple[int, int], str] = field(default_factory=dict)  # registered slot -> its failed registration's kind
 
 
 def builtin_face_model(grid: int = 24, identity_modes: int = 12) -> FaceModelSource:
@@ -283,13 +284,14 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
                   missing_rate: float = 0.0, permuted_rate: float = 0.0, seed: int = 0,
                   identity_dependence: float = 1.0, performance_noise: float = 0.0,
                   corrupt_rate: float = 0.0, drifted_rate: float = 0.0, drift_mm: float = 3.0,
-                  spatial_variation: float = 0.0) -> SyntheticDatabase:
+                  spatial_variation: float = 0.0, bad_rate: float = 0.0) -> SyntheticDatabase:
     """A database with known truth: ``missing_rate`` of the slots hidden, ``corrupt_rate`` of them
     replaced by simulated scans (:func:`simulate_scan`; every identity and expression keeps a
     registered shape), ``permuted_rate`` of the identities with randomly permuted expression labels,
     ``drifted_rate`` of the registered shapes slid over their own surface by up to ``drift_mm``
-    (:func:`simulate_drift`; ``truth`` keeps the true correspondence, ``drifted`` marks them).
-    ``valid`` holds each corrupt slot's valid region. ``spatial_variation`` > 0 draws the harder
+    (:func:`simulate_drift`; ``truth`` keeps the true correspondence, ``drifted`` marks them),
+    ``bad_rate`` of the other registered shapes replaced by failed registrations of every kind in
+    turn (:func:`simulate_bad_registration`; ``bad`` maps each to its kind). ``valid`` holds each corrupt slot's valid region. ``spatial_variation`` > 0 draws the harder
     variant of the expressions (:func:`draw_tensor`)."""
     source = source or builtin_face_model()
     rng = np.random.default_rng(seed + 7919)
@@ -322,12 +324,88 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
     if n_drift:
         drifted.flat[rng.choice(np.flatnonzero(~unknown), size=n_drift, replace=False)] = True
         shapes[drifted] = simulate_drift(shapes[drifted], source.texcoords, source.faces, rng, drift_mm)
+    bad = _bad_registrations(shapes, labelled, ~unknown & ~drifted, source.faces, rng, bad_rate)
     db = FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(~unknown), torch.from_numpy(source.faces),
                       scans=scans, landmark_indices=torch.from_numpy(source.landmark_indices),
                       texcoords=torch.from_numpy(source.texcoords), names=names,
                       source=f"synthetic[{source.name}, {identities}x{expressions}, seed {seed}]")
     return SyntheticDatabase(db, torch.from_numpy(labelled), torch.from_numpy(perm), source.name, valid,
-                             torch.from_numpy(drifted))
+                             torch.from_numpy(drifted), bad)
+
+
+#: the failed registrations :func:`simulate_bad_registration` makes: a region pushed along the normal,
+#: a region collapsed onto a plane, another identity's shape in the slot, a rigid error, one side sheared
+BAD_REGISTRATION_KINDS = ("regional", "collapsed", "other_identity", "rigid", "fold")
+
+
+def simulate_bad_registration(shape: np.ndarray, faces: np.ndarray, rng: np.random.Generator, kind: str,
+                              other: Optional[np.ndarray] = None) -> np.ndarray:
+    """A failed registration [n, 3] of the true ``shape`` [n, 3] (mm), of one of
+    :data:`BAD_REGISTRATION_KINDS`:
+
+    - ``regional``: a disc of 20-30% of the face's diagonal around a random vertex pushed 5-10 mm
+      along the normals (in or out), with a smooth (raised-cosine) rim;
+    - ``collapsed``: such a disc flattened onto its least-squares plane;
+    - ``other_identity``: ``other`` (another identity's shape, e.g. of the same expression);
+    - ``rigid``: the shape rotated by 3-5 degrees about its centroid, or moved by 3-5 mm;
+    - ``fold``: one side (left or right of the centroid) sheared vertically, by 5-10 mm at its edge.
+    """
+    shape = np.asarray(shape, dtype=np.float64)
+    centre = shape.mean(0)
+    if kind in ("regional", "collapsed"):
+        diagonal = float(np.linalg.norm(shape.max(0) - shape.min(0)))
+        seed_point = shape[rng.integers(len(shape))]
+        d = np.linalg.norm(shape - seed_point, axis=1) / (rng.uniform(0.2, 0.3) * diagonal)
+        w = 0.5 * (1 + np.cos(np.pi * np.minimum(d, 1.0)))  # 1 at the seed, 0 from the rim on
+        if kind == "regional":
+            push = rng.uniform(5.0, 10.0) * rng.choice([-1.0, 1.0])
+            return shape + push * w[:, None] * vertex_normals(shape, faces)
+        inside = w > 0
+        mid = (w[inside, None] * shape[inside]).sum(0) / w[inside].sum()
+        normal = np.linalg.svd(shape[inside] - mid, full_matrices=False)[2][-1]
+        return shape - w[:, None] * ((shape - mid) @ normal)[:, None] * normal
+    if kind == "other_identity":
+        if other is None:
+            raise ValueError("simulate_bad_registration: kind 'other_identity' needs the other shape")
+        return np.array(other, dtype=np.float64)
+    if kind == "rigid":
+        if rng.random() < 0.5:
+            return (shape - centre) @ _random_rotation(rng, rng.uniform(3.0, 5.0)).T + centre
+        direction = rng.normal(size=3)
+        return shape + rng.uniform(3.0, 5.0) * direction / np.linalg.norm(direction)
+    if kind == "fold":
+        side = rng.choice([-1.0, 1.0])
+        lateral = np.maximum(side * (shape[:, 0] - centre[0]), 0.0)
+        out = shape.copy()
+        out[:, 1] += rng.uniform(5.0, 10.0) * rng.choice([-1.0, 1.0]) * lateral / max(lateral.max(), 1e-12)
+        return out
+    raise ValueError(f"simulate_bad_registration: kind must be one of {', '.join(BAD_REGISTRATION_KINDS)}, got {kind!r}")
+
+
+def registration_fault(bad: np.ndarray, truth: np.ndarray, mm: float = 3.0, share: float = 0.1) -> bool:
+    """Whether ``bad`` [n, 3] is a fault of ``truth`` [n, 3] worth finding: at least ``share`` of
+    its vertices at least ``mm`` from their true place."""
+    return float((np.linalg.norm(np.asarray(bad) - np.asarray(truth), axis=1) >= mm).mean()) >= share
+
+
+def _bad_registrations(shapes: np.ndarray, labelled: np.ndarray, candidates: np.ndarray, faces: np.ndarray,
+                       rng: np.random.Generator, rate: float) -> Dict[Tuple[int, int], str]:
+    """Replace round(rate x registered shapes) of the ``candidates`` (bool [d2, d3]) in ``shapes``
+    (in place) by failed registrations, the kinds in turn; {slot: kind}."""
+    count = int(round(rate * int(candidates.sum())))
+    if count == 0:
+        return {}
+    d2 = shapes.shape[0]
+    out = {}
+    for k, flat in enumerate(rng.choice(np.flatnonzero(candidates), size=count, replace=False)):
+        i, e = divmod(int(flat), shapes.shape[1])
+        kind = BAD_REGISTRATION_KINDS[k % len(BAD_REGISTRATION_KINDS)]
+        other = labelled[(i + 1 + int(rng.integers(d2 - 1))) % d2, e] if kind == "other_identity" and d2 > 1 else None
+        if other is None and kind == "other_identity":
+            kind = "regional"
+        shapes[i, e] = simulate_bad_registration(labelled[i, e], faces, rng, kind, other)
+        out[(i, e)] = kind
+    return out
 
 
 def drift_field(texcoords: np.ndarray, rng: np.random.Generator, amplitude: float, fixed: np.ndarray,

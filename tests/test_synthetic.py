@@ -1,6 +1,7 @@
 """The generator's harder variant: expressions that differ per identity in space, out of the
 blendshapes' span; without it the draws are unchanged."""
 import numpy as np
+import torch
 import pytest
 
 from rmm_torch.synthetic import builtin_face_model, draw_tensor, make_database
@@ -43,3 +44,43 @@ def test_negative_variation_is_refused():
 
     with pytest.raises(ValueError, match="spatial_variation"):
         DataSettings(spatial_variation=-1.0).validate()
+
+
+def test_each_kind_of_failed_registration_is_what_it_says():
+    from rmm_torch.synthetic import BAD_REGISTRATION_KINDS, registration_fault, simulate_bad_registration
+
+    src = builtin_face_model()
+    X = draw_tensor(src, 3, 2, seed=1)
+    truth, other = X[0, 1], X[1, 1]
+    made = {kind: simulate_bad_registration(truth, src.faces, np.random.default_rng(4), kind, other)
+            for kind in BAD_REGISTRATION_KINDS}
+    moved = {kind: np.linalg.norm(bad - truth, axis=1) for kind, bad in made.items()}
+    for kind in ("regional", "collapsed"):  # a region moves, the rest of the face stays exactly
+        assert 0 < (moved[kind] > 0).mean() < 0.6 and moved[kind].max() > 1.0, kind
+    assert np.array_equal(made["other_identity"], other)
+    pairwise = lambda v: np.linalg.norm(v[:, None] - v[None], axis=2)  # noqa: E731
+    assert np.allclose(pairwise(made["rigid"]), pairwise(truth), atol=1e-9) and moved["rigid"].min() > 0
+    left, right = truth[:, 0] < truth[:, 0].mean(), truth[:, 0] > truth[:, 0].mean()
+    still = [bool((moved["fold"][side] == 0).all()) for side in (left, right)]
+    assert sorted(still) == [False, True]  # one side sheared, the other exactly where it was
+    assert (made["fold"][:, [0, 2]] == truth[:, [0, 2]]).all()  # sheared vertically
+    for kind in ("other_identity", "rigid", "fold"):
+        assert registration_fault(made[kind], truth), kind
+    assert not registration_fault(truth, truth)
+    with pytest.raises(ValueError, match="kind must be one of"):
+        simulate_bad_registration(truth, src.faces, np.random.default_rng(0), "melted")
+
+
+def test_database_with_failed_registrations_keeps_the_truth_and_every_other_draw():
+    plain = make_database(None, 12, 6, missing_rate=0.1, corrupt_rate=0.05, seed=3)
+    bad = make_database(None, 12, 6, missing_rate=0.1, corrupt_rate=0.05, seed=3, bad_rate=0.1)
+    registered = bad.database.registered
+    assert len(bad.bad) == round(0.1 * int(registered.sum())) and plain.bad == {}
+    assert set(bad.bad.values()) == {"regional", "collapsed", "other_identity", "rigid", "fold"}
+    for (i, e) in bad.bad:
+        assert registered[i, e] and not torch.equal(bad.database.shapes[i, e], bad.truth[i, e])
+    clean = registered.clone()
+    for slot in bad.bad:
+        clean[slot] = False
+    assert torch.equal(bad.database.shapes[clean], plain.database.shapes[clean])  # nothing else moved
+    assert torch.equal(bad.truth, plain.truth) and torch.equal(bad.database.registered, plain.database.registered)
