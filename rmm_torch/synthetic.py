@@ -348,7 +348,8 @@ def simulate_bad_registration(shape: np.ndarray, faces: np.ndarray, rng: np.rand
     - ``collapsed``: such a disc flattened onto its least-squares plane;
     - ``other_identity``: ``other`` (another identity's shape, e.g. of the same expression);
     - ``rigid``: the shape rotated by 3-5 degrees about its centroid, or moved by 3-5 mm;
-    - ``fold``: one side (left or right of the centroid) sheared vertically, by 5-10 mm at its edge.
+    - ``fold``: one side (left or right of the centroid) folded: sheared along the face's depth
+      axis, by 5-10 mm at its edge.
     """
     shape = np.asarray(shape, dtype=np.float64)
     centre = shape.mean(0)
@@ -376,8 +377,9 @@ def simulate_bad_registration(shape: np.ndarray, faces: np.ndarray, rng: np.rand
     if kind == "fold":
         side = rng.choice([-1.0, 1.0])
         lateral = np.maximum(side * (shape[:, 0] - centre[0]), 0.0)
+        depth = int(np.argmin(np.ptp(shape, axis=0)))  # the face's thinnest axis
         out = shape.copy()
-        out[:, 1] += rng.uniform(5.0, 10.0) * rng.choice([-1.0, 1.0]) * lateral / max(lateral.max(), 1e-12)
+        out[:, depth] += rng.uniform(5.0, 10.0) * rng.choice([-1.0, 1.0]) * lateral / max(lateral.max(), 1e-12)
         return out
     raise ValueError(f"simulate_bad_registration: kind must be one of {', '.join(BAD_REGISTRATION_KINDS)}, got {kind!r}")
 

@@ -63,7 +63,7 @@ def test_each_kind_of_failed_registration_is_what_it_says():
     left, right = truth[:, 0] < truth[:, 0].mean(), truth[:, 0] > truth[:, 0].mean()
     still = [bool((moved["fold"][side] == 0).all()) for side in (left, right)]
     assert sorted(still) == [False, True]  # one side sheared, the other exactly where it was
-    assert (made["fold"][:, [0, 2]] == truth[:, [0, 2]]).all()  # sheared vertically
+    assert (made["fold"][:, [0, 1]] == truth[:, [0, 1]]).all()  # sheared along the depth axis (z here)
     for kind in ("other_identity", "rigid", "fold"):
         assert registration_fault(made[kind], truth), kind
     assert not registration_fault(truth, truth)
