@@ -24,6 +24,17 @@ log = logging.getLogger(__name__)
 
 Slot = Tuple[int, int]
 
+
+def slot_key(slot: Slot) -> str:
+    """``"i,e"``: a slot as a string key (checkpoints keep dicts by it)."""
+    return f"{slot[0]},{slot[1]}"
+
+
+def key_slot(key: str) -> Slot:
+    """The slot of a :func:`slot_key`."""
+    i, e = key.split(",")
+    return int(i), int(e)
+
 #: The 13 landmark names of the original tool's ``.tlmk`` files, in canonical order.
 LANDMARK_NAMES: Tuple[str, ...] = (
     "Outer left eye corner",

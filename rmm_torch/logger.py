@@ -1,5 +1,5 @@
 """The one logger of a run: the stages of :meth:`RMMTrainer.fit` hand it their events (log lines and
-scalars) and their reports (each report's ``scalars()``); :class:`RunLogger` writes the lines to
+scalars), and the trainer each finished stage's report (its ``scalars()``); :class:`RunLogger` writes the lines to
 Python logging, :class:`TensorBoardLogger` also the scalars, meshes and images to TensorBoard (the
 only place a ``SummaryWriter`` is built). The library runs without TensorBoard.
 
@@ -48,7 +48,7 @@ class RunLogger:
             self.scalar(tag, value, step)
 
     def report(self, report) -> None:
-        """A stage's report (:class:`rmm_torch.pipeline.Report`): its scalars."""
+        """A finished stage's report (:class:`rmm_torch.pipeline.Report`): its scalars."""
         self.event((), report.scalars())
 
     def metrics(self, metrics: dict) -> None:

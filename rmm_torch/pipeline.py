@@ -3,8 +3,8 @@
 A fit is a list of stages, each with a ``name`` and ``run(state) -> state`` on one :class:`FitState`;
 the trainer builds the list from the settings (:func:`rmm_torch.trainer.build_stages`), runs it in
 order and checkpoints the state between stages. Every stage appends its report to
-``state.reports``; a report has ``as_dict()`` (metrics.json), ``scalars()`` (what the logger gets)
-and ``summary()`` (the run summary's lines).
+``state.reports``; a report has ``as_dict()`` (metrics.json) and ``scalars()``, which the trainer
+hands to the logger when the stage is done.
 """
 from __future__ import annotations
 
@@ -16,9 +16,8 @@ import torch
 
 from .completion.estimate import Estimate
 from .data_tensor import DataTensor
-from .database import FaceDatabase, Slot
+from .database import FaceDatabase, Slot, key_slot, slot_key
 from .scans.state import ScanState
-
 
 
 class Report(Protocol):
@@ -27,8 +26,6 @@ class Report(Protocol):
     def as_dict(self) -> dict: ...
 
     def scalars(self) -> List[Tuple[str, float, int]]: ...
-
-    def summary(self) -> List[str]: ...
 
 
 @dataclass
@@ -81,14 +78,14 @@ class FitState:
         return {"permutation": self.permutation, "estimate": estimate, "labels_changed": self.labels_changed,
                 "values": None if self.data is None else self.data.values,
                 "scans": None if self.scans is None else self.scans.state_dict(),
-                "evidence": {f"{i},{e}": v for (i, e), v in self.evidence.items()},
-                "corrected": {f"{i},{e}": v for (i, e), v in self.corrected.items()},
+                "evidence": {slot_key(s): v for s, v in self.evidence.items()},
+                "corrected": {slot_key(s): v for s, v in self.corrected.items()},
                 "reports": list(self.reports)}
 
     @classmethod
     def from_state_dict(cls, state: dict, db: FaceDatabase) -> "FitState":
         """The state :meth:`state_dict` kept, on the input database ``db`` it was made from."""
-        corrected = {_slot(k): v for k, v in state["corrected"].items()}
+        corrected = {key_slot(k): v for k, v in state["corrected"].items()}
         if corrected:
             shapes = db.shapes.clone()
             for slot, shape in corrected.items():
@@ -98,17 +95,12 @@ class FitState:
         if not torch.equal(permutation, torch.arange(db.num_expressions).expand_as(permutation)):
             db = db.relabelled(permutation)
         out = cls(db, permutation, state["estimate"], labels_changed=state["labels_changed"], corrected=corrected,
-                  evidence={_slot(k): v for k, v in state["evidence"].items()}, reports=list(state["reports"]))
+                  evidence={key_slot(k): v for k, v in state["evidence"].items()}, reports=list(state["reports"]))
         if state["values"] is not None:
             out.data = DataTensor(state["values"], db.registered, db.corrupt, copy=False)
         if state["scans"] is not None:
             out.scans = ScanState.from_state_dict(state["scans"], db)
         return out
-
-
-def _slot(key: str) -> Slot:
-    i, e = key.split(",")
-    return int(i), int(e)
 
 
 class Stage(Protocol):

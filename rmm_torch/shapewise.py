@@ -24,7 +24,7 @@ import torch
 from . import progress
 from .correspondence import CorrespondenceProblem, CorrespondenceSettings, RegisteredShape, optimise_correspondence
 from .data_tensor import DataTensor
-from .database import FaceDatabase, Slot
+from .database import FaceDatabase, Slot, key_slot, slot_key
 from .energies import DELTA, DataTerm, GramCache, ShapeCompactness, Smoothness, SmoothnessTerm, bilaplacian_operator
 from .optim import LBFGSSettings, Objective, lbfgs_minimise
 from .pipeline import FitState
@@ -181,23 +181,23 @@ class ShapeWisePass:
         E_R's references (the estimate the pass started from), the Gram cache, the shape order's
         generator, the history and, with vertex correspondence, each registered shape's parameters."""
         state = {"iteration": self.iteration, "cache": self.cache.state_dict(), "generator": self.generator.get_state(),
-                 "history": self.history, "reference_laplacian": {f"{i},{e}": v for (i, e), v in
-                                                                  self.reference_laplacian.items()}}
+                 "history": self.history,
+                 "reference_laplacian": {slot_key(s): v for s, v in self.reference_laplacian.items()}}
         if self.problem is not None:
-            state["correspondence"] = {f"{i},{e}": {"z": st.z, "R": st.R, "t": st.t, "local": st.local.state_dict()}
-                                       for (i, e), st in self.registered_states.items()}
+            state["correspondence"] = {slot_key(s): {"z": st.z, "R": st.R, "t": st.t, "local": st.local.state_dict()}
+                                       for s, st in self.registered_states.items()}
         return state
 
     def load_state_dict(self, state: dict) -> None:
         """Continue from :meth:`state_dict` (the pass built on the data tensor and scans it was saved with)."""
-        self.reference_laplacian = {tuple(int(v) for v in k.split(",")): t.to(self.data.values.device)
+        self.reference_laplacian = {key_slot(k): t.to(self.data.values.device)
                                     for k, t in state["reference_laplacian"].items()}
         self.cache.load_state_dict(state["cache"])
         self.generator.set_state(state["generator"])
         self.iteration = int(state["iteration"])
         self.history = list(state["history"])
         for key, st in state.get("correspondence", {}).items():
-            i, e = (int(v) for v in key.split(","))
+            i, e = key_slot(key)
             shape = self.problem.shape(self.db.shapes[i, e].reshape(-1, 3), self.operator)
             shape.z, shape.R, shape.t = st["z"].clone(), st["R"].clone(), st["t"].clone()
             shape.local.load_state_dict(st["local"])
@@ -275,7 +275,6 @@ class ShapeWiseStage:
         corrupt = {db.slot_name(*s): {"E_D_mm2": scans.data_energy.get(s), "model_to_scan": scans.transforms[s].as_dict()}
                    for s in sorted(scans.transforms) if s in slots}
         report = ShapeWiseReport(history, corrupt)
-        self.logger.report(report)
         state.reports.append((self.name, report))
         return state
 

@@ -102,17 +102,17 @@ def build_stages(cfg: RMMConfig, logger: RunLogger) -> List[Stage]:
     """The stages of a fit with ``cfg``, in order (the module docstring says why this order)."""
     stages: List[Stage] = []
     if cfg.vertex_correspondence and cfg.correspondence.criterion == "prediction":
-        stages.append(CorrespondenceStage(cfg.correspondence, cfg.estimate, cfg.seed, logger))
+        stages.append(CorrespondenceStage(cfg.correspondence, cfg.estimate, cfg.seed))
     # relabelling starts from the estimator the RMS error chooses: it judges every identity's shapes
     # against the others' (as the correspondence stage does), and a rank chosen for the typical shape
     # left one of the flagship demo's permuted identities unrestored; the final choice is made again
-    stages.append(EstimateStage(cfg.completion, cfg.estimate, cfg.seed, logger, score="rms" if cfg.relabel else None))
+    stages.append(EstimateStage(cfg.completion, cfg.estimate, cfg.seed, score="rms" if cfg.relabel else None))
     if cfg.relabel:
-        stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed, logger, for_relabelling=True),
+        stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed, for_relabelling=True),
                    RelabelStage(cfg.relabelling, cfg.outer_iterations, cfg.seed, cfg.delta, logger),
-                   EstimateStage(cfg.completion, cfg.estimate, cfg.seed, logger, again=True)]
+                   EstimateStage(cfg.completion, cfg.estimate, cfg.seed, again=True)]
     paper_correspondence = cfg.vertex_correspondence and cfg.correspondence.criterion == "paper"
-    stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed, logger),
+    stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed),
                ShapeWiseStage(cfg.shape_wise, cfg.scans, cfg.outer_iterations, cfg.refines_missing, cfg.seed, cfg.delta,
                               cfg.device, cfg.correspondence if paper_correspondence else None, logger)]
     return stages
@@ -175,9 +175,11 @@ class RMMTrainer:
                 if isinstance(stage, ShapeWiseStage):
                     stage.resume = saved.get("pass") if saved is not None and k == saved["next_stage"] else None
                     stage.on_iteration = lambda progress_, k=k: self._checkpoint(k, state, fingerprint, progress_)
-                started = time.perf_counter()
+                started, reported = time.perf_counter(), len(state.reports)
                 state = stage.run(state)
                 state.seconds[stage.name] = time.perf_counter() - started
+                for _, report in state.reports[reported:]:  # each report's scalars, once, to the logger
+                    self.logger.report(report)
                 if k + 1 < len(stages):
                     self._checkpoint(k + 1, state, fingerprint)
             model = MultilinearModel.from_tensor(state.shapes, db.faces, landmark_indices=db.landmark_indices)

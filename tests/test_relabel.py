@@ -354,7 +354,7 @@ def test_relabel_stage_works_on_the_data_tensor_in_place_and_leaves_it_as_it_was
     from rmm_torch.relabel.stage import relabel
 
     def estimated(db):
-        return EstimateStage("additive", EstimateSettings(), 0, RunLogger()).run(FitState.start(db))
+        return EstimateStage("additive", EstimateSettings(), 0).run(FitState.start(db))
 
     syn = make_database(None, 10, 5, corrupt_rate=0.06, seed=3)
     db = syn.database

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
 from ..data_tensor import DataTensor
-from ..logger import RunLogger
 from ..pipeline import FitState
 from .estimate import make_estimate
 from .settings import EstimateSettings
@@ -40,9 +39,9 @@ class EstimateStage:
     ``score``: rank the self-validation by this score instead of the settings' (relabelling starts
     from the RMS choice); the settings' choice is then pending, and made by the stage again."""
 
-    def __init__(self, completion: str, settings: EstimateSettings, seed: int, logger: RunLogger,
-                 score: Optional[str] = None, again: bool = False):
-        self.completion, self.settings, self.seed, self.logger = completion, settings, seed, logger
+    def __init__(self, completion: str, settings: EstimateSettings, seed: int, score: Optional[str] = None,
+                 again: bool = False):
+        self.completion, self.settings, self.seed = completion, settings, seed
         self.score, self.again = score, again
         self.name = "estimate_again" if again else "estimate"
 
@@ -60,7 +59,6 @@ class EstimateStage:
                 state.estimate = chosen
                 self._set_data(state, chosen.again(state.database))
         report = EstimateReport(state.estimate.name, state.estimate.report, int(self.again))
-        self.logger.report(report)
         state.reports.append((self.name, report))
         return state
 

@@ -41,7 +41,6 @@ import torch
 from ..completion.settings import EstimateSettings
 from ..completion.validation import SelfValidator
 from ..database import FaceDatabase, Slot
-from ..logger import RunLogger
 from ..pipeline import FitState
 from .problem import CorrespondenceProblem, RegisteredShape
 from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface, predict_slot,
@@ -124,8 +123,8 @@ class CorrespondenceStage:
 
     name = "correspondence"
 
-    def __init__(self, settings: CorrespondenceSettings, estimate: EstimateSettings, seed: int, logger: RunLogger):
-        self.settings, self.estimate, self.seed, self.logger = settings, estimate, seed, logger
+    def __init__(self, settings: CorrespondenceSettings, estimate: EstimateSettings, seed: int):
+        self.settings, self.estimate, self.seed = settings, estimate, seed
 
     def run(self, state: FitState) -> FitState:
         db = state.database
@@ -134,7 +133,6 @@ class CorrespondenceStage:
                         "registered shapes are kept as they are", db.source)
         state.database, report = register_to_predictions(db, self.settings, self.estimate, self.seed)
         state.corrected = {s: state.database.shapes[s].clone() for s in report.moved}
-        self.logger.report(report)
         state.reports.append((self.name, report))
         return state
 

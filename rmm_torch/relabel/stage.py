@@ -60,7 +60,6 @@ class RelabelStage:
         names = [state.database.identity_name(i) for i in range(state.database.num_identities)]
         passes = relabel(state, self.settings, self.max_passes, self.seed, self.logger, self.delta)
         report = RelabelReport(passes, state.permutation.clone(), names)
-        self.logger.report(report)
         state.reports.append((self.name, report))
         return state
 

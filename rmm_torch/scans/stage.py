@@ -15,7 +15,6 @@ import torch
 
 from ..completion.estimators import Estimator
 from ..database import FaceDatabase
-from ..logger import RunLogger
 from ..pipeline import FitState
 from .choice import choose_fit_method
 from .fit import fit_scans, prepare_scans
@@ -72,9 +71,8 @@ class ScanStage:
     relabelling compares labellings with. The later stage puts those fits in place when the labels
     and the estimate stayed, and fits again otherwise."""
 
-    def __init__(self, settings: ScanSettings, use_scans: bool, seed: int, logger: RunLogger,
-                 for_relabelling: bool = False):
-        self.settings, self.use_scans, self.seed, self.logger = settings, use_scans, seed, logger
+    def __init__(self, settings: ScanSettings, use_scans: bool, seed: int, for_relabelling: bool = False):
+        self.settings, self.use_scans, self.seed = settings, use_scans, seed
         self.for_relabelling = for_relabelling
         self.name = "relabel_evidence" if for_relabelling else "scans"
 
@@ -97,6 +95,5 @@ class ScanStage:
                 for slot, before in stand_ins.items():
                     shapes[slot] = before
         report = ScanReport.of(state.scans, db)
-        self.logger.report(report)
         state.reports.append((self.name, report))
         return state

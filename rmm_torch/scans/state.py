@@ -4,10 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Dict, Optional
 
-from ..database import FaceDatabase, Slot
+from ..database import FaceDatabase, Slot, key_slot, slot_key
 from ..geometry import Similarity
 from .alignment import PreparedScan
-
 
 
 @dataclass
@@ -24,23 +23,18 @@ class ScanState:
 
     def state_dict(self) -> dict:
         """Everything but the prepared scans, which are rebuilt from the database's scans."""
-        return {"transforms": {f"{i},{e}": {"s": float(t.s), "R": t.R, "t": t.t} for (i, e), t in self.transforms.items()},
-                "data_energy": {f"{i},{e}": v for (i, e), v in self.data_energy.items()},
-                "fits": {f"{i},{e}": v for (i, e), v in self.fits.items()}, "choice": self.choice}
+        return {"transforms": {slot_key(s): {"s": float(t.s), "R": t.R, "t": t.t} for s, t in self.transforms.items()},
+                "data_energy": {slot_key(s): v for s, v in self.data_energy.items()},
+                "fits": {slot_key(s): v for s, v in self.fits.items()}, "choice": self.choice}
 
     @classmethod
     def from_state_dict(cls, state: dict, db: FaceDatabase) -> "ScanState":
         """The state :meth:`state_dict` kept, the used slots' scans prepared again from ``db``."""
         out = cls(choice=state["choice"])
         for key, val in state["transforms"].items():
-            slot = _slot(key)
+            slot = key_slot(key)
             out.scans[slot] = PreparedScan(db.scans[slot])
             out.transforms[slot] = Similarity(val["s"], val["R"], val["t"])
-        out.data_energy = {_slot(k): float(x) for k, x in state["data_energy"].items()}
-        out.fits = {_slot(k): v for k, v in state["fits"].items()}
+        out.data_energy = {key_slot(k): float(x) for k, x in state["data_energy"].items()}
+        out.fits = {key_slot(k): v for k, v in state["fits"].items()}
         return out
-
-
-def _slot(key: str) -> Slot:
-    i, e = key.split(",")
-    return int(i), int(e)
