@@ -288,11 +288,10 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
     """A database with known truth: ``missing_rate`` of the slots hidden, ``corrupt_rate`` of them
     replaced by simulated scans (:func:`simulate_scan`; every identity and expression keeps a
     registered shape), ``permuted_rate`` of the identities with randomly permuted expression labels,
-    ``drifted_rate`` of the registered shapes slid over their own surface by up to ``drift_mm``
-    (:func:`simulate_drift`; ``truth`` keeps the true correspondence, ``drifted`` marks them),
-    ``bad_rate`` of the other registered shapes replaced by failed registrations of every kind in
-    turn (:func:`simulate_bad_registration`; ``bad`` maps each to its kind). ``valid`` holds each corrupt slot's valid region. ``spatial_variation`` > 0 draws the harder
-    variant of the expressions (:func:`draw_tensor`)."""
+    ``drifted_rate`` of the registered shapes slid over their surface by up to ``drift_mm`` (:func:`simulate_drift`;
+    ``drifted`` marks them), ``bad_rate`` of the others replaced by failed registrations of every kind in
+    turn (:func:`simulate_bad_registration`; ``bad`` maps each to its kind). ``valid``: each corrupt
+    slot's valid region. ``spatial_variation`` > 0: the harder variant (:func:`draw_tensor`)."""
     source = source or builtin_face_model()
     rng = np.random.default_rng(seed + 7919)
     truth = draw_tensor(source, identities, expressions, seed, identity_dependence, performance_noise,

@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .. import progress
+from ..completion import baselines
 from ..config import RMMConfig
 from ..data import DataSettings, load_data
 from ..errors import DataError
@@ -77,9 +78,6 @@ def log_meshes(logger, result, db, truth, count: int = 3) -> None:
     """A few completed shapes as TensorBoard meshes, coloured by per-vertex error (truth known) or
     by how far the result moved them from the AVS estimate (dark: 0, yellow: the 99th percentile)."""
     import matplotlib
-    import numpy as np
-
-    from ..completion import baselines
 
     estimate = result.in_input_order()
     unknown = (~db.registered).nonzero().tolist()[:count]

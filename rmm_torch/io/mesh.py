@@ -7,7 +7,6 @@ header (OFF, PLY) or face lines (OBJ) and refuse polygon meshes.
 """
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 from typing import Optional, Tuple
@@ -126,7 +125,3 @@ def write_mesh(path, vertices, faces) -> None:
     import trimesh
 
     trimesh.Trimesh(vertices, faces, process=False).export(str(path))
-
-
-def is_mesh_file(path) -> bool:
-    return os.path.splitext(str(path))[1].lower() in SUPPORTED
