@@ -51,6 +51,10 @@ def database_fingerprint(db) -> str:
     for extra in (db.landmark_indices, db.texcoords, db.outer_boundary, db.inner_boundary):
         if extra is not None:
             h.update(extra.contiguous().numpy().tobytes())
+    if db.landmarks is not None:  # last: a database without them keeps the digest it had before them
+        h.update(repr(db.landmarks.names).encode())
+        h.update(db.landmarks.triangles.numpy().tobytes())
+        h.update(db.landmarks.barycentric.numpy().tobytes())
     return h.hexdigest()
 
 

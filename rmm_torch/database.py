@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from .errors import DataError
+from .landmarks import LandmarkSet, as_landmark_set
 
 log = logging.getLogger(__name__)
 
@@ -35,22 +36,6 @@ def key_slot(key: str) -> Slot:
     i, e = key.split(",")
     return int(i), int(e)
 
-#: The 13 landmark names of the original tool's ``.tlmk`` files, in canonical order.
-LANDMARK_NAMES: Tuple[str, ...] = (
-    "Outer left eye corner",
-    "Inner left eye corner",
-    "Inner right eye corner",
-    "Outer right eye corner",
-    "Nose tip",
-    "Left nose peak",
-    "Right nose peak",
-    "Subnasal point",
-    "Left mouth corner",
-    "Right mouth corner",
-    "Upper lip outer middle",
-    "Lower lip outer middle",
-    "Chin middle",
-)
 
 
 def _as_tensor(value, dtype, what: str) -> torch.Tensor:
@@ -129,6 +114,8 @@ class FaceDatabase:
         outer_boundary, inner_boundary: long template vertex ids of the outer boundary and of the
             holes (mouth), used by vertex-correspondence optimisation (optional; derived from the
             mesh topology when absent).
+        landmarks: further named points on the template (a :class:`rmm_torch.landmarks.LandmarkSet`,
+            e.g. iBUG-68) that the learned model carries for fitting new scans (optional).
     """
 
     shapes: torch.Tensor
@@ -141,6 +128,7 @@ class FaceDatabase:
     source: str = "database"
     outer_boundary: Optional[torch.Tensor] = None
     inner_boundary: Optional[torch.Tensor] = None
+    landmarks: Optional[LandmarkSet] = None
 
     def __post_init__(self):
         src = self.source
@@ -178,6 +166,7 @@ class FaceDatabase:
                 if bad.any():
                     raise DataError(f"{src}: {attr} indices {value[bad][:5].tolist()} are outside 0..{n - 1}")
                 setattr(self, attr, value)
+        self.landmarks = as_landmark_set(self.landmarks, n, f"{src}: landmarks")
         self._check_coverage()
         self._check_units()
 
@@ -212,6 +201,15 @@ class FaceDatabase:
             if scan.landmarks is not None and scan.landmarks.shape[0] != self.landmark_indices.numel():
                 raise DataError(f"{scan.name}: {scan.landmarks.shape[0]} landmark slots but the template has "
                                 f"{self.landmark_indices.numel()} landmark indices")
+
+    @property
+    def landmark_set(self) -> Optional[LandmarkSet]:
+        """The template points a model learned from this database carries: the scans' landmarks
+        (``landmark_indices``, canonical names for 13), then ``landmarks``' other points."""
+        own = None if self.landmark_indices is None else LandmarkSet.from_vertices(self.landmark_indices)
+        if own is None or self.landmarks is None:
+            return own if own is not None else self.landmarks
+        return own.union(self.landmarks)
 
     # ------------------------------------------------------------------ derived masks
     @property

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from .errors import DataError
+from .landmarks import LandmarkSet, as_landmark_set
 from . import progress
 from .streaming import all_finite, column_blocks
 
@@ -89,8 +90,11 @@ class MultilinearModel(nn.Module):
         mean [n, 3]; core [m2, m3, n, 3]; U_id [d2, m2]; U_exp [d3, m3] (training coefficients:
         decoding (U_id[i], U_exp[e]) gives training shape (i, e) at full rank);
         var_id [d2], var_exp [d3]: eigenvalues of the mode covariances D2, D3 (all of them, mm^2);
-        faces [F, 3]; landmark_indices [L] template vertex ids of the landmarks (``LANDMARK_NAMES``
-        order) or None: what :func:`rmm_torch.fitting.fit_scan` places the model on a scan with.
+        faces [F, 3]; landmark_indices [L] the landmark points' template vertices, or None.
+
+    ``landmark_set``: the named template points (:class:`rmm_torch.landmarks.LandmarkSet`: the
+    canonical 13, iBUG-68, or any set; given as one or as vertex ids) that
+    :func:`rmm_torch.fitting.fit_scan` places the model on a scan's landmarks with.
 
     Truncation (the one place it is decided): :meth:`from_tensor` keeps ``ranks`` = (m2, m3)
     components, or per mode the fewest explaining ``variance`` of D2's / D3's eigenvalues, or all
@@ -108,12 +112,8 @@ class MultilinearModel(nn.Module):
         self.register_buffer("var_id", torch.as_tensor(var_id))
         self.register_buffer("var_exp", torch.as_tensor(var_exp))
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.long))
-        if landmark_indices is not None:
-            landmark_indices = torch.as_tensor(landmark_indices, dtype=torch.long).reshape(-1)
-            if landmark_indices.numel() and (int(landmark_indices.min()) < 0
-                                             or int(landmark_indices.max()) >= self.mean.shape[0]):
-                raise DataError(f"model: a landmark vertex id is outside 0..{self.mean.shape[0] - 1}")
-        self.register_buffer("landmark_indices", landmark_indices)
+        self.landmark_set = as_landmark_set(landmark_indices, self.mean.shape[0], "model: landmarks")
+        self.register_buffer("landmark_indices", None if self.landmark_set is None else self.landmark_set.vertex_ids)
 
     @property
     def ranks(self) -> Tuple[int, int]:
@@ -134,7 +134,7 @@ class MultilinearModel(nn.Module):
             ranks: (m2, m3) components kept; or
             variance: keep, per mode, the fewest components explaining this share (e.g. 0.95).
             With neither, full rank (exact reproduction of the training shapes).
-        landmark_indices: [L] template vertex ids of the landmarks, kept with the model.
+        landmark_indices: the landmarks (a LandmarkSet, or [L] template vertex ids), kept with the model.
         """
         shapes = torch.as_tensor(shapes)
         if shapes.ndim != 4 or shapes.shape[-1] != 3:
@@ -169,7 +169,7 @@ class MultilinearModel(nn.Module):
         if m2 > self.ranks[0] or m3 > self.ranks[1]:
             raise ValueError(f"ranks ({m2}, {m3}) exceed this model's {self.ranks}")
         return MultilinearModel(self.mean, self.core[:m2, :m3].clone(), self.U_id[:, :m2], self.U_exp[:, :m3],
-                                self.var_id, self.var_exp, self.faces, self.landmark_indices)
+                                self.var_id, self.var_exp, self.faces, self.landmark_set)
 
     def forward(self, w_id: torch.Tensor, w_exp: torch.Tensor) -> torch.Tensor:
         """Decode coefficients (paper eq. 2).
@@ -208,14 +208,16 @@ class MultilinearModel(nn.Module):
 
     def save(self, path) -> None:
         """Save as ``.npz`` with keys mean, core, U_id, U_exp, var_id, var_exp, faces, format_version
-        and, when known, landmark_indices."""
+        and, when known, the landmark set (landmark_indices, landmark_names, landmark_triangles,
+        landmark_barycentric)."""
         from .io.atomic import atomic_write
 
         with atomic_write(path) as fh:  # streamed: the core is as large as the data tensor
             np.savez(fh, format_version=FORMAT_VERSION,
                      **{k: getattr(self, k).detach().cpu().numpy()
                         for k in ("mean", "core", "U_id", "U_exp", "var_id", "var_exp", "faces", "landmark_indices")
-                        if getattr(self, k) is not None})
+                        if getattr(self, k) is not None},
+                     **({} if self.landmark_set is None else self.landmark_set.to_arrays()))
 
     @classmethod
     def load(cls, path) -> "MultilinearModel":
@@ -228,7 +230,9 @@ class MultilinearModel(nn.Module):
         if absent:
             raise DataError(f"{path}: not a rmm_torch model (keys {absent} absent)")
         try:
-            return cls(*(torch.from_numpy(arr[k]) for k in keys),
-                       torch.from_numpy(arr["landmark_indices"]) if "landmark_indices" in arr else None)
+            landmarks = LandmarkSet.from_arrays(arr)
+            if landmarks is None and "landmark_indices" in arr:
+                landmarks = torch.from_numpy(arr["landmark_indices"])
+            return cls(*(torch.from_numpy(arr[k]) for k in keys), landmarks)
         except DataError as exc:
             raise DataError(f"{path}: {exc}") from None

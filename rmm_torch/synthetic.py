@@ -21,9 +21,10 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from .database import LANDMARK_NAMES, FaceDatabase, Scan
+from .database import FaceDatabase, Scan
 from .errors import DataError
 from .geometry import Similarity, boundary_loops, vertex_normals
+from .landmarks import IBUG68, LANDMARK_NAMES, LandmarkSet, locate_on_height_field
 
 
 @dataclass
@@ -32,7 +33,8 @@ class FaceModelSource:
 
     mean [n, 3]; identity_basis [K, n, 3] (one standard deviation per mode);
     blendshapes [B, n, 3] additive expression offsets; faces [F, 3]; texcoords [n, 2];
-    landmark_indices [13] (canonical order of LANDMARK_NAMES).
+    landmark_indices [13] (canonical order of LANDMARK_NAMES); ibug: the iBUG-68 points on the
+    template (:class:`rmm_torch.landmarks.LandmarkSet`), for fitting scans with the field's landmarks.
     """
 
     mean: np.ndarray
@@ -42,6 +44,7 @@ class FaceModelSource:
     texcoords: np.ndarray
     landmark_indices: np.ndarray
     name: str
+    ibug: Optional[LandmarkSet] = None
 
 
 @dataclass
@@ -105,7 +108,43 @@ def builtin_face_model(grid: int = 24, identity_modes: int = 12) -> FaceModelSou
     canonical = [(-45, 30), (-12, 30), (12, 30), (45, 30), (0, 5), (-15, -10), (15, -10), (0, -22),
                  (-28, -55), (28, -55), (0, -48), (0, -62), (0, -92)]
     lmk = np.array([int(np.argmin((x - cx) ** 2 + (y - cy) ** 2)) for cx, cy in canonical])
-    return FaceModelSource(mean, basis, blend, np.array(faces), np.stack([u, v], 1), lmk, "builtin")
+    ibug = LandmarkSet(IBUG68, *locate_on_height_field(_builtin_ibug_xy(), mean, np.array(faces)))
+    return FaceModelSource(mean, basis, blend, np.array(faces), np.stack([u, v], 1), lmk, "builtin", ibug)
+
+
+def _builtin_ibug_xy() -> np.ndarray:
+    """[68, 2] (x, y) mm of the iBUG-68 points on the built-in face, in the iBUG order; the
+    canonical landmarks' points sit where :func:`builtin_face_model` puts the canonical 13."""
+    phi = np.pi * np.arange(17) / 16
+    jaw = np.stack([-68 * np.cos(phi), 25 - 117 * np.sin(phi)], 1)                 # 1-17, ear to ear by the chin
+    brow = np.array([[-55, 42], [-46, 48], [-36, 50], [-26, 49], [-16, 46]], float)  # 18-22
+    bridge = np.array([[0, 28], [0, 20], [0, 12], [0, 5]], float)                 # 28-31, 31 the nose tip
+    nose = np.array([[-15, -10], [-8, -18], [0, -22], [8, -18], [15, -10]], float)  # 32-36, 34 subnasal
+    eye = np.array([[-45, 30], [-35, 35], [-22, 35], [-12, 30], [-22, 25], [-35, 25]], float)  # 37-42
+    mirror_eye = eye[[3, 2, 1, 0, 5, 4]] * [-1, 1]                                 # 43-48
+    outer_lip = np.array([[-28, -55], [-18, -49], [-7, -47], [0, -48], [7, -47], [18, -49], [28, -55],
+                          [18, -60], [8, -62], [0, -62], [-8, -62], [-18, -60]], float)  # 49-60
+    inner_lip = np.array([[-22, -55], [-7, -52], [0, -52], [7, -52], [22, -55], [7, -57], [0, -57],
+                          [-7, -57]], float)                                      # 61-68
+    return np.concatenate([jaw, brow, brow[::-1] * [-1, 1], bridge, nose, eye, mirror_eye, outer_lip, inner_lip])
+
+
+def _sfm_ibug(mean: np.ndarray, known: Dict[int, int]) -> LandmarkSet:
+    """The Surrey template's iBUG-68 points: the file's vertex ids (50 points), the inner mouth
+    corners 61 and 65 a fifth of the way from the outer corners to the lips' middle, and the
+    jawline on an ellipse through the chin and the eyes' height at the face's width (the frontmost
+    vertex within 3 mm, seen from the front); the last two derived, so approximate."""
+    ids = dict(known)
+    front = lambda xy: int(np.argmax(np.where(((mean[:, :2] - xy) ** 2).sum(1) < 9.0, mean[:, 2], -np.inf)))  # noqa: E731
+    for inner, outer in ((61, 49), (65, 55)):
+        ids[inner] = front(mean[ids[outer], :2] + 0.2 * (mean[ids[63], :2] - mean[ids[outer], :2]))
+    eyes_y = float(mean[[ids[37], ids[46]], 1].mean())
+    width = 0.92 * float(np.abs(mean[:, 0]).max())
+    for k in range(1, 18):
+        if k not in ids:
+            phi = np.pi * (k - 1) / 16
+            ids[k] = front(np.array([-width * np.cos(phi), eyes_y - (eyes_y - mean[ids[9], 1]) * np.sin(phi)]))
+    return LandmarkSet.from_vertices([ids[k] for k in range(1, 69)], IBUG68)
 
 
 # canonical landmark -> (side, ibug-68 candidates); 'left' is the smaller x, as in the original example
@@ -137,7 +176,7 @@ def load_sfm(path, identity_modes: int = 63) -> FaceModelSource:
         lmk.append(verts[0] if side is None else sorted(verts, key=lambda t: mean[t, 0])[0 if side == "L" else -1])
     k_ids = min(identity_modes, basis.shape[0])
     return FaceModelSource(mean, basis[:k_ids] * sd[:k_ids, None, None], blend, faces, tex, np.array(lmk),
-                           f"sfm:{path.name}")
+                           f"sfm:{path.name}", _sfm_ibug(mean, ids))
 
 
 def removable_mask(registered: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -327,7 +366,7 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
     db = FaceDatabase(torch.from_numpy(shapes), torch.from_numpy(~unknown), torch.from_numpy(source.faces),
                       scans=scans, landmark_indices=torch.from_numpy(source.landmark_indices),
                       texcoords=torch.from_numpy(source.texcoords), names=names,
-                      source=f"synthetic[{source.name}, {identities}x{expressions}, seed {seed}]")
+                      source=f"synthetic[{source.name}, {identities}x{expressions}, seed {seed}]", landmarks=source.ibug)
     return SyntheticDatabase(db, torch.from_numpy(labelled), torch.from_numpy(perm), source.name, valid,
                              torch.from_numpy(drifted), bad)
 
@@ -465,7 +504,8 @@ def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
 def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.ndarray, rng: np.random.Generator,
                   name: str = "scan", occluder: Optional[str] = None, density: float = 2.0,
                   noise: float = 0.3, outlier_rate: float = 0.01, rotation_deg: float = 3.0,
-                  translation: float = 3.0, landmark_noise: float = 1.0, return_motion: bool = False):
+                  translation: float = 3.0, landmark_noise: float = 1.0, return_motion: bool = False,
+                  landmark_set: Optional[LandmarkSet] = None, landmark_missing: float = 0.0):
     """A corrupt scan of ``shape`` [n, 3] (y up, z towards the viewer) and its valid region.
 
     The surface is resampled (area-weighted random points, ``density`` x n of them, so there is
@@ -473,8 +513,10 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
     over the forehead, ``glasses``: a band over the eyes, ``none``; random among the first three if None) removes the face behind
     it and puts a sheet 10-20 mm in front of it, points get Gaussian noise (``noise`` mm) and
     ``outlier_rate`` of them spikes of 5-20 mm, and the whole scan is moved by a small rigid
-    motion. Landmarks: the template landmarks, moved, with ``landmark_noise`` mm noise, NaN where
-    occluded. Returns (Scan, valid [n] bool: template vertices not occluded and within
+    motion. Landmarks: the template landmarks (``landmark_set``'s points, if given, else the
+    ``landmark_indices`` vertices), moved, with Gaussian noise of ``landmark_noise`` mm per
+    coordinate, NaN where occluded and for a random ``landmark_missing`` share of them (a detector
+    that found no point there). Returns (Scan, valid [n] bool: template vertices not occluded and within
     max(2 mm, median template edge) of clean scan data, where the scan can be trusted); with
     ``return_motion`` also the rigid motion applied, shape frame -> scan frame, as a
     :class:`rmm_torch.geometry.Similarity` (what a scan fit's pose should find).
@@ -521,8 +563,8 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
     t = rng.normal(scale=translation / np.sqrt(3), size=3)
     centre_v = v.mean(0)
     move = lambda p: (p - centre_v) @ R.T + centre_v + t  # noqa: E731
-    landmarks = move(lmk) + rng.normal(scale=landmark_noise, size=lmk.shape)
-    landmarks[inside(lmk)] = np.nan
+    points = lmk if landmark_set is None else landmark_set.positions(torch.from_numpy(v)).numpy()
+    landmarks = _detected(points, move, inside, rng, landmark_noise, landmark_missing)
     d, _ = cKDTree(clean).query(v) if len(clean) else (np.full(len(v), np.inf), None)
     edges = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)
     valid = (~inside(v)) & (d < max(2.0, float(np.median(edges))))
@@ -531,6 +573,16 @@ def simulate_scan(shape: np.ndarray, faces: np.ndarray, landmark_indices: np.nda
         motion = Similarity(1.0, torch.from_numpy(R), torch.from_numpy(centre_v - R @ centre_v + t))
         return scan, valid, motion
     return scan, valid
+
+
+def _detected(points: np.ndarray, move, inside, rng: np.random.Generator, noise: float, missing: float) -> np.ndarray:
+    """[L, 3] landmarks a detector reports for the true ``points``: moved with the scan, Gaussian
+    noise per coordinate, NaN where occluded and for a random ``missing`` share."""
+    landmarks = move(points) + rng.normal(scale=noise, size=points.shape)
+    landmarks[inside(points)] = np.nan
+    if missing > 0:
+        landmarks[rng.random(len(landmarks)) < missing] = np.nan
+    return landmarks
 
 
 def with_simulated_scan(db: FaceDatabase, i: int, e: int, rng: np.random.Generator,

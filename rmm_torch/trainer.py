@@ -182,7 +182,7 @@ class RMMTrainer:
                     self.logger.report(report)
                 if k + 1 < len(stages):
                     self._checkpoint(k + 1, state, fingerprint)
-            model = MultilinearModel.from_tensor(state.shapes, db.faces, landmark_indices=db.landmark_indices)
+            model = MultilinearModel.from_tensor(state.shapes, db.faces, landmark_indices=db.landmark_set)
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0,
                  state.estimate.name)
         return RMMResult.of(state, model)

@@ -10,13 +10,14 @@ the ``--test`` others, every expression.
   the model allows (no prior, 300 joint steps, every start), mean per-vertex error to the truth.
 - **Scans**: every ``--scans-every``-th held-out face as a simulated raw scan (``simulate_scan``:
   resampled, occluded by a hand, hair or glasses, 0.3 mm noise, 1% spikes, 3 deg / 3 mm moved,
-  landmarks with 1 mm noise). Error on the scan's valid region, in the scan's frame (the fit placed
+  landmarks of ``--landmarks`` (default iBUG's 51 inner points) with ``--landmark-noise`` mm
+  noise per coordinate). Error on the scan's valid region, in the scan's frame (the fit placed
   by its pose against the truth placed by the simulated motion), for :func:`fit_scan`,
   :func:`fit_scan_nearest` (the plain alternating fit to nearest neighbours) and the registered fit
   of the same faces (default settings, error on the same region); normal / tangential split.
 - ``--oracle``: what a point-to-plane data term can say at best. The same valid regions fitted
   with the *true* pairs (each vertex to its own true position along its true normal; no search, no
-  pose, no noise, from the registered fit), and with the 13 true landmark positions added as exact
+  pose, no noise, from the registered fit), and with the true landmark positions added as exact
   3D terms (10 x a pair's weight). Error in the model's frame.
 
 The real example (``--example``): the model learned from its 4 x 3 database completed with the
@@ -80,9 +81,11 @@ def surrey(args, spatial_variation: float) -> None:
     X = torch.from_numpy(draw_tensor(src, args.train + args.test, 7, seed=args.seed,
                                      spatial_variation=spatial_variation))
     faces = torch.from_numpy(src.faces)
-    model = MultilinearModel.from_tensor(X[:args.train], faces, landmark_indices=src.landmark_indices)
+    model = MultilinearModel.from_tensor(X[:args.train], faces, landmark_indices=src.ibug)
+    lset = src.ibug.convention(args.landmarks)
     targets = X[args.train:].reshape(-1, *X.shape[2:])
-    name = f"Surrey {args.train}+{args.test} x 7, seed {args.seed}" + (", harder" if spatial_variation else "")
+    name = (f"Surrey {args.train}+{args.test} x 7, seed {args.seed}" + (", harder" if spatial_variation else "")
+            + f"; {len(lset)} landmarks ({args.landmarks}), {args.landmark_noise} mm noise")
     t0 = time.perf_counter()
     default = fit_registered(model, targets)
     t_reg = (time.perf_counter() - t0) / len(targets)
@@ -94,22 +97,25 @@ def surrey(args, spatial_variation: float) -> None:
           f"ratio {float(e_def.mean() / e_best.mean()):.3f} (worst face {float((e_def / e_best).max()):.3f}); "
           f"{t_reg:.3f} s per face")
     rng = np.random.default_rng(args.seed + 17)
-    rows = {"fit_scan": [], "nearest": [], "registered": []}
+    rows = {"fit_scan": [], "fit_scan, no anchor": [], "nearest": [], "registered": []}
     if args.oracle:
         rows.update({"oracle: true pairs": [], "oracle: + exact landmarks": []})
-        landmark_ids = torch.as_tensor(src.landmark_indices)
+        landmark_ids = lset.vertex_ids
     times = []
     for k in range(0, len(targets), args.scans_every):
         truth = targets[k]
-        scan, valid, motion = simulate_scan(truth.numpy(), src.faces, src.landmark_indices, rng, return_motion=True)
+        scan, valid, motion = simulate_scan(truth.numpy(), src.faces, src.landmark_indices, rng, return_motion=True,
+                                            landmark_set=lset, landmark_noise=args.landmark_noise)
         valid = torch.from_numpy(valid)
         placed = motion.apply(truth)
         normals = torch.from_numpy(vertex_normals(placed.numpy(), src.faces))[valid]
         t0 = time.perf_counter()
-        fit = fit_scan(model, scan)
+        fit = fit_scan(model, scan, lset)
         times.append(time.perf_counter() - t0)
-        near = fit_scan_nearest(model, scan)
+        near = fit_scan_nearest(model, scan, lset)
         rows["fit_scan"].append(split((fit.posed()[0] - placed)[valid], normals))
+        loose = fit_scan(model, scan, lset, anchor_scale=None, landmark_sigma=2.0)  # before landmark sets
+        rows["fit_scan, no anchor"].append(split((loose.posed()[0] - placed)[valid], normals))
         rows["nearest"].append(split((near.posed()[0] - placed)[valid], normals))
         reg = motion.apply(default.shapes[k])
         rows["registered"].append(split((reg - placed)[valid], normals))
@@ -162,6 +168,9 @@ def main():
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--scans-every", type=int, default=5)
     ap.add_argument("--spatial-variation", type=float, default=1.0, help="the harder variant's amount (0: skip it)")
+    ap.add_argument("--landmarks", default="ibug51", choices=("canonical", "ibug51", "ibug68"),
+                    help="the scans' landmark set (the canonical 13 before landmark sets)")
+    ap.add_argument("--landmark-noise", type=float, default=1.0, help="landmark noise per coordinate (mm)")
     ap.add_argument("--oracle", action="store_true",
                     help="also the point-to-plane fit with the true pairs (and exact landmarks): the data term's bound")
     args = ap.parse_args()

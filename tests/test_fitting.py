@@ -153,13 +153,19 @@ def test_scan_fit_bad_input_is_named(faces_and_model):
     few[2:] = float("nan")
     with pytest.raises(DataError, match="2 usable landmarks"):
         fit_scan(model, Scan(scan.vertices, None, few, "few"))
-    with pytest.raises(DataError, match="13 landmarks but 4 landmark vertex ids"):
-        fit_scan(model, scan, landmark_indices=[0, 1, 2, 3])
+    with pytest.raises(DataError, match="13 landmarks but the landmark set has 4 points"):
+        fit_scan(model, scan, landmarks=[0, 1, 2, 3])
     with pytest.raises(DataError, match="outside"):
-        fit_scan(model, scan, landmark_indices=[10 ** 6] * 13)
-    far = Scan(scan.vertices + 500.0, None, scan.landmarks, "far")
+        fit_scan(model, scan, landmarks=[10 ** 6] * 13)
+    with pytest.raises(DataError, match="unknown landmark convention 'ibug99'"):
+        fit_scan(model, scan, landmarks="ibug99")
+    with pytest.raises(DataError, match="hold_out names.*not in the landmark set"):
+        fit_scan(model, scan, hold_out=["Nose tipp"])
+    far = Scan(scan.vertices + 500.0, None, None, "far")
     with pytest.raises(DataError, match="far.*within 5.0 mm"):
         fit_scan(model, far, transform=Similarity.identity())
+    with pytest.raises(DataError, match="far: the given transform puts the model's landmarks .* from the scan's"):
+        fit_scan(model, Scan(far.vertices, None, scan.landmarks + 500.0, "far"), transform=Similarity.identity())
     for bad in (dict(prior_weight=-1.0), dict(rho=0.0), dict(normal_agreement=2.0), dict(iterations=-1),
                 dict(noise=0.0), dict(landmark_sigma=float("nan"))):
         with pytest.raises(ValueError):

@@ -1,5 +1,7 @@
 """Streaming over coordinates and float32 databases (issue: scale): every streamed quantity
 against its direct computation, the validation subset, and that nothing copies the data."""
+import dataclasses
+
 import pytest
 import torch
 
@@ -180,5 +182,10 @@ def test_fingerprint_hashes_slot_by_slot_like_all_at_once():
     for extra in (db.landmark_indices, db.texcoords, db.outer_boundary, db.inner_boundary):
         if extra is not None:
             h.update(extra.contiguous().numpy().tobytes())
+    without = h.copy()
+    h.update(repr(db.landmarks.names).encode())
+    h.update(db.landmarks.triangles.numpy().tobytes())
+    h.update(db.landmarks.barycentric.numpy().tobytes())
     assert database_fingerprint(db) == h.hexdigest()
+    assert database_fingerprint(dataclasses.replace(db, landmarks=None)) == without.hexdigest()
     assert database_fingerprint(db.to(torch.float32)) != database_fingerprint(db)  # float32 rounding shows

@@ -7,12 +7,14 @@ import numpy as np
 
 from ..database import FaceDatabase, Scan
 from ..errors import DataError
+from ..landmarks import LandmarkSet
 from .atomic import atomic_write, read_npz
 
 
 def save_npz(db: FaceDatabase, path) -> None:
     """Save a database as ``.npz`` (keys: shapes, registered, faces, names, optional landmark_indices,
-    texcoords, outer_boundary, inner_boundary, and per scan ``scan_{i}_{e}_vertices|faces|landmarks``)."""
+    texcoords, outer_boundary, inner_boundary, the template landmark set (landmark_names,
+    landmark_triangles, landmark_barycentric), and per scan ``scan_{i}_{e}_vertices|faces|landmarks``)."""
     arrays = {"shapes": db.shapes.numpy(), "registered": db.registered.numpy(), "faces": db.faces.numpy(),
               "names": np.array(db.names, dtype=object).astype(str)}
     if db.landmark_indices is not None:
@@ -22,6 +24,8 @@ def save_npz(db: FaceDatabase, path) -> None:
     for attr in ("outer_boundary", "inner_boundary"):
         if getattr(db, attr) is not None:
             arrays[attr] = getattr(db, attr).numpy()
+    if db.landmarks is not None:
+        arrays.update(db.landmarks.to_arrays())
     for (i, e), s in db.scans.items():
         arrays[f"scan_{i}_{e}_vertices"] = s.vertices.numpy()
         if s.faces is not None:
@@ -49,4 +53,4 @@ def load_npz(path) -> FaceDatabase:
     names = arr["names"].tolist() if "names" in arr else None
     return FaceDatabase(arr["shapes"], arr["registered"], arr["faces"], scans, arr.get("landmark_indices"),
                         arr.get("texcoords"), names, source=str(path), outer_boundary=arr.get("outer_boundary"),
-                        inner_boundary=arr.get("inner_boundary"))
+                        inner_boundary=arr.get("inner_boundary"), landmarks=LandmarkSet.from_arrays(arr))

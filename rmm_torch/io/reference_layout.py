@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from .. import progress
-from ..database import LANDMARK_NAMES, FaceDatabase, Scan
+from ..database import FaceDatabase, Scan
+from ..landmarks import LANDMARK_NAMES
 from ..errors import DataError
 from .atomic import atomic_directory
 from .mesh import read_mesh, write_mesh

@@ -31,6 +31,20 @@ class PreparedScan:
         self.normals = torch.from_numpy(vertex_normals(v, faces))
         self.tree = cKDTree(v)
         self.landmarks = scan.landmarks
+        self._faces = faces
+        self._outward = None
+
+    def outward_normals(self) -> torch.Tensor:
+        """[m, 3] the normals, signed to point out of the face: away from the scan's centroid (a
+        face's surface curves back round it), per vertex for a point cloud, for the whole mesh by
+        the majority where triangles fix a consistent orientation."""
+        if self._outward is None:
+            side = ((self.vertices - self.vertices.mean(0)) * self.normals).sum(1)
+            if self._faces is not None and len(self._faces):
+                self._outward = self.normals * (1.0 if float(torch.sign(side).sum()) >= 0 else -1.0)
+            else:
+                self._outward = self.normals * torch.where(side >= 0, 1.0, -1.0)[:, None]
+        return self._outward
 
     def nearest(self, points: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """(distance [k], index [k]) of the nearest scan vertex of each point [k, 3] (exact)."""

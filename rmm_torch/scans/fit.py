@@ -13,7 +13,8 @@ from typing import Optional, Tuple
 
 import torch
 
-from ..database import LANDMARK_NAMES, FaceDatabase
+from ..database import FaceDatabase
+from ..landmarks import LANDMARK_NAMES
 from ..energies.data_term import DataTerm
 from ..errors import DataError
 from ..fitting import Fit, fit_scan
