@@ -116,6 +116,9 @@ class FaceDatabase:
             mesh topology when absent).
         landmarks: further named points on the template (a :class:`rmm_torch.landmarks.LandmarkSet`,
             e.g. iBUG-68) that the learned model carries for fitting new scans (optional).
+        landmark_names: the names of ``landmark_indices``' points (default: the canonical 13 for
+            13 of them). ``landmark_indices`` may also be a LandmarkSet of template vertices, which
+            gives both.
     """
 
     shapes: torch.Tensor
@@ -129,6 +132,7 @@ class FaceDatabase:
     outer_boundary: Optional[torch.Tensor] = None
     inner_boundary: Optional[torch.Tensor] = None
     landmarks: Optional[LandmarkSet] = None
+    landmark_names: Optional[Tuple[str, ...]] = None
 
     def __post_init__(self):
         src = self.source
@@ -193,10 +197,19 @@ class FaceDatabase:
                 raise DataError(f"{self.names[i][e]}: slot is registered and also has a corrupt scan")
         if self.landmark_indices is None:
             return
+        if isinstance(self.landmark_indices, LandmarkSet):
+            if not self.landmark_indices.is_vertices:
+                raise DataError(f"{src}: the scans' landmarks must be template vertices (the scan stage places "
+                                "vertices); give points inside triangles as FaceDatabase.landmarks")
+            self.landmark_names = self.landmark_indices.names
+            self.landmark_indices = self.landmark_indices.vertex_ids
         self.landmark_indices = _as_tensor(self.landmark_indices, torch.long, f"{src}: landmark_indices").reshape(-1)
         bad = (self.landmark_indices < 0) | (self.landmark_indices >= n)
         if bad.any():
             raise DataError(f"{src}: landmark indices {self.landmark_indices[bad].tolist()} are outside 0..{n - 1}")
+        if self.landmark_names is not None and len(self.landmark_names) != self.landmark_indices.numel():
+            raise DataError(f"{src}: {len(self.landmark_names)} landmark names for {self.landmark_indices.numel()} "
+                            "landmark indices")
         for scan in self.scans.values():
             if scan.landmarks is not None and scan.landmarks.shape[0] != self.landmark_indices.numel():
                 raise DataError(f"{scan.name}: {scan.landmarks.shape[0]} landmark slots but the template has "
@@ -206,7 +219,8 @@ class FaceDatabase:
     def landmark_set(self) -> Optional[LandmarkSet]:
         """The template points a model learned from this database carries: the scans' landmarks
         (``landmark_indices``, canonical names for 13), then ``landmarks``' other points."""
-        own = None if self.landmark_indices is None else LandmarkSet.from_vertices(self.landmark_indices)
+        own = (None if self.landmark_indices is None
+               else LandmarkSet.from_vertices(self.landmark_indices, self.landmark_names))
         if own is None or self.landmarks is None:
             return own if own is not None else self.landmarks
         return own.union(self.landmarks)

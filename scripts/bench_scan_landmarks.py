@@ -33,7 +33,7 @@ import torch
 
 from rmm_torch import MultilinearModel, Scan
 from rmm_torch.errors import DataError
-from rmm_torch.fitting import fit_scan
+from rmm_torch.fitting import fit_registered, fit_scan
 from rmm_torch.fitting.scan_landmarks import mirrored
 from rmm_torch.geometry import Similarity, fit_similarity
 from rmm_torch.synthetic import draw_tensor, load_sfm, simulate_scan
@@ -67,7 +67,7 @@ def generator(args, spatial_variation: float) -> dict:
         rng = np.random.default_rng(args.seed + 17)
         out = {k: [] for k in ("fit_scan", "no anchor", "landmark-only", "mean face", "surface", "surface old",
                                 "residual ratio", "vertex", "vertex old", "seconds", "worse than landmark-only",
-                                "agreement")}
+                                "agreement", "excess", "residual bound")}
         out.update(mirror_caught=0, mirror_total=0, flip_caught=0, flip_total=0, false_errors=0, scans=0)
         for k in range(0, len(targets), args.scans_every):
             truth = targets[k]
@@ -98,10 +98,17 @@ def generator(args, spatial_variation: float) -> dict:
             out["landmark-only"].append(held_err(lm_only))
             out["mean face"].append(mean_err)
             out["worse than landmark-only"].append(held_err(fit) > held_err(lm_only))
+            out["excess"].append(held_err(fit) - held_err(lm_only))
             out["surface"].append(fit.report[0]["scan_distance_mm"])
             out["surface old"].append(old.report[0]["scan_distance_mm"])
             res = [v for v in fit.report[0]["landmark_residuals_mm"].values() if v is not None]
             out["residual ratio"].append(float(np.mean(res)) / args.landmark_noise)
+            # the bound: the best fit the model allows (registered, to the true face) placed by the true
+            # motion, its used landmarks against the scan's
+            best = motion.apply(fit_registered(model, truth[None]).shapes[0])
+            rows_used = [lset.names.index(nm) for nm in used]
+            best_res = (lset.subset(used).positions(best) - scan.landmarks[rows_used]).norm(dim=1)
+            out["residual bound"].append(float(best_res.mean()) / args.landmark_noise)
             v = torch.from_numpy(valid)
             out["vertex"].append(float((fit.posed()[0] - placed).norm(dim=1)[v].mean()))
             out["vertex old"].append(float((old.posed()[0] - placed).norm(dim=1)[v].mean()))
@@ -134,10 +141,10 @@ def _print(label: str, set_name: str, out: dict) -> None:
     print(f"  {label}, {set_name}: {out['scans']} scans; held-out landmark error (mm): fit_scan {m['fit_scan']:.2f}, "
           f"no anchor {m['no anchor']:.2f}, landmark-only {m['landmark-only']:.2f}, mean face {m['mean face']:.2f} "
           f"(fit / mean face {m['fit_scan'] / m['mean face']:.2f}, target <= 0.8; fit worse than landmark-only on "
-          f"{int(sum(out['worse than landmark-only']))} scans)")
+          f"{int(sum(out['worse than landmark-only']))} scans, by at most {max(0.0, max(out['excess'])):.2f} mm)")
     print(f"    surface median {m['surface']:.3f} mm against {m['surface old']:.3f} without the anchor "
           f"({100 * (m['surface'] / m['surface old'] - 1):+.1f}%, target within 10%); landmark residual / noise "
-          f"{m['residual ratio']:.2f} (target <= 1.5); vertex error {m['vertex']:.3f} mm against {m['vertex old']:.3f}; "
+          f"{m['residual ratio']:.2f} (target <= 1.5; the best registered fit's {m['residual bound']:.2f}); vertex error {m['vertex']:.3f} mm against {m['vertex old']:.3f}; "
           f"{m['seconds']:.2f} s per fit (target <= 3)")
     print(f"    mirrored labels stopped {out['mirror_caught']} of {out['mirror_total']}; flipped placement (with and "
           f"without landmarks) stopped {out['flip_caught']} of {out['flip_total']}; correct labels stopped "

@@ -1,5 +1,6 @@
 """Landmark sets, their files, and scan fits with them: known points, the leave-one-out noise,
 mirrored labels, failed placements, held-out landmarks, rmm-fit."""
+import dataclasses
 import json
 
 import numpy as np
@@ -230,6 +231,14 @@ def test_models_and_databases_keep_their_landmark_sets(tmp_path, ibug_model):
     assert db.landmark_set.names == LANDMARK_NAMES + IBUG68  # the scans' 13, then the template's iBUG points
     save_npz(db, tmp_path / "db.npz")
     assert load_npz(tmp_path / "db.npz").landmarks.names == IBUG68
+    # the scans' landmarks as a named set of vertices
+    eyes = LandmarkSet.from_vertices([5, 9, 40], ["eye a", "eye b", "chin"])
+    named = dataclasses.replace(db, landmark_indices=eyes, landmarks=None, scans={})
+    assert named.landmark_set.names == ("eye a", "eye b", "chin") and named.landmark_indices.tolist() == [5, 9, 40]
+    save_npz(named, tmp_path / "named.npz")
+    assert load_npz(tmp_path / "named.npz").landmark_set.names == ("eye a", "eye b", "chin")
+    with pytest.raises(DataError, match="the scans' landmarks must be template vertices"):
+        dataclasses.replace(db, landmark_indices=src.ibug, scans={})
 
 
 def test_rmm_fit_takes_ibug_landmarks_holds_some_out_and_stops_on_mirrored_ones(tmp_path, ibug_model, capsys):
@@ -249,11 +258,20 @@ def test_rmm_fit_takes_ibug_landmarks_holds_some_out_and_stops_on_mirrored_ones(
         out = json.loads((tmp_path / "fit" / "fit.json").read_text())
         assert set(out["held_out_errors_mm"]) == {"ibug31", "ibug52"} and out["normal_agreement"] > 0.9
         assert "held-out landmarks: mean error" in capsys.readouterr().out
-        for extra, message in (((), "the landmarks look mirrored"),
-                               (("--transform", str(tmp_path / "absent.json")), "absent.json: transform file does not")):
+        T = fit_scan(model, scan, "ibug68").transform(0)
+        flip = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))
+        c = T.apply(X[3, 2].mean(0)[None])[0]
+        turned = {"scale": 1.0, "rotation": (T.R @ flip).tolist(), "translation": (c - T.R @ flip @ X[3, 2].mean(0)).tolist()}
+        (tmp_path / "turned.json").write_text(json.dumps(turned))
+        lmk = ("--landmark-set", "ibug68", "--landmarks")
+        for extra, message in (((*lmk, tmp_path / "swapped.npy"), "the landmarks look mirrored"),
+                               ((*lmk, tmp_path / "lmk.npy", "--transform", tmp_path / "absent.json"),
+                                "absent.json: transform file does not"),
+                               ((*lmk, tmp_path / "lmk.npy", "--transform", tmp_path / "turned.json"),
+                                "the given transform puts the model's landmarks"),
+                               (("--transform", tmp_path / "turned.json"), "the fit failed: only")):
             with pytest.raises(SystemExit) as exit_info:
-                main([str(tmp_path / "model.npz"), str(tmp_path / "scan.off"), "--landmark-set", "ibug68",
-                      "--landmarks", str(tmp_path / "swapped.npy"), *extra, "--out", str(tmp_path / "bad")])
+                main([str(a) for a in (tmp_path / "model.npz", tmp_path / "scan.off", *extra, "--out", tmp_path / "bad")])
             err = capsys.readouterr().err
             assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
             assert not (tmp_path / "bad").exists()

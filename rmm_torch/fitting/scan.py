@@ -90,7 +90,7 @@ TRANSFORM_SLACK_MM = 10.0
 
 
 def _vertex_rows(lset):
-    """(vertex ids [3l], barycentric [l, 3]) of a landmark set's points, or the ids alone for vertices."""
+    """(vertex ids [3l], barycentric [l, 3]) of a landmark set's points: each point's triangle."""
     return lset.triangles.reshape(-1), lset.barycentric
 
 
@@ -409,15 +409,20 @@ class _ScanFit:
                        if scan.faces is not None and len(scan.faces) else None)
         self.device, self.dtype = model.core.device, model.core.dtype
         self.damping = torch.full((1,), 1e-4, dtype=self.dtype, device=self.device)
-        self.landmark_loo = None
+        self.landmark_loo = self.fixed_weights = None
         mean = model.mean.detach().to("cpu", torch.float64)
         self.outward_sign = 1.0 if float(((mean - mean.mean(0)) * _mesh_normals(mean, self.faces)).sum()) >= 0 else -1.0
 
     def landmark_weights(self, params):
-        """[l] Cauchy weights of the landmarks: a wrong landmark counts little."""
+        """[l] the landmarks' weights: Cauchy weights of the current residuals (a wrong landmark
+        counts little), or all 1 in a fit from scratch with fewer than ``NOISE_MIN_LANDMARKS``:
+        too few to tell a wrong landmark, and the surface's thousands of pairs would discount
+        the right ones (docs/fitting.md, "Noise")."""
         landmarks = self.terms.landmarks
         if landmarks is None:
             return None
+        if self.fixed_weights is not None:
+            return self.fixed_weights
         res = (landmarks[0].positions(self.terms.posed(*params)[0]) - landmarks[1]).norm(dim=1)
         return 1.0 / (1.0 + (res / (LM_CAUCHY * self.terms.landmark_sigma)) ** 2)
 
@@ -441,7 +446,11 @@ class _ScanFit:
         re-estimating from the reweighted fit feeds back (a looser fit, larger residuals)."""
         for _ in range(3):
             params = self.step(params, None)
-        if not estimate_sigma or len(self.terms.landmarks[0]) < NOISE_MIN_LANDMARKS:
+        count = len(self.terms.landmarks[0])
+        if count < NOISE_MIN_LANDMARKS:  # too few to tell a wrong landmark: all count
+            self.fixed_weights = torch.ones(count, dtype=self.dtype, device=self.device)
+            return params
+        if not estimate_sigma:
             return params
         self.terms.landmark_sigma, self.landmark_loo = self._landmark_noise(params)
         for _ in range(3):
@@ -453,10 +462,9 @@ class _ScanFit:
         points, lpos = self.terms.landmarks
         r = points.positions(self.terms.posed(*params)[0]) - lpos
         ph = _prior_terms(params[0], params[1], self.terms.prior, self.terms.prior_weight, self.terms.pose)[0][0]
-        w = self.landmark_weights(params)
-        # the Cauchy weights scale the rows, as in the fit: sqrt(c_l) per landmark
-        Jw = J[0].reshape(len(points), 3, -1) * w.sqrt()[:, None, None]
-        return leave_one_out_noise(Jw, r * w.sqrt()[:, None], self.terms.landmark_sigma, ph)
+        w = self.landmark_weights(params).sqrt()  # the Cauchy weights scale the rows, as in the fit
+        return leave_one_out_noise(J[0].reshape(len(points), 3, -1) * w[:, None, None], r * w[:, None],
+                                   self.terms.landmark_sigma, ph)
 
     def set_anchor(self, params):
         """Anchor each vertex along the surface at the landmark-only fit's posed position, as

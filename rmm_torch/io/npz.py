@@ -26,6 +26,8 @@ def save_npz(db: FaceDatabase, path) -> None:
             arrays[attr] = getattr(db, attr).numpy()
     if db.landmarks is not None:
         arrays.update(db.landmarks.to_arrays())
+    if db.landmark_names is not None:
+        arrays["landmark_index_names"] = np.array(db.landmark_names)
     for (i, e), s in db.scans.items():
         arrays[f"scan_{i}_{e}_vertices"] = s.vertices.numpy()
         if s.faces is not None:
@@ -53,4 +55,6 @@ def load_npz(path) -> FaceDatabase:
     names = arr["names"].tolist() if "names" in arr else None
     return FaceDatabase(arr["shapes"], arr["registered"], arr["faces"], scans, arr.get("landmark_indices"),
                         arr.get("texcoords"), names, source=str(path), outer_boundary=arr.get("outer_boundary"),
-                        inner_boundary=arr.get("inner_boundary"), landmarks=LandmarkSet.from_arrays(arr))
+                        inner_boundary=arr.get("inner_boundary"), landmarks=LandmarkSet.from_arrays(arr),
+                        landmark_names=(tuple(str(n) for n in arr["landmark_index_names"].tolist())
+                                        if "landmark_index_names" in arr else None))
