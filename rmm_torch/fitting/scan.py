@@ -53,8 +53,8 @@ from ..model import MultilinearModel
 from ..scans.alignment import PreparedScan
 from .common import Fit, _check_prior, _jacobian, _lm_solve, _normal_equations, _prior, _prior_terms, _step
 from .registered import fit_registered
-from .scan_landmarks import (MIRROR_RATIO, leave_one_out_noise, mirror_check, mirror_error, mirrored, resolve_set,
-                             split_landmarks)
+from .scan_landmarks import (MIRROR_RATIO, ScanLandmarks, leave_one_out_noise, mirror_check, mirror_error, mirrored,
+                             resolve_set, split_landmarks)
 
 # The coefficient prior's weight of a fit from the mean face (the training coefficients' spread):
 # strong, since a new face's scan alone lets the coefficients wander where it has holes (docs/fitting.md);
@@ -87,11 +87,6 @@ LANDMARK_FAIL_MM = 15.0
 #: plus the slack (mm), before it is refused: a turned-round face puts them 40-70 mm off
 TRANSFORM_AGREEMENT = 3.0
 TRANSFORM_SLACK_MM = 10.0
-
-
-def _vertex_rows(lset):
-    """(vertex ids [3l], barycentric [l, 3]) of a landmark set's points: each point's triangle."""
-    return lset.triangles.reshape(-1), lset.barycentric
 
 
 class _ScanTerms:
@@ -146,7 +141,7 @@ class _ScanTerms:
         anchor = self.anchor is not None and pairs is not None
         ids = [pairs[0]] if pairs is not None else []
         if self.landmarks is not None:
-            ids.append(_vertex_rows(self.landmarks[0])[0].to(y.device))
+            ids.append(self.landmarks[0].triangles.reshape(-1).to(y.device))  # each point's triangle
         if anchor:
             ids.append(torch.arange(y.shape[1], device=y.device))
         J = _jacobian(self.model, w_id, w_exp, s, R, y, centre, self.pose, torch.cat(ids))[0]  # [k, 3, P]
@@ -324,8 +319,7 @@ def _check_scan_options(prior_weight, noise, iterations, rho, landmark_sigma, ou
 
 def _landmark_only_rms(model, prior, prior_weight, pose, points, positions, scale, name) -> float:
     """RMS (mm) of the landmark-only fit of the model to ``positions`` [l, 3] of ``points``."""
-    lms = split_landmarks(points, Scan(positions[:1].cpu(), None, positions.cpu(), name), (), positions.device,
-                          positions.dtype)
+    lms = ScanLandmarks(points, positions, None, None)
     w_id, w_exp = prior[0][None].clone(), prior[2][None].clone()
     T = _landmark_alignment(model, None, points, lms, w_id, w_exp, scale, name)
     dtype, device = positions.dtype, positions.device
@@ -409,7 +403,7 @@ class _ScanFit:
                        if scan.faces is not None and len(scan.faces) else None)
         self.device, self.dtype = model.core.device, model.core.dtype
         self.damping = torch.full((1,), 1e-4, dtype=self.dtype, device=self.device)
-        self.landmark_loo = self.fixed_weights = None
+        self.fixed_weights = None
         mean = model.mean.detach().to("cpu", torch.float64)
         self.outward_sign = 1.0 if float(((mean - mean.mean(0)) * _mesh_normals(mean, self.faces)).sum()) >= 0 else -1.0
 
@@ -452,7 +446,7 @@ class _ScanFit:
             return params
         if not estimate_sigma:
             return params
-        self.terms.landmark_sigma, self.landmark_loo = self._landmark_noise(params)
+        self.terms.landmark_sigma, _ = self._landmark_noise(params)
         for _ in range(3):
             params = self.step(params, None)
         return params
@@ -475,11 +469,7 @@ class _ScanFit:
         y = terms.posed(*params)[0]
         x = self.model(params[0], params[1])[0].detach().to("cpu", torch.float64)
         m = (_mesh_normals(x, self.faces) @ params[3][0].detach().to("cpu", torch.float64).T)
-        helper = torch.zeros_like(m)
-        helper[torch.arange(len(m)), m.abs().argmin(1)] = 1.0
-        t1 = torch.linalg.cross(m, helper)
-        t1 = t1 / t1.norm(dim=1, keepdim=True)
-        tangents = torch.stack([t1, torch.linalg.cross(m, t1)], 1).to(self.device, self.dtype)  # [n, 2, 3]
+        tangents = _frames(m)[:, 1:].to(self.device, self.dtype)  # [n, 2, 3]
         J_lm, _ = terms.rows(params, None)
         _, w = terms.residuals(params, None, self.landmark_weights(params))
         ph = _prior_terms(params[0], params[1], terms.prior, terms.prior_weight, terms.pose)[0][0]
@@ -550,14 +540,19 @@ def _mesh_normals(x: torch.Tensor, faces: np.ndarray) -> torch.Tensor:
     return out / out.norm(dim=1, keepdim=True).clamp_min(1e-300)
 
 
-def _pair_terms(state, sigma: float, tangential_weight: float, device, dtype):
-    """(keep [k], q [k, 3], frame [k, 3, 3] rows normal, tangent, tangent; weights [k, 3])."""
-    m = state["m"]
+def _frames(m: torch.Tensor) -> torch.Tensor:
+    """[k, 3, 3] orthonormal frames, rows: the unit normal m [k, 3], then two tangents."""
     helper = torch.zeros_like(m)
     helper[torch.arange(len(m)), m.abs().argmin(1)] = 1.0
     t1 = torch.linalg.cross(m, helper)
     t1 = t1 / t1.norm(dim=1, keepdim=True)
-    frame = torch.stack([m, t1, torch.linalg.cross(m, t1)], 1)
+    return torch.stack([m, t1, torch.linalg.cross(m, t1)], 1)
+
+
+def _pair_terms(state, sigma: float, tangential_weight: float, device, dtype):
+    """(keep [k], q [k, 3], frame [k, 3, 3] rows normal, tangent, tangent; weights [k, 3])."""
+    m = state["m"]
+    frame = _frames(m)
     weights = torch.tensor([1.0, tangential_weight, tangential_weight], dtype=torch.float64).expand(len(m), 3) / sigma ** 2
     return (state["keep"].to(device), state["q"].to(device, dtype), frame.to(device, dtype), weights.to(device, dtype))
 

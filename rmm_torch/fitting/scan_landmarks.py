@@ -37,8 +37,8 @@ class ScanLandmarks:
     """The landmarks a scan fit uses and holds out.
 
     points: the template points of the used landmarks that the scan has ([l] of a LandmarkSet);
-    positions [l, 3]: their scan positions; names: theirs; held_points / held_positions /
-    held_names: the same for the held-out ones (None when none).
+    positions [l, 3]: their scan positions; held_points / held_positions: the same for the
+    held-out ones (None when none).
     """
 
     points: LandmarkSet
