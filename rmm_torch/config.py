@@ -19,6 +19,7 @@ import torch
 
 from .completion.estimate import ESTIMATORS
 from .completion.settings import EstimateSettings
+from .audit.settings import AuditSettings
 from .correspondence.settings import CorrespondenceSettings
 from .energies.compactness import DELTA
 from .relabel.settings import RelabelSettings
@@ -92,6 +93,7 @@ class RMMConfig:
     scans: ScanSettings = group(ScanSettings, "how corrupt slots use their scans")
     shape_wise: ShapeWiseSettings = group(ShapeWiseSettings, "the shape-wise pass")
     correspondence: CorrespondenceSettings = group(CorrespondenceSettings, "vertex correspondence")
+    audit: AuditSettings = group(AuditSettings, "the audit of the registered shapes")
     runtime: RuntimeSettings = group(RuntimeSettings, "threads, checkpoint, progress")
 
     def __post_init__(self):
@@ -114,7 +116,7 @@ class RMMConfig:
         preset: ``rmm-train trainer=paper`` is this config."""
         base = cls(completion="rmm", shape_wise={"refine_missing": True, "energy_scale": "none"},
                    scans={"fit": False, "surface": False, "frame": "scan", "scale": True},
-                   correspondence={"criterion": "paper"})
+                   correspondence={"criterion": "paper"}, audit={"suspects": "off"})
         changes = {key: merge(getattr(base, key), value, key) if isinstance(value, dict) else value
                    for key, value in overrides.items()}
         return dataclasses.replace(base, **changes)

@@ -80,6 +80,8 @@ def summary(result: RMMResult, db: FaceDatabase, metrics: Optional[dict] = None)
                      .format(**metrics["correspondence_error_mm"]))
     if result.relabelling:
         lines += _relabelling_lines(result, db, metrics)
+    if result.audit is not None:
+        lines += _audit_lines(result.audit)
     if result.stage_seconds:
         lines.append("  stages: " + ", ".join(f"{name} {s:.1f} s" for name, s in result.stage_seconds.items()))
     return lines
@@ -98,4 +100,21 @@ def _relabelling_lines(result: RMMResult, db: FaceDatabase, metrics: dict) -> Li
         lines.append("  against the truth: {restored} of {permuted} permuted identities restored, "
                      "{correct_changed} of {correct} correctly labelled ones changed"
                      .format(**metrics["relabelling_outcome"]))
+    return lines
+
+
+#: the run summary names at most this many suspects (metrics.json lists them all)
+SUMMARY_SUSPECTS = 5
+
+
+def _audit_lines(audit) -> List[str]:
+    if audit.skipped:
+        return [f"  audit: {audit.skipped}"]
+    drifted = sum(1 for v in audit.verdicts.values() if v == "drifted")
+    suspects = audit.suspects
+    what = {"report": "reported", "missing": "completed as missing", "corrupt": "fitted as scans"}[audit.action]
+    lines = [f"  audit of {len(audit.verdicts)} registered shapes: {len(suspects)} suspect ({what}), {drifted} drifted"]
+    lines += [f"  suspect registration: {audit.describe(s)}" for s in suspects[:SUMMARY_SUSPECTS]]
+    if len(suspects) > SUMMARY_SUSPECTS:
+        lines.append(f"  ... and {len(suspects) - SUMMARY_SUSPECTS} more (metrics.json, stage 'audit')")
     return lines

@@ -14,6 +14,7 @@ from typing import Dict, List, Optional, Protocol, Tuple
 
 import torch
 
+from .audit.audit import withdraw
 from .completion.estimate import Estimate
 from .data_tensor import DataTensor
 from .database import FaceDatabase, Slot, key_slot, slot_key
@@ -42,6 +43,7 @@ class FitState:
         relabelling judges them by;
     labels_changed: whether relabelling changed a label;
     corrected: {input slot: [n, 3]} the registered shapes the correspondence stage moved;
+    withdrawn: {input slot: "missing" | "corrupt"} the registered shapes the audit withdrew;
     reports: (stage name, report) in the order the stages ran;
     seconds: {stage name: seconds it ran} (a resumed fit: the time since the resume).
     """
@@ -54,6 +56,7 @@ class FitState:
     evidence: Dict[Slot, torch.Tensor] = field(default_factory=dict)
     labels_changed: bool = False
     corrected: Dict[Slot, torch.Tensor] = field(default_factory=dict)
+    withdrawn: Dict[Slot, str] = field(default_factory=dict)
     reports: List[Tuple[str, Report]] = field(default_factory=list)
     seconds: Dict[str, float] = field(default_factory=dict)
 
@@ -80,6 +83,7 @@ class FitState:
                 "scans": None if self.scans is None else self.scans.state_dict(),
                 "evidence": {slot_key(s): v for s, v in self.evidence.items()},
                 "corrected": {slot_key(s): v for s, v in self.corrected.items()},
+                "withdrawn": {slot_key(s): v for s, v in self.withdrawn.items()},
                 "reports": list(self.reports)}
 
     @classmethod
@@ -91,10 +95,14 @@ class FitState:
             for slot, shape in corrected.items():
                 shapes[slot] = shape.to(shapes.dtype)
             db = dataclasses.replace(db, shapes=shapes)
+        withdrawn = {key_slot(k): v for k, v in state.get("withdrawn", {}).items()}
+        if withdrawn:
+            db = withdraw(db, withdrawn)
         permutation = state["permutation"]
         if not torch.equal(permutation, torch.arange(db.num_expressions).expand_as(permutation)):
             db = db.relabelled(permutation)
         out = cls(db, permutation, state["estimate"], labels_changed=state["labels_changed"], corrected=corrected,
+                  withdrawn=withdrawn,
                   evidence={key_slot(k): v for k, v in state["evidence"].items()}, reports=list(state["reports"]))
         if state["values"] is not None:
             out.data = DataTensor(state["values"], db.registered, db.corrupt, copy=False)

@@ -8,8 +8,11 @@
 3. with ``relabel``: **relabel_evidence**, the corrupt slots fitted to their scans in the input
    labelling (their labels' evidence); **relabel**, passes until the labels settle; **estimate_again**,
    the estimator chosen again in the new labels (or by the configured score on the same folds);
-4. **scans** of the corrupt slots (with ``use_scans``): alignment, ICP and the scan fit;
-5. **shape_wise**, the paper's Algorithm 1 over the slots that take it, ``outer_iterations`` times;
+4. **audit** of the registered shapes (unless ``audit.suspects=off``): each judged by the others, ``ok``,
+   ``drifted`` or ``suspect``; with ``audit.suspects`` missing or corrupt the suspects are withdrawn and the
+   unknown slots estimated again (after relabelling: a mislabelled shape is not a failed registration);
+5. **scans** of the corrupt slots (with ``use_scans``): alignment, ICP and the scan fit;
+6. **shape_wise**, the paper's Algorithm 1 over the slots that take it, ``outer_iterations`` times;
    with ``vertex_correspondence`` and ``correspondence.criterion="paper"`` the registered slots join it;
 
 then the model: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
@@ -25,6 +28,8 @@ from typing import Dict, List, Optional, Tuple
 import torch
 
 from . import checkpoint, progress
+from .audit.audit import AuditReport
+from .audit.stage import AuditStage
 from .completion.stage import EstimateStage
 from .completion.validation import ValidationReport
 from .config import RMMConfig, RuntimeSettings, auto_threads
@@ -60,6 +65,8 @@ class RMMResult:
         ``landmark_residuals_mm``); scan_fit_choice: the self-validation that chose the scan fit
         (``scans.fit_method: auto``).
     relabelling: one report per relabelling pass; correspondence: what the correspondence stage did.
+    audit: the registered-shape audit (``audit.verdicts``, ``audit.scores`` and the suspects' findings,
+        keyed by input slot), None when it was off.
     stages: (name, report) of every stage that ran, in order (each report's ``as_dict()`` is in metrics.json),
     and stage_seconds {name: seconds}.
     """
@@ -76,6 +83,7 @@ class RMMResult:
     scan_fit_choice: Optional[dict] = None
     relabelling: List[PassReport] = field(default_factory=list)
     correspondence: Optional[CorrespondenceReport] = None
+    audit: Optional[AuditReport] = None
     stages: List[Tuple[str, Report]] = field(default_factory=list)
     stage_seconds: Dict[str, float] = field(default_factory=dict)
 
@@ -87,7 +95,7 @@ class RMMResult:
                    validation=state.estimate.report, history=shape_wise.history if shape_wise else [],
                    transforms=dict(scans.transforms), data_energy=dict(scans.data_energy), scan_fits=dict(scans.fits),
                    scan_fit_choice=scans.choice, relabelling=relabel.passes if relabel else [],
-                   correspondence=state.report("correspondence"), stages=list(state.reports),
+                   correspondence=state.report("correspondence"), audit=state.report("audit"), stages=list(state.reports),
                    stage_seconds=dict(state.seconds))
 
     def in_input_order(self) -> torch.Tensor:
@@ -111,6 +119,8 @@ def build_stages(cfg: RMMConfig, logger: RunLogger) -> List[Stage]:
         stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed, for_relabelling=True),
                    RelabelStage(cfg.relabelling, cfg.outer_iterations, cfg.seed, cfg.delta, logger),
                    EstimateStage(cfg.completion, cfg.estimate, cfg.seed, again=True)]
+    if cfg.audit.suspects != "off":
+        stages.append(AuditStage(cfg.audit, cfg.completion, cfg.estimate, cfg.correspondence.threshold, cfg.seed))
     paper_correspondence = cfg.vertex_correspondence and cfg.correspondence.criterion == "paper"
     stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed),
                ShapeWiseStage(cfg.shape_wise, cfg.scans, cfg.outer_iterations, cfg.refines_missing, cfg.seed, cfg.delta,

@@ -147,13 +147,13 @@ def prediction_bound(source, d2: int, d3: int, drifted: float, drift_mm: float, 
     prediction (from all others / from the undrifted only) and blended at best."""
     from rmm_torch.completion import SelfValidator
     from rmm_torch.geometry import vertex_normals
-    from rmm_torch.correspondence import predict_slot
+    from rmm_torch.completion import predict_slot
     from rmm_torch.completion.stage import EstimateSettings
 
     syn = drifted_database(source, d2, d3, drifted, drift_mm, variant, seed)
     db = syn.database
     est = EstimateSettings()  # the validator as the stage builds it
-    validator = SelfValidator(db, est.validation_folds, est.validation_fraction, seed, est.validation_margin, score="rms")
+    validator = SelfValidator(db, est.validation_folds, est.validation_fraction, seed, score="rms")
     estimator = validator.choose().chosen
     drifted_slots = [tuple(x) for x in syn.drifted.nonzero().tolist()]
     rows = []

@@ -52,7 +52,7 @@ import torch
 
 from rmm_torch import FaceDatabase
 from rmm_torch.completion import SelfValidator, complete, validation_identities
-from rmm_torch.completion.validation import VALIDATION_MAX_SHAPES
+from rmm_torch.completion.validation import MARGIN, VALIDATION_MAX_SHAPES
 from rmm_torch.model import MultilinearModel
 from rmm_torch.completion.stage import EstimateSettings
 from rmm_torch.synthetic import removable_mask, builtin_face_model, draw_tensor
@@ -121,7 +121,7 @@ def run_one(args) -> dict:
         settings = EstimateSettings()
         identities = validation_identities(db.registered, VALIDATION_MAX_SHAPES, 0)
         validator = SelfValidator(db, settings.validation_folds, settings.validation_fraction, 0,
-                                  settings.validation_margin, identities, settings.validation_score)
+                                  MARGIN, identities, settings.validation_score)
         report = validator.choose()
         del validator
         stage("self-validation")

@@ -337,7 +337,7 @@ def test_predictions_without_the_suspects_are_not_pulled_by_their_drift():
     other drifted shape hidden, a drifted shape's prediction is the truth (the data are exactly
     low-rank), so both come back closer than when each is registered to a prediction the other pulls."""
     from rmm_torch.completion import Estimator, SelfValidator
-    from rmm_torch.correspondence import predict_slot
+    from rmm_torch.completion import predict_slot
     from rmm_torch.synthetic import simulate_drift
 
     db, truth = _low_rank_drifted(4.0)

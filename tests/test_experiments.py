@@ -33,7 +33,10 @@ def test_experiment_composes_and_runs(name, tmp_path):
     order = [st["stage"] for st in saved["stages"]]  # every stage that ran, in order, with its report
     stages = {st["stage"]: st for st in saved["stages"]}
     assert order == (["correspondence"] if cfg.trainer.vertex_correspondence else []) + ["estimate"] + (
-        ["relabel_evidence", "relabel", "estimate_again"] if cfg.trainer.relabel else []) + ["scans", "shape_wise"]
+        ["relabel_evidence", "relabel", "estimate_again"] if cfg.trainer.relabel else []) + (
+        ["audit"] if cfg.trainer.audit.suspects != "off" else []) + ["scans", "shape_wise"]
+    if "audit" in stages:  # every registered slot has a verdict (or the audit says why not)
+        assert stages["audit"]["skipped"] or sum(stages["audit"]["counts"].values()) == len(stages["audit"]["scores_mm"])
     if cfg.trainer.relabel:
         assert "permutation" in saved and stages["relabel"]["permutation"] == saved["permutation"]
         names = {f"Id_{i + 1}_Exp*" for i in range(8)}

@@ -11,10 +11,10 @@ among them and estimates their error, and the stage that makes the initial estim
 from .baselines import additive, additive_design, additive_weights, avs, avs_weights, halrtc, two_way, two_way_weights
 from .estimators import Estimator, apply_weights, complete, registered_gram, registered_rows
 from .interaction import gram_factor, interaction_unknown_weights, interaction_weights
-from .validation import (VALIDATION_SCORES, SelfValidator, ValidationReport, rank_grid, validation_folds,
-                         validation_identities)
+from .validation import (VALIDATION_SCORES, SelfValidator, ValidationReport, predict_slot, rank_grid,
+                         validation_folds, validation_identities)
 
 __all__ = ["additive", "additive_design", "additive_weights", "avs", "avs_weights", "halrtc", "two_way",
            "two_way_weights", "Estimator", "apply_weights", "complete", "registered_gram", "registered_rows",
            "gram_factor", "interaction_unknown_weights", "interaction_weights", "VALIDATION_SCORES", "SelfValidator",
-           "ValidationReport", "rank_grid", "validation_folds", "validation_identities"]
+           "ValidationReport", "predict_slot", "rank_grid", "validation_folds", "validation_identities"]

@@ -18,7 +18,7 @@ from ..database import FaceDatabase
 from . import baselines
 from .estimators import Estimator, complete
 from .settings import EstimateSettings
-from .validation import VALIDATION_MAX_SHAPES, SelfValidator, ValidationReport, validation_identities
+from .validation import MARGIN, VALIDATION_MAX_SHAPES, SelfValidator, ValidationReport, validation_identities
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ class Estimate:
 def _validator(db: FaceDatabase, settings: EstimateSettings, seed: int) -> SelfValidator:
     identities = validation_identities(db.registered, VALIDATION_MAX_SHAPES, seed)
     return SelfValidator(db, settings.validation_folds, settings.validation_fraction, seed,
-                         settings.validation_margin, identities, settings.validation_score)
+                         MARGIN, identities, settings.validation_score)
 
 
 Estimator_ = Callable[[FaceDatabase, EstimateSettings, int], Tuple[Estimate, torch.Tensor]]

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from typing import List, Optional
 
 from ..settings import setting
-from .validation import FOLDS, FRACTION, MARGIN, VALIDATION_SCORES
+from .validation import FOLDS, FRACTION, VALIDATION_SCORES
 
 
 @dataclass
@@ -15,7 +15,5 @@ class EstimateSettings:
     ranks: Optional[List[int]] = setting(None, "(r2, r3) interaction ranks for completion=interaction")
     validation_folds: int = setting(FOLDS, "self-validation folds", ge=1)
     validation_fraction: float = setting(FRACTION, "share of the slots each fold hides", gt=0.0, lt=1.0)
-    validation_margin: float = setting(MARGIN, "an interaction must beat the additive fit's validated error by "
-                                             "this share to be chosen", ge=0.0, lt=1.0)
     validation_score: str = setting(VALIDATION_SCORES[0], "what ranks the estimators: typical (the best-predicted 3/4 of "
                                                 "hidden shapes) or rms (all of them)", choices=VALIDATION_SCORES)

@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import torch
 
 from .. import progress
-from ..database import FaceDatabase
+from ..database import FaceDatabase, Slot
 from ..streaming import centred_gram, column_blocks
 from .estimators import Estimator, apply_weights
 
@@ -318,3 +318,14 @@ class SelfValidator:
         # The interaction must clear a margin over the additive fit: with few folds the validated
         # errors are noisy, and the simpler model is the safer choice on a near tie.
         return Estimator("interaction", (grid2[a], grid3[b])) if err < (1 - self.margin) * best_err else best
+
+
+def predict_slot(validator: "SelfValidator", estimator, slot: Slot, suspects: Tuple[Slot, ...] = ()
+                 ) -> torch.Tensor:
+    """[n, 3] the slot predicted from the other registered shapes but the ``suspects``."""
+    hide = torch.zeros_like(validator.registered)
+    for s in suspects:
+        hide[s] = True
+    hide[slot] = True
+    row = int(hide[:slot[0]].sum() + hide[slot[0], :slot[1]].sum())  # the slot's row among the hidden
+    return (validator.predict_hidden(estimator, hide)[row] + validator.mean).view(-1, 3)

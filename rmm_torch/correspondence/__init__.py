@@ -14,12 +14,12 @@ The drift simulator is :func:`rmm_torch.synthetic.simulate_drift`.
 """
 from .paper import optimise_correspondence
 from .problem import CorrespondenceProblem, RegisteredShape
-from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface, predict_slot,
+from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface,
                          prediction_error, register_to_prediction, tangential_disagreement, unfaithful_vertices)
 from .settings import CorrespondenceSettings
 from .spline import LocalSpline, Reparametrisation, SplineBasis, ThinPlateSpline, mm_per_texture_unit
 
 __all__ = ["CorrespondenceProblem", "RegisteredShape", "optimise_correspondence", "blend_share", "expression_errors",
-           "interior_basis", "keep_on_the_surface", "predict_slot", "prediction_error", "register_to_prediction",
+           "interior_basis", "keep_on_the_surface", "prediction_error", "register_to_prediction",
            "tangential_disagreement", "unfaithful_vertices", "CorrespondenceSettings", "LocalSpline",
            "Reparametrisation", "SplineBasis", "ThinPlateSpline", "mm_per_texture_unit"]

@@ -18,7 +18,6 @@ import torch
 from scipy.sparse.linalg import eigsh
 from scipy.spatial import cKDTree
 
-from ..completion.validation import SelfValidator
 from ..database import Slot
 from ..errors import DataError
 from ..geometry import vertex_adjacency, vertex_normals
@@ -153,17 +152,6 @@ def register_to_prediction(state: RegisteredShape, problem: CorrespondenceProble
     state.z = z0 + basis @ c
     return {"distance_before": math.sqrt(before), "distance_after": math.sqrt(current), "accepted": accepted,
             "evaluations": evaluations[0]}
-
-
-def predict_slot(validator: SelfValidator, estimator, slot: Slot, suspects: Tuple[Slot, ...] = ()
-                 ) -> torch.Tensor:
-    """[n, 3] the slot predicted from the other registered shapes but the ``suspects``."""
-    hide = torch.zeros_like(validator.registered)
-    for s in suspects:
-        hide[s] = True
-    hide[slot] = True
-    row = int(hide[:slot[0]].sum() + hide[slot[0], :slot[1]].sum())  # the slot's row among the hidden
-    return (validator.predict_hidden(estimator, hide)[row] + validator.mean).view(-1, 3)
 
 
 #: median / lower quartile of the undrifted shapes' tangential disagreements, measured (seed 1):

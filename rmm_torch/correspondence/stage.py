@@ -39,11 +39,11 @@ from typing import Dict, List, Tuple
 import torch
 
 from ..completion.settings import EstimateSettings
-from ..completion.validation import SelfValidator
+from ..completion.validation import MARGIN, SelfValidator, predict_slot
 from ..database import FaceDatabase, Slot
 from ..pipeline import FitState
 from .problem import CorrespondenceProblem, RegisteredShape
-from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface, predict_slot,
+from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface,
                          prediction_error, register_to_prediction, tangential_disagreement, unfaithful_vertices)
 from .settings import CorrespondenceSettings
 from .spline import NEIGHBOURS
@@ -170,7 +170,7 @@ def _validator(db: FaceDatabase, estimate: EstimateSettings, seed: int) -> SelfV
     # ranked by the RMS error, not the typical one: every shape is compared with its prediction
     # here, and an estimator that predicts a few shapes badly would flag them as drifted
     return SelfValidator(db, estimate.validation_folds, estimate.validation_fraction, seed,
-                         estimate.validation_margin, score="rms")
+                         MARGIN, score="rms")
 
 
 class _Registration:
