@@ -8,7 +8,7 @@ turn (:func:`rmm_torch.synthetic.simulate_bad_registration`). A failed shape cou
 moves at least 10% of the vertices by 3 mm or more (:func:`rmm_torch.synthetic.registration_fault`).
 Reported: recall over the faults, false flags over the clean shapes, the kinds missed, the audit's
 seconds. ``--fits``: also the completion error (mean per-vertex, mm) of the truly missing shapes
-with ``audit.suspects=report`` against ``missing``. ``--example``: the audit's verdicts on the real
+with ``audit.suspects`` ``off``, ``report`` and ``missing``, each fit's seconds and the audit stage's. ``--example``: the audit's verdicts on the real
 example's registered shapes. Writes ``audit.json`` and ``audit.md`` into ``--out``.
 """
 from __future__ import annotations
@@ -45,8 +45,11 @@ def one(source, d2, d3, variant, seed, fits):
            "missed": sorted(syn.bad[s] for s in faults - suspects), "seconds": seconds}
     if fits:
         missing = ~db.registered
-        for action in ("report", "missing"):
+        for action in ("off", "report", "missing"):
+            started = time.perf_counter()
             res = RMMTrainer(RMMConfig(audit={"suspects": action}, runtime={"threads": 2})).fit(db)
+            row[f"fit_seconds_{action}"] = time.perf_counter() - started
+            row[f"audit_seconds_{action}"] = res.stage_seconds.get("audit", 0.0)
             err = (res.in_input_order() - syn.truth).norm(dim=-1).mean(-1)[missing]
             row[f"missing_error_{action}_mm"] = float(err.mean())
     return row
@@ -60,9 +63,13 @@ def main():
     ap.add_argument("--variants", default="plain,harder")
     ap.add_argument("--fits", action="store_true")
     ap.add_argument("--example", default=None)
+    ap.add_argument("--suspect-z", type=float, default=None, help="try another SUSPECT_Z (rmm_torch.audit.audit)")
     ap.add_argument("--out", default="bench_audit")
     args = ap.parse_args()
     torch.set_num_threads(2)
+    if args.suspect_z is not None:
+        import rmm_torch.audit.audit as audit_module
+        audit_module.SUSPECT_Z = args.suspect_z
     source = load_sfm(args.sfm) if args.sfm else builtin_face_model()
     rows = []
     for variant in args.variants.split(","):

@@ -15,15 +15,16 @@ from rmm_torch.synthetic import builtin_face_model, make_database, simulate_bad_
 
 @pytest.fixture(scope="module")
 def faulty():
-    """A built-in 12 x 6 database (performance noise) with one region of one shape pushed 8 mm in."""
+    """A built-in 12 x 6 database (performance noise) with one region of one shape pushed 9 mm along
+    its normals (the simulator's regional failure, seeded)."""
     source = builtin_face_model()
     syn = make_database(source, 12, 6, missing_rate=0.1, seed=3, performance_noise=0.25)
     db = syn.database
-    slot = (7, 3)
+    slot = (4, 2)
     assert bool(db.registered[slot])
     shapes = db.shapes.clone()
     shapes[slot] = torch.from_numpy(simulate_bad_registration(db.shapes[slot].numpy(), source.faces,
-                                                              np.random.default_rng(1), "regional"))
+                                                              np.random.default_rng(3), "regional"))
     return dataclasses.replace(db, shapes=shapes), syn.truth, slot
 
 
@@ -63,7 +64,7 @@ def test_audit_flags_the_failed_registration_and_few_clean_shapes(faulty):
     assert report.verdicts[slot] == "suspect" and report.suspects[0] == slot
     assert sum(v == "suspect" for v in report.verdicts.values()) <= 2
     assert set(report.verdicts) == {tuple(s) for s in db.registered.nonzero().tolist()}
-    assert "Id_8_Exp4" in report.describe(slot) and " mm, " in report.describe(slot)
+    assert "Id_5_Exp3" in report.describe(slot) and " mm, " in report.describe(slot)
 
 
 def test_too_small_a_database_is_skipped_with_a_reason(faulty):
@@ -95,3 +96,4 @@ def test_withdrawn_slots_survive_a_checkpoint(faulty):
     assert not bool(restored.database.registered[slot]) and slot in restored.database.scans
     assert torch.equal(restored.database.scans[slot].vertices, db.shapes[slot])
     assert not bool(withdraw(db, {slot: "missing"}).registered[slot])
+

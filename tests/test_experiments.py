@@ -36,7 +36,8 @@ def test_experiment_composes_and_runs(name, tmp_path):
         ["relabel_evidence", "relabel", "estimate_again"] if cfg.trainer.relabel else []) + (
         ["audit"] if cfg.trainer.audit.suspects != "off" else []) + ["scans", "shape_wise"]
     if "audit" in stages:  # every registered slot has a verdict (or the audit says why not)
-        assert stages["audit"]["skipped"] or sum(stages["audit"]["counts"].values()) == len(stages["audit"]["scores_mm"])
+        registered = int(saved["database"].split(" registered")[0].rsplit(" ", 1)[1])
+        assert stages["audit"]["skipped"] or sum(stages["audit"]["counts"].values()) == registered
     if cfg.trainer.relabel:
         assert "permutation" in saved and stages["relabel"]["permutation"] == saved["permutation"]
         names = {f"Id_{i + 1}_Exp*" for i in range(8)}

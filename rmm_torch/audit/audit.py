@@ -21,15 +21,16 @@ from typing import Dict, List, Optional, Tuple
 import torch
 
 from ..completion.estimators import Estimator
-from ..completion.validation import SelfValidator, predict_slot
+from ..completion.validation import SelfValidator
 from ..correspondence.prediction import expression_errors, prediction_error
 from ..database import FaceDatabase, Scan, Slot
 from ..geometry import vertex_normals
 from .regions import FaceRegions, face_regions
 from .scores import robust_z, span_residuals, usual_ratio
 
-#: a shape is suspect above this robust z-score of either test: with it, 0.8% of the clean shapes
-#: are flagged at Surrey 50 x 7 (plain) and 1.9% at 20 x 7, 1% on the harder variant (docs/audit.md)
+#: a shape is suspect above this robust z-score of either test: with it, at most 0.5% of the clean
+#: shapes are flagged on Surrey 12 x 6 - 50 x 7, plain and harder, and 93-95% of the plain variant's
+#: faults are found from 20 identities (docs/audit.md)
 SUSPECT_Z = 3.0
 #: rounds of the tests, each leaving out of the references the most suspect shape of every identity
 #: so far: a failed shape makes its identity's other shapes look odd too (their predictions lean on
@@ -42,6 +43,10 @@ ROUNDS = 3
 MAX_IDENTITY_RANK = 1
 #: a slot's prediction keeps at least this many registered shapes of its identity and of its expression
 MIN_KEPT = 2
+#: the predictions come from this many folds (at least d3), not one solve per shape: an estimator
+#: solve costs about as much for a fold as for one shape (Surrey 50 x 7, interaction(1, 6): 175 ms
+#: for one shape, 218 ms for 43), so 10 solves replace 315 (docs/audit.md)
+FOLDS = 10
 #: the audit needs at least this many registered shapes, 3 identities and 2 expressions
 MIN_SHAPES = 8
 VERDICTS = ("ok", "drifted", "suspect")
@@ -96,13 +101,13 @@ def _round(X: torch.Tensor, normals: torch.Tensor, slots: List[Slot], left_out: 
     reference = torch.tensor([s not in left_out for s in slots])
     expressions = torch.tensor([s[1] for s in slots])
     span = span_residuals(X, reference, normals)
-    predictions = torch.stack([predict_slot(validator, estimator, s, _hidden_for(s, left_out, slots))
-                               for s in slots])
+    predictions, judged = fold_predictions(validator, estimator, slots, left_out)
     residual = X - predictions
     predicted = residual.norm(dim=2)
     z_span = robust_z(usual_ratio(span, reference, expressions, num_expressions), reference)
-    z_pred = robust_z(usual_ratio(predicted, reference, expressions, num_expressions), reference)
-    return torch.stack([z_span, z_pred], 1), (span, predicted), residual
+    judged_reference = reference & judged
+    z_pred = robust_z(usual_ratio(predicted, judged_reference, expressions, num_expressions), judged_reference)
+    return torch.stack([z_span, torch.where(judged, z_pred, torch.zeros_like(z_pred))], 1), (span, predicted), residual
 
 
 def _finding(distances: torch.Tensor, test: int, z: float, regions: FaceRegions, usual_mm: float) -> dict:
@@ -122,26 +127,47 @@ def _audit_estimator(estimator: Optional[Estimator]) -> Estimator:
     return Estimator("interaction", (min(int(estimator.ranks[0]), MAX_IDENTITY_RANK),) + tuple(estimator.ranks[1:]))
 
 
-def _hidden_for(slot: Slot, left_out: set, slots: List[Slot]) -> Tuple[Slot, ...]:
-    """The left-out shapes hidden from ``slot``'s prediction: all but those of its own identity or
-    expression that would leave it fewer than :data:`MIN_KEPT` registered siblings there (its
-    prediction would then not be determined, and a poor prediction would condemn it too)."""
-    hidden = []
-    for axis in (0, 1):
-        line = [s for s in slots if s[axis] == slot[axis] and s != slot]
-        out = sorted(s for s in line if s in left_out)
-        hidden += out[:max(0, len(line) - MIN_KEPT)] if len(line) - len(out) < MIN_KEPT else out
-    return tuple(sorted(set(s for s in left_out if s[0] != slot[0] and s[1] != slot[1]) | set(hidden)))
+def fold_predictions(validator: SelfValidator, estimator: Estimator, slots: List[Slot], left_out: set
+                     ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """([N, n, 3] every slot predicted from the other registered shapes but the ``left_out`` ones,
+    bool [N] whether its prediction is determined). Fold f predicts the slots with (i + e) mod F = f,
+    F = max(:data:`FOLDS`, d3): no two shapes of one identity in a fold, a tenth of each expression.
+    A left-out shape stays in where hiding it would leave a line (identity or expression) fewer than
+    :data:`MIN_KEPT` registered shapes; a slot whose identity or expression keeps none is not
+    determined (a single-shape identity cannot be judged by the others)."""
+    registered = validator.registered
+    d3 = registered.shape[1]
+    folds = max(FOLDS, d3)
+    n = validator.n
+    out = torch.zeros(len(slots), n, 3, dtype=torch.float64)
+    judged = torch.ones(len(slots), dtype=torch.bool)
+    for f in range(folds):
+        members = [k for k, s in enumerate(slots) if (s[0] + s[1]) % folds == f]
+        if not members:
+            continue
+        hide = torch.zeros_like(registered)
+        for k in members:
+            hide[slots[k]] = True
+        for i, e in sorted(left_out):
+            if not hide[i, e] and int((registered[i] & ~hide[i]).sum()) > MIN_KEPT \
+                    and int((registered[:, e] & ~hide[:, e]).sum()) > MIN_KEPT:
+                hide[i, e] = True
+        row = {tuple(s): r for r, s in enumerate(hide.nonzero().tolist())}  # predict_hidden's row order
+        predicted = validator.predict_hidden(estimator, hide)
+        for k in members:
+            i, e = slots[k]
+            out[k] = (predicted[row[(i, e)]] + validator.mean).view(n, 3)
+            judged[k] = bool((registered[i] & ~hide[i]).any()) and bool((registered[:, e] & ~hide[:, e]).any())
+    return out, judged
 
 
 def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutation: torch.Tensor,
-                     drift_threshold: float, folds: int = 5, fraction: float = 0.05, seed: int = 0,
-                     regions: Optional[FaceRegions] = None) -> AuditReport:
+                     drift_threshold: float, regions: Optional[FaceRegions] = None) -> AuditReport:
     """The audit of ``db``'s registered shapes (module docstring), the predictions by ``estimator``
     (the additive fit when None); ``permutation`` [d2, d3] maps the database's labelling to the
     input's (slot (i, e) is input slot (i, permutation[i, e])). ``drift_threshold``: the
-    correspondence stage's ``threshold``. Cost: two Gram eigendecompositions O(N^2 d1 + N^3) and
-    2 N leave-one-out predictions."""
+    correspondence stage's ``threshold``. Cost per round (at most :data:`ROUNDS`): a Gram
+    eigendecomposition O(N^2 d1 + N^3) and :data:`FOLDS` estimator solves."""
     names = [[db.names[i][int(permutation[i, e])] for e in range(db.num_expressions)]
              for i in range(db.num_identities)]
     report = AuditReport(names=names)
@@ -151,7 +177,7 @@ def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutati
                           f"few to judge one by the others (at least {MIN_SHAPES}, 3 identities, 2 expressions)")
         return report
     estimator = _audit_estimator(estimator)
-    validator = SelfValidator(db, folds, fraction, seed)
+    validator = SelfValidator(db)  # its Gram matrix and predictions; the audit's folds are its own
     faces = db.faces.numpy()
     X = torch.stack([db.shapes[s].to(torch.float64) for s in slots])
     normals = torch.stack([torch.from_numpy(vertex_normals(x.numpy(), faces)) for x in X])
@@ -186,18 +212,15 @@ def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutati
     return report
 
 
-
-
 def withdraw(db: FaceDatabase, slots: Dict[Slot, str]) -> FaceDatabase:
     """``db`` with registered ``slots`` (in ``db``'s labelling) withdrawn: ``"missing"`` hides the
     shape; ``"corrupt"`` makes it its slot's scan (its own mesh, its landmarks at the template's
     landmark vertices), so the scan stage fits the slot to what of it agrees with the model."""
-    registered, shapes, scans = db.registered.clone(), db.shapes.clone(), dict(db.scans)
+    registered, scans = db.registered.clone(), dict(db.scans)
     for (i, e), action in slots.items():
         if action == "corrupt":
             landmarks = None if db.landmark_indices is None else db.shapes[i, e][db.landmark_indices]
             scans[(i, e)] = Scan(db.shapes[i, e].to(torch.float64), db.faces, landmarks,
                                  name=f"{db.names[i][e]} (its registration, as a scan)")
         registered[i, e] = False
-        shapes[i, e] = float("nan")
-    return replace(db, shapes=shapes, registered=registered, scans=scans)
+    return replace(db.with_registered(registered), scans=scans)

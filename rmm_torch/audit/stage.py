@@ -31,8 +31,7 @@ class AuditStage:
     def run(self, state: FitState) -> FitState:
         db = state.database
         estimator = state.estimate.estimator if state.estimate is not None else None
-        report = audit_registered(db, estimator, state.permutation, self.drift_threshold,
-                                  self.estimate.validation_folds, self.estimate.validation_fraction, self.seed)
+        report = audit_registered(db, estimator, state.permutation, self.drift_threshold)
         report.action = self.settings.suspects
         for slot in report.suspects:
             log.info("audit: suspect registration %s", report.describe(slot))
@@ -48,13 +47,16 @@ class AuditStage:
         position = torch.argsort(state.permutation, dim=1)  # input expression -> position in db
         registered = db.registered.clone()  # every identity and expression keeps a registered shape
         action = {}
+        if report.action == "corrupt" and db.landmark_indices is None:
+            log.warning("audit: suspects=corrupt needs the template's landmark vertices, which %s lacks; the suspects "
+                        "are completed as missing", db.source)
+            report.action = "missing"
         for i, e_in in report.suspects:
             e = int(position[i, e_in])
-            with_scan = report.action == "corrupt" and db.landmark_indices is not None
             if int(registered[i].sum()) <= 1 or int(registered[:, e].sum()) <= 1:
                 log.warning("audit: %s kept, the last registered shape of its identity or expression", db.names[i][e])
                 continue
-            action[(i, e)] = "corrupt" if with_scan else "missing"
+            action[(i, e)] = report.action
             registered[i, e] = False
         if not action:
             return
