@@ -148,9 +148,15 @@ def error_faces_figure(shapes: np.ndarray, errors: np.ndarray, faces: np.ndarray
     return path
 
 
+#: the audit figure shows at most this many suspects, the most suspect first
+AUDIT_THUMBNAILS = 6
+
+
 def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, faces=None, names=None,
-                corrupt=None) -> List[Path]:
-    """All per-run figures into ``out_dir``; arrays as numpy ([d2, d3, n, 3], bool [d2, d3], [F, 3])."""
+                corrupt=None, suspects=None) -> List[Path]:
+    """All per-run figures into ``out_dir``; arrays as numpy ([d2, d3, n, 3], bool [d2, d3], [F, 3]).
+    ``suspects``: (label, vertices [n, 3], distances [n] mm) of the audit's suspects, most suspect
+    first: ``audit.png``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = [model_quality_figure(metrics, out / "model_quality.png", metrics.get("database", ""))]
@@ -170,6 +176,12 @@ def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, f
         labels = [f"{names[i][e].rsplit('.', 1)[0] if names else (i, e)} ({k})" for (i, e), k in zip(slots, kinds)]
         written.append(error_faces_figure(shapes[slots[:, 0], slots[:, 1]], err, faces, labels,
                                           out / "error_faces.png"))
+    if suspects:
+        shown = suspects[:AUDIT_THUMBNAILS]
+        written.append(error_faces_figure(np.stack([v for _, v, _ in shown]), np.stack([d for _, _, d in shown]), faces,
+                                          [label for label, _, _ in shown], out / "audit.png",
+                                          title="suspect registrations, most suspect first, coloured by their distance "
+                                                "from what the other shapes say", label="distance (mm)"))
     return written
 
 

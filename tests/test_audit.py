@@ -97,3 +97,15 @@ def test_withdrawn_slots_survive_a_checkpoint(faulty):
     assert torch.equal(restored.database.scans[slot].vertices, db.shapes[slot])
     assert not bool(withdraw(db, {slot: "missing"}).registered[slot])
 
+
+def test_the_run_figures_show_the_suspects(faulty, tmp_path):
+    from rmm_torch.evaluate import evaluate, summary
+    from rmm_torch.report import run_figures
+    db, _, slot = faulty
+    result = RMMTrainer(RMMConfig(completion="additive", runtime={"threads": 1})).fit(db)
+    audit = result.audit
+    assert any(line.startswith("  suspect registration: Id_5_Exp3") for line in summary(result, db))
+    suspects = [(audit.describe(s), db.shapes[s].numpy(), audit.maps[s].numpy()) for s in audit.suspects]
+    written = run_figures(tmp_path, evaluate(result, db, samples=50), faces=db.faces.numpy(), suspects=suspects)
+    assert tmp_path / "audit.png" in written and (tmp_path / "audit.png").stat().st_size > 0
+    assert audit.maps[slot].shape == (db.num_vertices,) and float(audit.maps[slot].max()) > 3.0

@@ -139,9 +139,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             metrics = evaluate(result, db, truth, loaded.true_permutation, cfg.metrics.specificity_samples,
                                cfg.metrics.seed)
             metrics["data"] = OmegaConf.to_container(cfg.data, resolve=True)
+            audit = result.audit
+            suspects = None if audit is None else [(audit.describe(s).replace(", ", "\n", 1), db.shapes[s].numpy(),
+                                                    audit.maps[s].numpy()) for s in audit.suspects]
             figures = run_figures(staging / "report", metrics, result.in_input_order().numpy(),
                                   None if truth is None else truth.numpy(), (~db.registered).numpy(),
-                                  db.faces.numpy(), db.names, db.corrupt.numpy())
+                                  db.faces.numpy(), db.names, db.corrupt.numpy(), suspects)
             logger.metrics(metrics)
             log_meshes(logger, result, db, truth)
             log_figures(logger, figures)
