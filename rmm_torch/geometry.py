@@ -109,6 +109,28 @@ def vertex_normals(vertices: np.ndarray, faces: Optional[np.ndarray] = None, k: 
     return normals / np.maximum(length, 1e-300)[:, None]
 
 
+def batched_vertex_normals(shapes: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unit normals [N, n, 3] of N shapes [N, n, 3] on one template (``faces`` long [F, 3]): the face
+    weighting of :func:`vertex_normals`, all shapes at once (the audit's hundreds of shapes); a shape
+    with a vertex no face reaches goes through :func:`vertex_normals`' neighbour fallback."""
+    N, n, _ = shapes.shape
+    X = shapes.to(torch.float64).transpose(0, 1).contiguous()  # [n, N, 3]: a face's corners gather whole rows
+    P0, P1, P2 = (X[faces[:, c]] for c in range(3))
+    # every corner's (e1 x e2) is the face's cross product; only |e1|^2 |e2|^2 differs by corner
+    cross = torch.linalg.cross(P1 - P0, P2 - P0)
+    l01, l12, l20 = ((B - A).square().sum(-1) for A, B in ((P0, P1), (P1, P2), (P2, P0)))
+    F = faces.shape[0]
+    weights = torch.cat([cross / lengths.clamp_min(1e-300)[..., None]
+                         for lengths in (l01 * l20, l01 * l12, l12 * l20)]).reshape(3 * F, N * 3)
+    normals = torch.zeros(n, N * 3, dtype=torch.float64).index_add_(0, faces.T.reshape(-1), weights)
+    normals = normals.reshape(n, N, 3).transpose(0, 1)
+    length = normals.norm(dim=-1)
+    for k in (length <= 1e-12).any(1).nonzero().squeeze(1).tolist():
+        normals[k] = torch.from_numpy(vertex_normals(shapes[k].to(torch.float64).numpy(), faces.numpy()))
+        length[k] = 1.0
+    return normals / length.clamp_min(1e-300)[..., None]
+
+
 # ---------------------------------------------------------------------------------- topology
 def boundary_edges(faces) -> np.ndarray:
     """[m, 2] the mesh-boundary edges (used by exactly one triangle), vertex ids sorted per edge."""

@@ -109,3 +109,15 @@ def test_the_run_figures_show_the_suspects(faulty, tmp_path):
     written = run_figures(tmp_path, evaluate(result, db, samples=50), faces=db.faces.numpy(), suspects=suspects)
     assert tmp_path / "audit.png" in written and (tmp_path / "audit.png").stat().st_size > 0
     assert audit.maps[slot].shape == (db.num_vertices,) and float(audit.maps[slot].max()) > 3.0
+
+
+def test_batched_normals_equal_the_per_shape_normals():
+    from rmm_torch.geometry import batched_vertex_normals, vertex_normals
+    source = builtin_face_model()
+    gen = np.random.default_rng(0)
+    X = np.stack([source.mean + gen.normal(0, 2.0, source.mean.shape) for _ in range(3)])
+    faces = source.faces.copy()
+    faces = faces[(faces != 5).all(1)]  # vertex 5 in no face: the neighbour fallback
+    batched = batched_vertex_normals(torch.from_numpy(X), torch.from_numpy(faces).long())
+    for k in range(3):
+        assert np.allclose(batched[k].numpy(), vertex_normals(X[k], faces), atol=1e-10)
