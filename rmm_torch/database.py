@@ -355,3 +355,13 @@ def to_input_order(shapes: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
     """[d2, d3, ...] tensor in a labelling -> the input labelling: slot (i, perm[i, e]) = shapes[i, e]."""
     index = perm.reshape(perm.shape + (1,) * (shapes.dim() - 2)).expand_as(shapes)
     return torch.empty_like(shapes).scatter_(1, index, shapes)
+
+
+def input_names(db: FaceDatabase, perm: torch.Tensor) -> List[List[str]]:
+    """The slot names of ``db`` (in a labelling, its names travelling with its shapes) back in the
+    input labelling: ``out[i][perm[i, e]] = db.names[i][e]``."""
+    out = [list(row) for row in db.names]
+    for i, row in enumerate(db.names):
+        for e, name in enumerate(row):
+            out[i][int(perm[i, e])] = name
+    return out

@@ -8,7 +8,8 @@ from typing import List, Optional
 import torch
 
 from .database import FaceDatabase
-from .metrics import completion_errors, correspondence_errors, model_quality, relabelling_outcome
+from .metrics import (completion_errors, correspondence_errors, estimate_agreement, model_quality,
+                      relabelling_outcome)
 from .report import error_cdf
 from .trainer import RMMResult
 
@@ -51,6 +52,8 @@ def truth_errors(result: RMMResult, db: FaceDatabase, truth: torch.Tensor) -> di
     if unknown.any():
         out["completion_error_mm"] = completion_errors(estimate, truth, unknown)
         out["completion_error_cdf"] = error_cdf((estimate[unknown] - truth[unknown]).norm(dim=-1).numpy())
+    if result.estimated_errors:
+        out["error_estimates_vs_truth"] = estimate_agreement(result.estimated_errors, estimate, truth)
     return out
 
 
@@ -82,6 +85,8 @@ def summary(result: RMMResult, db: FaceDatabase, metrics: Optional[dict] = None)
         lines += _relabelling_lines(result, db, metrics)
     if result.audit is not None:
         lines += _audit_lines(result.audit)
+    if result.error_estimates is not None and result.estimated_errors:
+        lines += _estimate_lines(result.error_estimates, metrics)
     if result.stage_seconds:
         lines.append("  stages: " + ", ".join(f"{name} {s:.1f} s" for name, s in result.stage_seconds.items()))
     return lines
@@ -105,6 +110,20 @@ def _relabelling_lines(result: RMMResult, db: FaceDatabase, metrics: dict) -> Li
 
 #: the run summary names at most this many suspects (metrics.json lists them all)
 SUMMARY_SUSPECTS = 5
+#: and at most this many completed shapes by their estimated error, the largest first
+SUMMARY_ESTIMATES = 3
+
+
+def _estimate_lines(estimates, metrics: dict) -> List[str]:
+    values = sorted(estimates.estimates.items(), key=lambda kv: -kv[1])
+    median = sorted(v for _, v in values)[len(values) // 2]
+    worst = ", ".join(f"{estimates.names[s].rsplit('.', 1)[0]} {v:.2f} mm" for s, v in values[:SUMMARY_ESTIMATES])
+    lines = [f"  estimated errors of the {len(values)} completed shapes: median {median:.2f} mm; largest: {worst}"]
+    if "error_estimates_vs_truth" in metrics:
+        vs = metrics["error_estimates_vs_truth"]
+        lines.append(f"  estimates against the truth: Spearman {vs['spearman']:.2f}, median estimate / truth "
+                     f"{vs['median_ratio']:.2f}")
+    return lines
 
 
 def _audit_lines(audit) -> List[str]:

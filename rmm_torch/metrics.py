@@ -47,6 +47,26 @@ def completion_errors(estimate: torch.Tensor, truth: torch.Tensor, slots: torch.
             "count": int(slots.sum())}
 
 
+def spearman(a: Sequence[float], b: Sequence[float]) -> float:
+    """Spearman rank correlation of two equally long sequences (ties by order; nan below 3 values)."""
+    if len(a) < 3:
+        return float("nan")
+    ra, rb = (np.argsort(np.argsort(np.asarray(x, dtype=np.float64))) for x in (a, b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def estimate_agreement(estimates: Dict[Tuple[int, int], float], estimate: torch.Tensor, truth: torch.Tensor) -> dict:
+    """The per-shape error estimates ({slot: mm}) against the completed shapes' true errors (mean
+    per-vertex distance of ``estimate`` [d2, d3, n, 3] to ``truth``): ``spearman`` over the slots,
+    the ``median_ratio`` of estimate / truth, and per slot both."""
+    slots = sorted(estimates)
+    true = [float(vertex_distances(estimate[s], truth[s]).mean()) for s in slots]
+    est = [estimates[s] for s in slots]
+    ratio = [e / max(t, 1e-12) for e, t in zip(est, true)]
+    return {"spearman": spearman(est, true), "median_ratio": float(np.median(ratio)) if ratio else float("nan"),
+            "per_shape": [{"slot": list(s), "estimated_mm": e, "true_mm": t} for s, e, t in zip(slots, est, true)]}
+
+
 def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, candidates: int = 4) -> np.ndarray:
     """Distance [m] of each point [m, 3] to a triangle mesh (vertices [n, 3], faces [f, 3]): exact
     point-triangle distances (``trimesh.triangles.closest_point``, one vectorised call) over the

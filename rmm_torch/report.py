@@ -150,13 +150,16 @@ def error_faces_figure(shapes: np.ndarray, errors: np.ndarray, faces: np.ndarray
 
 #: the audit figure shows at most this many suspects, the most suspect first
 AUDIT_THUMBNAILS = 6
+#: the error figure shows at most this many completed shapes
+ERROR_THUMBNAILS = 4
 
 
 def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, faces=None, names=None,
-                corrupt=None, suspects=None) -> List[Path]:
+                corrupt=None, suspects=None, estimated=None) -> List[Path]:
     """All per-run figures into ``out_dir``; arrays as numpy ([d2, d3, n, 3], bool [d2, d3], [F, 3]).
     ``suspects``: (label, vertices [n, 3], distances [n] mm) of the audit's suspects, most suspect
-    first: ``audit.png``."""
+    first: ``audit.png``. ``estimated``: (label, vertices [n, 3], estimated error [n] mm) of completed
+    shapes: without a truth, ``error_faces.png`` shows their estimated error maps instead."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = [model_quality_figure(metrics, out / "model_quality.png", metrics.get("database", ""))]
@@ -176,6 +179,12 @@ def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, f
         labels = [f"{names[i][e].rsplit('.', 1)[0] if names else (i, e)} ({k})" for (i, e), k in zip(slots, kinds)]
         written.append(error_faces_figure(shapes[slots[:, 0], slots[:, 1]], err, faces, labels,
                                           out / "error_faces.png"))
+    elif estimated:
+        shown = estimated[:ERROR_THUMBNAILS]
+        written.append(error_faces_figure(np.stack([v for _, v, _ in shown]), np.stack([m for _, _, m in shown]), faces,
+                                          [label for label, _, _ in shown], out / "error_faces.png",
+                                          title="completed shapes, largest estimated error first, coloured by the "
+                                                "estimated error (no ground truth)", label="estimated error (mm)"))
     if suspects:
         shown = suspects[:AUDIT_THUMBNAILS]
         written.append(error_faces_figure(np.stack([v for _, v, _ in shown]), np.stack([d for _, _, d in shown]), faces,

@@ -14,6 +14,8 @@
 5. **scans** of the corrupt slots (with ``use_scans``): alignment, ICP and the scan fit;
 6. **shape_wise**, the paper's Algorithm 1 over the slots that take it, ``outer_iterations`` times;
    with ``vertex_correspondence`` and ``correspondence.criterion="paper"`` the registered slots join it;
+7. **error_estimates**: every completed slot's estimated error, from the registered shapes predicted
+   by the others (no ground truth);
 
 then the model: HOSVD of the completed tensor (full rank; truncate with ``MultilinearModel.from_tensor``).
 The state is checkpointed between stages and after every outer iteration (``runtime.checkpoint``).
@@ -30,7 +32,8 @@ import torch
 from . import checkpoint, progress
 from .audit.audit import AuditReport
 from .audit.stage import AuditStage
-from .completion.stage import EstimateStage
+from .completion.error_estimates import ErrorEstimates
+from .completion.stage import ErrorEstimateStage, EstimateStage
 from .completion.validation import ValidationReport
 from .config import RMMConfig, RuntimeSettings, auto_threads
 from .correspondence.stage import CorrespondenceReport, CorrespondenceStage
@@ -67,6 +70,9 @@ class RMMResult:
     relabelling: one report per relabelling pass; correspondence: what the correspondence stage did.
     audit: the registered-shape audit (``audit.verdicts``, ``audit.scores`` and the suspects' findings,
         keyed by input slot), None when it was off.
+    estimated_errors: {input slot: mm} every completed slot's estimated mean per-vertex error (no ground
+        truth; :mod:`rmm_torch.completion.error_estimates`); error_estimates: their report, with the
+        per-vertex maps (``maps``) and whether they were ``skipped``.
     stages: (name, report) of every stage that ran, in order (each report's ``as_dict()`` is in metrics.json),
     and stage_seconds {name: seconds}.
     """
@@ -84,6 +90,8 @@ class RMMResult:
     relabelling: List[PassReport] = field(default_factory=list)
     correspondence: Optional[CorrespondenceReport] = None
     audit: Optional[AuditReport] = None
+    estimated_errors: Dict[Slot, float] = field(default_factory=dict)
+    error_estimates: Optional[ErrorEstimates] = None
     stages: List[Tuple[str, Report]] = field(default_factory=list)
     stage_seconds: Dict[str, float] = field(default_factory=dict)
 
@@ -91,11 +99,14 @@ class RMMResult:
     def of(cls, state: FitState, model: MultilinearModel) -> "RMMResult":
         """The result of a finished fit's state."""
         scans, shape_wise, relabel = state.scans, state.report("shape_wise"), state.report("relabel")
+        estimates = state.report("error_estimates")
         return cls(shapes=state.shapes, permutation=state.permutation, model=model, estimator=state.estimate.name,
                    validation=state.estimate.report, history=shape_wise.history if shape_wise else [],
                    transforms=dict(scans.transforms), data_energy=dict(scans.data_energy), scan_fits=dict(scans.fits),
                    scan_fit_choice=scans.choice, relabelling=relabel.passes if relabel else [],
-                   correspondence=state.report("correspondence"), audit=state.report("audit"), stages=list(state.reports),
+                   correspondence=state.report("correspondence"), audit=state.report("audit"),
+                   estimated_errors=dict(estimates.estimates) if estimates else {}, error_estimates=estimates,
+                   stages=list(state.reports),
                    stage_seconds=dict(state.seconds))
 
     def in_input_order(self) -> torch.Tensor:
@@ -124,7 +135,8 @@ def build_stages(cfg: RMMConfig, logger: RunLogger) -> List[Stage]:
     paper_correspondence = cfg.vertex_correspondence and cfg.correspondence.criterion == "paper"
     stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed),
                ShapeWiseStage(cfg.shape_wise, cfg.scans, cfg.outer_iterations, cfg.refines_missing, cfg.seed, cfg.delta,
-                              cfg.device, cfg.correspondence if paper_correspondence else None, logger)]
+                              cfg.device, cfg.correspondence if paper_correspondence else None, logger),
+               ErrorEstimateStage(cfg.scans.rho, cfg.seed)]
     return stages
 
 
@@ -190,7 +202,10 @@ class RMMTrainer:
                 state.seconds[stage.name] = time.perf_counter() - started
                 for _, report in state.reports[reported:]:  # each report's scalars, once, to the logger
                     self.logger.report(report)
-                if k + 1 < len(stages):
+                # the shape-wise pass checkpoints itself after every outer iteration: its last one
+                # stands, so a resume with more outer_iterations continues the pass (what follows
+                # it only reports, and reruns)
+                if k + 1 < len(stages) and not isinstance(stage, ShapeWiseStage):
                     self._checkpoint(k + 1, state, fingerprint)
             model = MultilinearModel.from_tensor(state.shapes, db.faces, landmark_indices=db.landmark_set)
         log.info("fit: %s completed in %.1f s (estimator %s)", db.describe(), time.perf_counter() - t0,

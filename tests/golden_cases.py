@@ -100,7 +100,8 @@ def legacy_view(metrics: dict) -> dict:
     in the order they ran) back under the keys they had before the stage protocol."""
     if "stages" not in metrics:
         return metrics
-    out = {k: v for k, v in metrics.items() if k != "stages"}
+    # the error estimates came after the golden file: their own tests keep them (test_error_estimates)
+    out = {k: v for k, v in metrics.items() if k not in ("stages", "error_estimates_vs_truth")}
     stages = {st["stage"]: st for st in metrics["stages"]}  # a later stage of a name wins
     validation = [st["self_validation"] for st in metrics["stages"] if "self_validation" in st]
     if validation:

@@ -34,7 +34,14 @@ def test_experiment_composes_and_runs(name, tmp_path):
     stages = {st["stage"]: st for st in saved["stages"]}
     assert order == (["correspondence"] if cfg.trainer.vertex_correspondence else []) + ["estimate"] + (
         ["relabel_evidence", "relabel", "estimate_again"] if cfg.trainer.relabel else []) + (
-        ["audit"] if cfg.trainer.audit.suspects != "off" else []) + ["scans", "shape_wise"]
+        ["audit"] if cfg.trainer.audit.suspects != "off" else []) + ["scans", "shape_wise", "error_estimates"]
+    # every completed slot (missing and corrupt, input names) has its estimated error
+    completed = {c["name"]: c["estimated_error_mm"] for c in stages["error_estimates"]["completed_slots"]}
+    unknown = saved["database"].split(" registered, ")[1]
+    assert len(completed) == sum(int(w) for w in unknown.replace(",", "").split() if w.isdigit())
+    assert all(v > 0 for v in completed.values())
+    against_truth = saved.get("error_estimates_vs_truth", {"per_shape": []})  # absent with nothing completed
+    assert len(against_truth["per_shape"]) == len(completed)
     if "audit" in stages:  # every registered slot has a verdict (or the audit says why not)
         registered = int(saved["database"].split(" registered")[0].rsplit(" ", 1)[1])
         assert stages["audit"]["skipped"] or sum(stages["audit"]["counts"].values()) == registered

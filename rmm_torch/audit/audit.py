@@ -21,10 +21,10 @@ from typing import Dict, List, Optional, Tuple
 import torch
 
 from ..completion.estimators import Estimator
-from ..completion.validation import SelfValidator
+from ..completion.validation import SelfValidator, fold_predictions
 from ..correspondence.prediction import expression_errors, prediction_error
-from ..database import FaceDatabase, Scan, Slot
-from ..geometry import vertex_normals
+from ..database import FaceDatabase, Scan, Slot, input_names
+from ..geometry import batched_vertex_normals
 from .regions import FaceRegions, face_regions
 from .scores import robust_z, span_residuals, usual_ratio
 
@@ -41,12 +41,6 @@ ROUNDS = 3
 #: (Surrey 20 x 7: interaction(4, 6) predicted a clean sibling of another person's face 68 mm off;
 #: docs/audit.md)
 MAX_IDENTITY_RANK = 1
-#: a slot's prediction keeps at least this many registered shapes of its identity and of its expression
-MIN_KEPT = 2
-#: the predictions come from this many folds (at least d3), not one solve per shape: an estimator
-#: solve costs about as much for a fold as for one shape (Surrey 50 x 7, interaction(1, 6): 175 ms
-#: for one shape, 218 ms for 43), so 10 solves replace 315 (docs/audit.md)
-FOLDS = 10
 #: the audit needs at least this many registered shapes, 3 identities and 2 expressions
 MIN_SHAPES = 8
 VERDICTS = ("ok", "drifted", "suspect")
@@ -127,50 +121,14 @@ def _audit_estimator(estimator: Optional[Estimator]) -> Estimator:
     return Estimator("interaction", (min(int(estimator.ranks[0]), MAX_IDENTITY_RANK),) + tuple(estimator.ranks[1:]))
 
 
-def fold_predictions(validator: SelfValidator, estimator: Estimator, slots: List[Slot], left_out: set
-                     ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """([N, n, 3] every slot predicted from the other registered shapes but the ``left_out`` ones,
-    bool [N] whether its prediction is determined). Fold f predicts the slots with (i + e) mod F = f,
-    F = max(:data:`FOLDS`, d3): no two shapes of one identity in a fold, a tenth of each expression.
-    A left-out shape stays in where hiding it would leave a line (identity or expression) fewer than
-    :data:`MIN_KEPT` registered shapes; a slot whose identity or expression keeps none is not
-    determined (a single-shape identity cannot be judged by the others)."""
-    registered = validator.registered
-    d3 = registered.shape[1]
-    folds = max(FOLDS, d3)
-    n = validator.n
-    out = torch.zeros(len(slots), n, 3, dtype=torch.float64)
-    judged = torch.ones(len(slots), dtype=torch.bool)
-    for f in range(folds):
-        members = [k for k, s in enumerate(slots) if (s[0] + s[1]) % folds == f]
-        if not members:
-            continue
-        hide = torch.zeros_like(registered)
-        for k in members:
-            hide[slots[k]] = True
-        for i, e in sorted(left_out):
-            if not hide[i, e] and int((registered[i] & ~hide[i]).sum()) > MIN_KEPT \
-                    and int((registered[:, e] & ~hide[:, e]).sum()) > MIN_KEPT:
-                hide[i, e] = True
-        row = {tuple(s): r for r, s in enumerate(hide.nonzero().tolist())}  # predict_hidden's row order
-        predicted = validator.predict_hidden(estimator, hide)
-        for k in members:
-            i, e = slots[k]
-            out[k] = (predicted[row[(i, e)]] + validator.mean).view(n, 3)
-            judged[k] = bool((registered[i] & ~hide[i]).any()) and bool((registered[:, e] & ~hide[:, e]).any())
-    return out, judged
-
-
 def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutation: torch.Tensor,
                      drift_threshold: float, regions: Optional[FaceRegions] = None) -> AuditReport:
     """The audit of ``db``'s registered shapes (module docstring), the predictions by ``estimator``
     (the additive fit when None); ``permutation`` [d2, d3] maps the database's labelling to the
     input's (slot (i, e) is input slot (i, permutation[i, e])). ``drift_threshold``: the
     correspondence stage's ``threshold``. Cost per round (at most :data:`ROUNDS`): a Gram
-    eigendecomposition O(N^2 d1 + N^3) and :data:`FOLDS` estimator solves."""
-    names = [[db.names[i][int(permutation[i, e])] for e in range(db.num_expressions)]
-             for i in range(db.num_identities)]
-    report = AuditReport(names=names)
+    eigendecomposition O(N^2 d1 + N^3) and :data:`~rmm_torch.completion.validation.PREDICTION_FOLDS` estimator solves."""
+    report = AuditReport(names=input_names(db, permutation))
     slots = [tuple(s) for s in db.registered.nonzero().tolist()]
     if len(slots) < MIN_SHAPES or db.num_identities < 3 or db.num_expressions < 2:
         report.skipped = (f"{len(slots)} registered shapes of {db.num_identities} x {db.num_expressions} are too "
@@ -178,9 +136,8 @@ def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutati
         return report
     estimator = _audit_estimator(estimator)
     validator = SelfValidator(db)  # its Gram matrix and predictions; the audit's folds are its own
-    faces = db.faces.numpy()
     X = torch.stack([db.shapes[s].to(torch.float64) for s in slots])
-    normals = torch.stack([torch.from_numpy(vertex_normals(x.numpy(), faces)) for x in X])
+    normals = batched_vertex_normals(X, db.faces)
     left_out: set = set()
     for _ in range(ROUNDS):
         z, distances, residual = _round(X, normals, slots, left_out, validator, estimator, db.num_expressions)

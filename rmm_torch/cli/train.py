@@ -142,9 +142,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             audit = result.audit
             suspects = None if audit is None else [(audit.describe(s).replace(", ", "\n", 1), db.shapes[s].numpy(),
                                                     audit.maps[s].numpy()) for s in audit.suspects]
-            figures = run_figures(staging / "report", metrics, result.in_input_order().numpy(),
+            completed = result.in_input_order()
+            ee = result.error_estimates
+            estimated = None if ee is None else [
+                (f"{ee.names[s].rsplit('.', 1)[0]} ({ee.kinds[s]})\nestimated {ee.estimates[s]:.2f} mm",
+                 completed[s].numpy(), ee.maps[s].numpy()) for s in sorted(ee.estimates, key=lambda s: -ee.estimates[s])]
+            figures = run_figures(staging / "report", metrics, completed.numpy(),
                                   None if truth is None else truth.numpy(), (~db.registered).numpy(),
-                                  db.faces.numpy(), db.names, db.corrupt.numpy(), suspects)
+                                  db.faces.numpy(), db.names, db.corrupt.numpy(), suspects, estimated)
             logger.metrics(metrics)
             log_meshes(logger, result, db, truth)
             log_figures(logger, figures)

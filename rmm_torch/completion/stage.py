@@ -1,13 +1,17 @@
 """The estimate stage: every unknown slot completed by the estimator the settings name
 (:mod:`rmm_torch.completion.estimate`), the data tensor's first values; with relabelling, again
-after it (the estimator chosen again in the new labels, or by the configured score on the same folds)."""
+after it (the estimator chosen again in the new labels, or by the configured score on the same folds);
+and the last stage of every fit, the completed slots' error estimates (:mod:`.error_estimates`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
+import torch
+
 from ..data_tensor import DataTensor
 from ..pipeline import FitState
+from .error_estimates import estimate_errors
 from .estimate import make_estimate
 from .settings import EstimateSettings
 from .validation import ValidationReport
@@ -71,3 +75,30 @@ class EstimateStage:
     def _set_data(state: FitState, shapes) -> None:
         db = state.database
         state.data = DataTensor(shapes.to(db.shapes.dtype), db.registered, db.corrupt, copy=False)
+
+
+class ErrorEstimateStage:
+    """The last stage: every completed slot's estimated error (:mod:`.error_estimates`), from the
+    fit's own estimator and, for a corrupt slot, where its shape reaches its scan (within ``rho``)."""
+
+    name = "error_estimates"
+
+    def __init__(self, rho: float, seed: int):
+        self.rho, self.seed = rho, seed
+
+    def run(self, state: FitState) -> FitState:
+        covered = {}
+        scans = state.scans
+        if scans is not None:
+            scan_error = None
+            if scans.choice and scans.choice.get("median_mm"):
+                scan_error = scans.choice["median_mm"].get(scans.choice["chosen"])
+            for slot, transform in scans.transforms.items():
+                distance, _ = scans.scans[slot].nearest(transform.apply(state.shapes[slot].to(torch.float64)))
+                fitted = scans.fits.get(slot, {}).get("scan_distance_mm")
+                error = scan_error if scan_error is not None else fitted
+                if error is not None:
+                    covered[slot] = (distance <= self.rho, float(error))
+        report = estimate_errors(state.database, state.estimate.estimator, state.permutation, covered, self.seed)
+        state.reports.append((self.name, report))
+        return state

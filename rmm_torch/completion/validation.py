@@ -22,6 +22,13 @@ FOLDS = 5
 FRACTION = 0.05
 #: an interaction must beat the additive fit's validated error by this share to be chosen
 MARGIN = 0.05
+#: a slot's prediction keeps at least this many registered shapes of its identity and of its expression
+MIN_KEPT = 2
+#: the predictions come from this many folds (at least d3), not one solve per shape: an estimator
+#: solve costs about as much for a fold as for one shape (Surrey 50 x 7, interaction(1, 6): 175 ms
+#: for one shape, 218 ms for 43), so 10 solves replace 315 (docs/audit.md);
+#: fold_predictions' folds, which the audit and the per-shape error estimates use
+PREDICTION_FOLDS = 10
 #: what the self-validation can rank estimators by (SelfValidator.score)
 VALIDATION_SCORES = ("typical", "rms")
 
@@ -329,3 +336,38 @@ def predict_slot(validator: "SelfValidator", estimator, slot: Slot, suspects: Tu
     hide[slot] = True
     row = int(hide[:slot[0]].sum() + hide[slot[0], :slot[1]].sum())  # the slot's row among the hidden
     return (validator.predict_hidden(estimator, hide)[row] + validator.mean).view(-1, 3)
+
+
+def fold_predictions(validator: SelfValidator, estimator: Estimator, slots: List[Slot], left_out: set
+                     ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """([N, n, 3] every slot predicted from the other registered shapes but the ``left_out`` ones,
+    bool [N] whether its prediction is determined). Fold f predicts the slots with (i + e) mod F = f,
+    F = max(:data:`PREDICTION_FOLDS`, d3): no two shapes of one identity in a fold, a tenth of each
+    expression.
+    A left-out shape stays in where hiding it would leave a line (identity or expression) fewer than
+    :data:`MIN_KEPT` registered shapes; a slot whose identity or expression keeps none is not
+    determined (a single-shape identity cannot be judged by the others)."""
+    registered = validator.registered
+    d3 = registered.shape[1]
+    folds = max(PREDICTION_FOLDS, d3)
+    n = validator.n
+    out = torch.zeros(len(slots), n, 3, dtype=torch.float64)
+    judged = torch.ones(len(slots), dtype=torch.bool)
+    for f in range(folds):
+        members = [k for k, s in enumerate(slots) if (s[0] + s[1]) % folds == f]
+        if not members:
+            continue
+        hide = torch.zeros_like(registered)
+        for k in members:
+            hide[slots[k]] = True
+        for i, e in sorted(left_out):
+            if not hide[i, e] and int((registered[i] & ~hide[i]).sum()) > MIN_KEPT \
+                    and int((registered[:, e] & ~hide[:, e]).sum()) > MIN_KEPT:
+                hide[i, e] = True
+        row = {tuple(s): r for r, s in enumerate(hide.nonzero().tolist())}  # predict_hidden's row order
+        predicted = validator.predict_hidden(estimator, hide)
+        for k in members:
+            i, e = slots[k]
+            out[k] = (predicted[row[(i, e)]] + validator.mean).view(n, 3)
+            judged[k] = bool((registered[i] & ~hide[i]).any()) and bool((registered[:, e] & ~hide[:, e]).any())
+    return out, judged
