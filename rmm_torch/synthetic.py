@@ -371,6 +371,30 @@ def make_database(source: Optional[FaceModelSource] = None, identities: int = 10
                              torch.from_numpy(drifted), bad)
 
 
+def make_joined_database(source: Optional[FaceModelSource] = None, full: Tuple[int, int] = (30, 12),
+                         partial: Tuple[int, int] = (30, 5), missing_rate: float = 0.0, seed: int = 0,
+                         **generator) -> SyntheticDatabase:
+    """Two databases joined, as the paper's own model joined BU-3DFE (100 identities x 7
+    expressions) with Bosphorus (105 x 23): ``full`` = (identities, expressions) of the group that
+    shows every expression, then ``partial`` = (identities, expressions) of a group that shows only
+    the first ``partial[1]`` of them. The slots (i >= full[0], e >= partial[1]) are missing as one
+    block, and ``missing_rate`` of the other slots besides, at random (every identity and expression
+    keeps a registered shape). ``generator``: :func:`make_database`'s face settings
+    (``spatial_variation``, ``performance_noise``, ``identity_dependence``)."""
+    (d2_full, d3), (d2_partial, d3_partial) = full, partial
+    if not 0 < d3_partial < d3:
+        raise ValueError(f"the partial group shows {d3_partial} of the {d3} expressions: it must show "
+                         f"at least one and fewer than all")
+    syn = make_database(source, d2_full + d2_partial, d3, seed=seed, **generator)
+    registered = np.ones((d2_full + d2_partial, d3), bool)
+    registered[d2_full:, d3_partial:] = False
+    rng = np.random.default_rng(seed + 15485863)
+    registered &= ~removable_mask(registered, int(round(missing_rate * registered.sum())), rng)
+    db = syn.database.with_registered(torch.from_numpy(registered), source=(
+        f"synthetic[{syn.source}, joined {d2_full}x{d3} + {d2_partial}x{d3_partial}, seed {seed}]"))
+    return dataclasses.replace(syn, database=db)
+
+
 #: the failed registrations :func:`simulate_bad_registration` makes: a region pushed along the normal,
 #: a region collapsed onto a plane, another identity's shape in the slot, a rigid error, one side sheared
 BAD_REGISTRATION_KINDS = ("regional", "collapsed", "other_identity", "rigid", "fold")

@@ -179,3 +179,57 @@ def test_ranks_whose_core_the_folds_cannot_determine_are_not_offered():
         before = lifted.choose()
         assert max(before.scores.values()) > 1e3 * before.scores["additive"]
         assert before.chosen == report.chosen
+
+
+def test_a_joined_database_has_a_missing_block_and_random_holes_have_none():
+    """Two groups joined (8 identities x 6 expressions, 6 more with the first 3): the block is the
+    last three expressions; random holes (30%) and a complete database have none."""
+    from rmm_torch.completion.validation import missing_block
+    from rmm_torch.synthetic import make_joined_database
+
+    joined = make_joined_database(None, (8, 6), (6, 3), seed=1).database
+    assert missing_block(joined.registered).tolist() == [False] * 3 + [True] * 3
+    # random holes besides the block: the block still holds most missing slots
+    noisy = make_joined_database(None, (8, 6), (6, 3), missing_rate=0.05, seed=1).database
+    assert missing_block(noisy.registered).tolist() == [False] * 3 + [True] * 3
+    assert missing_block(make_database(None, 10, 5, missing_rate=0.3, seed=3).database.registered) is None
+    assert missing_block(torch.ones(4, 3, dtype=torch.bool)) is None
+
+
+def test_folds_of_a_joined_database_hide_the_block_in_whole_identities():
+    """Each fold hides exactly the block's expressions of whole identities that show them all; the
+    folds are disjoint, every expression keeps a registered shape, and ``holes="random"`` gives
+    the random folds of a database without a block."""
+    from rmm_torch.completion.validation import validation_folds
+    from rmm_torch.synthetic import make_joined_database
+
+    db = make_joined_database(None, (10, 6), (8, 2), seed=2).database
+    block = torch.tensor([False, False, True, True, True, True])
+    folds = validation_folds(db.registered, 5, 0.1, seed=0)
+    # about 10% of the slots a fold, in blocks of 4: 3 identities, until the 10 full ones run out
+    assert [int(hide.any(1).sum()) for hide in folds] == [3, 3, 3, 1]
+    seen = torch.zeros_like(db.registered)
+    for hide in folds:
+        rows = hide.any(1)
+        assert (hide[rows] == block).all() and not rows[10:].any()  # full-group identities only
+        assert (db.registered & ~hide).any(0).all() and not (hide & seen).any()
+        seen |= hide
+    random = validation_folds(db.registered, 5, 0.1, seed=0, holes="random")
+    assert any((hide.any(1) & (hide != block).any(1)).any() for hide in random)
+
+
+def test_an_interaction_worse_per_vertex_than_the_additive_fit_is_not_chosen():
+    """The search prefers the interaction b (its typical score is lower); the guard keeps it only
+    where its validated per-vertex median is not above the additive fit's, and reports the latter."""
+    sv, a, b = _two_estimators([1.0] * 12, [0.5] * 12)
+    sv._search = lambda max_rank, score: b
+    n = sv.n
+    medians = {a: 1.0, b: 1.2}
+    sv.vertex_errors = lambda est: torch.full((12, n), medians[est], dtype=torch.float64)
+    report = sv.choose()
+    assert report.chosen == a and report.additive_median_error == 1.0 and report.estimated_median_error == 1.0
+    assert sv.choose(guard=False).chosen == b  # the stages that compare every shape choose by the score
+    medians[b] = 0.8
+    report = sv.choose()
+    assert report.chosen == b and report.estimated_median_error == pytest.approx(0.8)
+    assert report.as_dict()["additive_median_error_mm"] == 1.0

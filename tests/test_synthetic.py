@@ -84,3 +84,16 @@ def test_database_with_failed_registrations_keeps_the_truth_and_every_other_draw
         clean[slot] = False
     assert torch.equal(bad.database.shapes[clean], plain.database.shapes[clean])  # nothing else moved
     assert torch.equal(bad.truth, plain.truth) and torch.equal(bad.database.registered, plain.database.registered)
+
+
+def test_a_joined_database_lacks_the_partial_groups_expressions_as_one_block():
+    from rmm_torch.synthetic import make_joined_database
+
+    syn = make_joined_database(None, (6, 5), (4, 2), missing_rate=0.1, seed=3)
+    db = syn.database
+    assert db.shapes.shape[:2] == (10, 5) and not db.registered[6:, 2:].any()
+    assert db.registered[6:, :2].any(1).all() and db.registered.any(0).all()
+    assert int((~db.registered[:6]).sum() + (~db.registered[6:, :2]).sum()) == round(0.1 * 38)
+    assert not torch.isnan(syn.truth).any() and "joined 6x5 + 4x2" in db.source
+    with pytest.raises(ValueError, match="partial group shows 5 of the 5"):
+        make_joined_database(None, (6, 5), (4, 5))

@@ -61,7 +61,7 @@ class Estimate:
         choice's), else the new Estimate. ``db``: the database the validation ran on (same labels)."""
         score, self.pending_score = self.pending_score, None
         validator, self.validator = self.validator or _validator(db, settings, seed), None
-        report = validator.choose(score=score)
+        report = validator.choose(score=score)  # the completion's own choice, guarded
         if report.chosen == self.estimator:
             self.report = report
             return None
@@ -97,7 +97,10 @@ def _interaction(db: FaceDatabase, settings: EstimateSettings, seed: int) -> Tup
 def _auto(db: FaceDatabase, settings: EstimateSettings, seed: int, score: Optional[str] = None
           ) -> Tuple[Estimate, torch.Tensor]:
     validator = _validator(db, settings, seed)
-    report = validator.choose(score=score)
+    # a choice by another score than the settings' is relabelling's start (it judges every shape by
+    # its prediction): the per-vertex guard is for the completion's own choice (rechoose)
+    final = score is None or score == settings.validation_score
+    report = validator.choose(score=score, guard=final)
     est = report.chosen
     subset = validator.identities.numel() < db.num_identities
     log.info("self-validation (%s error): chose %s, estimated median completion error %.2f mm (%d folds%s)",

@@ -5,6 +5,7 @@ completion error, with no ground truth.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -15,6 +16,8 @@ from .. import progress
 from ..database import FaceDatabase, Slot
 from ..streaming import centred_gram, column_blocks
 from .estimators import Estimator, apply_weights
+
+log = logging.getLogger(__name__)
 
 # The self-validation's defaults (the settings estimate.validation_* take them; docs/completion.md):
 #: folds, each hiding FRACTION of the registered slots: 5 x 5% hides a quarter of them in all
@@ -33,14 +36,47 @@ PREDICTION_FOLDS = 10
 VALIDATION_SCORES = ("typical", "rms")
 
 
-def validation_folds(registered: torch.Tensor, folds: int = FOLDS, fraction: float = FRACTION, seed: int = 0
-                     ) -> List[torch.Tensor]:
+#: the missing slots are *structured* when at least this share of them forms one block: identities
+#: that all lack the same two or more expressions (a database joined from one with fewer
+#: expressions, as BU-3DFE with Bosphorus); the folds then hide such blocks
+#: (:func:`missing_block`; measured in docs/completion.md)
+BLOCK_SHARE = 0.5
+
+
+def missing_block(registered: torch.Tensor) -> Optional[torch.Tensor]:
+    """bool [d3] the expressions a group of identities all lack, when those identities' missing
+    slots are at least :data:`BLOCK_SHARE` of all missing slots (at least two identities, two
+    expressions); else None. Random holes seldom repeat one identity's exact set of two or more."""
+    unknown = ~registered.to(torch.bool)
+    total = int(unknown.sum())
+    if total == 0:
+        return None
+    patterns: Dict[Tuple[bool, ...], int] = {}
+    for row in unknown.tolist():
+        if sum(row) >= 2:
+            patterns[tuple(row)] = patterns.get(tuple(row), 0) + 1
+    if not patterns:
+        return None
+    pattern, count = max(patterns.items(), key=lambda kv: (kv[1] * sum(kv[0]), kv[0]))
+    if count < 2 or count * sum(pattern) < BLOCK_SHARE * total:
+        return None
+    return torch.tensor(pattern)
+
+
+def validation_folds(registered: torch.Tensor, folds: int = FOLDS, fraction: float = FRACTION, seed: int = 0,
+                     holes: str = "auto") -> List[torch.Tensor]:
     """Seeded folds of registered slots to hide (bool [d2, d3] each).
 
     Each fold hides about ``fraction`` of all slots (at least one), drawn so that every identity
-    and expression keeps a registered shape; folds are disjoint while slots remain.
+    and expression keeps a registered shape; folds are disjoint while slots remain. The hidden
+    shapes resemble the real holes: random slots, or, where the missing slots are structured
+    (:func:`missing_block`; ``holes="auto"``), the block's expressions in whole identities that show
+    them, so the validated error is that of completing such a block (``holes="random"``: never).
     """
     registered = registered.to(torch.bool)
+    block = missing_block(registered) if holes == "auto" else None
+    if block is not None:
+        return _block_folds(registered, block, folds, fraction, seed)
     d2, d3 = registered.shape
     gen = torch.Generator().manual_seed(seed)
     size = max(1, int(round(fraction * d2 * d3)))
@@ -59,6 +95,35 @@ def validation_folds(registered: torch.Tensor, folds: int = FOLDS, fraction: flo
                 continue
             hide[i, e], keep[i, e] = True, False
             used.add(slot)
+        if not hide.any():
+            break
+        out.append(hide)
+    return out
+
+
+def _block_folds(registered: torch.Tensor, block: torch.Tensor, folds: int, fraction: float, seed: int
+                 ) -> List[torch.Tensor]:
+    """Folds that each hide the ``block`` (bool [d3]) expressions of whole identities showing all of
+    them, as many identities as make about ``fraction`` of the slots (at least one); every
+    expression keeps a registered shape, folds are disjoint while identities remain."""
+    d2, d3 = registered.shape
+    gen = torch.Generator().manual_seed(seed)
+    width = int(block.sum())
+    per_fold = max(1, int(round(fraction * d2 * d3 / width)))
+    # identities that show every block expression and something besides (an identity keeps a shape)
+    pool = [i for i in torch.randperm(d2, generator=gen).tolist()
+            if bool(registered[i, block].all()) and int(registered[i].sum()) > width]
+    out, used = [], set()
+    for _ in range(folds):
+        hide = torch.zeros_like(registered)
+        keep = registered.clone()
+        for i in pool:
+            if int(hide.any(1).sum()) >= per_fold:
+                break
+            if i in used or bool((keep[:, block].sum(0) <= 1).any()):
+                continue
+            hide[i, block], keep[i, block] = True, False
+            used.add(i)
         if not hide.any():
             break
         out.append(hide)
@@ -123,23 +188,29 @@ class ValidationReport:
     hidden_per_fold: float = 0.0
     identities: int = 0  # identities it ran on (0: all of them)
     score: str = "typical"  # what the candidates were ranked by
+    additive_median_error: float = float("nan")  # mm, the additive fit's, where an interaction scored best
+    block_folds: bool = False  # the folds hid blocks like the database's structured holes (missing_block)
 
     def as_dict(self) -> dict:
         return {"chosen": str(self.chosen), "estimated_median_error_mm": self.estimated_median_error,
                 "estimated_mean_error_mm": self.estimated_mean_error, "candidate_score_mm": self.scores,
                 "folds": self.folds, "hidden_per_fold": self.hidden_per_fold,
-                "identities_validated": self.identities or "all", "score": self.score}
+                "identities_validated": self.identities or "all", "score": self.score,
+                "additive_median_error_mm": self.additive_median_error, "block_folds": self.block_folds}
 
 
 class SelfValidator:
     """k-fold hide-and-complete validation of linear estimators on one database."""
 
     def __init__(self, db: FaceDatabase, folds: int = FOLDS, fraction: float = FRACTION, seed: int = 0,
-                 margin: float = MARGIN, identities: Optional[torch.Tensor] = None, score: str = VALIDATION_SCORES[0]):
+                 margin: float = MARGIN, identities: Optional[torch.Tensor] = None, score: str = VALIDATION_SCORES[0],
+                 holes: str = "auto"):
         """``identities``: long [S] the identities to validate on (all their expressions), e.g. a
         subset of a large database (:func:`validation_identities`); default all. Slots (i, e)
         in ``hide`` masks, ``registered`` and ``obs_index`` are then positions in that subset.
-        ``score``: what estimators are ranked by, ``"typical"`` or ``"rms"`` (:meth:`score`)."""
+        ``score``: what estimators are ranked by, ``"typical"`` or ``"rms"`` (:meth:`score`).
+        ``holes``: what the folds hide, :func:`validation_folds`' (``"random"``: the random
+        holes of earlier versions, for comparisons)."""
         if score not in VALIDATION_SCORES:
             raise ValueError(f"self-validation score must be one of {VALIDATION_SCORES}, got {score!r}")
         self.db = db
@@ -157,7 +228,8 @@ class SelfValidator:
         self.mean, self.gram = centred_gram(self.flat, self.rows)  # mean: the offset of every prediction
         self.obs_index = torch.full(tuple(self.registered.shape), -1, dtype=torch.long)
         self.obs_index[self.registered] = torch.arange(slots.shape[0])
-        self.folds = validation_folds(self.registered, folds, fraction, seed)
+        self.block = missing_block(self.registered) if holes == "auto" else None
+        self.folds = validation_folds(self.registered, folds, fraction, seed, holes)
         self._cache: Dict[Tuple[str, Estimator], float] = {}  # (score name, estimator) -> score
         self._errors: Dict[Estimator, torch.Tensor] = {}  # per-hidden-shape errors
 
@@ -251,13 +323,15 @@ class SelfValidator:
         return torch.cat(out) if out else torch.zeros(0, self.n)
 
     def choose(self, candidates: Optional[Sequence[Estimator]] = None, max_rank: int = 24,
-               score: Optional[str] = None) -> ValidationReport:
+               score: Optional[str] = None, guard: bool = True) -> ValidationReport:
         """Pick the estimator with the lowest validated :meth:`score` (``score``: which one; the
         validator's own by default; a second choice by another score reuses the folds' errors).
 
         Without explicit candidates: the additive fit, then a coordinate search over interaction
         ranks (r3 = 1..d3-1, r2 on a doubling grid up to ``max_rank``), stopping along a direction
-        once the validated error rises.
+        once the validated error rises. ``guard``: the completion's choice; the interaction found
+        is kept only if its validated per-vertex median beats the additive fit's too (stages that
+        compare every shape with its prediction choose by the score alone: ``guard=False``).
         """
         name = score or self.score_name
         if name not in VALIDATION_SCORES:
@@ -265,18 +339,32 @@ class SelfValidator:
         if not self.folds:
             est = Estimator("additive")
             return ValidationReport(est, float("nan"), float("nan"), {}, 0, 0.0, score=name)
+        additive = Estimator("interaction", (0, 0))
+        additive_median = float("nan")
         if candidates is None:
             best = self._search(max_rank, name)
+            dist = self.vertex_errors(best)
+            if guard and best != additive:
+                # the guard: what a user is judged by is the per-vertex error, and a score over
+                # whole shapes (either) can prefer an interaction that is worse there
+                additive_errors = self.vertex_errors(additive)
+                additive_median = float(additive_errors.median())
+                if float(dist.median()) > additive_median:
+                    log.info("self-validation: %s scored best (%s error) but its per-vertex median %.3f mm is "
+                             "above the additive fit's %.3f mm; kept the additive fit", best, name,
+                             float(dist.median()), additive_median)
+                    best, dist = additive, additive_errors
         else:
             best = min(candidates, key=lambda est: self.score(est, name))
-        dist = self.vertex_errors(best)
+            dist = self.vertex_errors(best)
         scores = {str(k): v for (n, k), v in sorted(self._cache.items(), key=lambda kv: kv[1]) if n == name}
         subset = self.identities.numel() < self.db.num_identities
         if subset and best.kind == "interaction" and best.ranks[0] >= self.identities.numel() - 1:
             best = Estimator("interaction", (self.db.num_identities - 1,) + tuple(best.ranks[1:]))  # full mode
         return ValidationReport(best, float(dist.median()), float(dist.mean()), scores, len(self.folds),
                                 sum(int(f.sum()) for f in self.folds) / len(self.folds),
-                                self.identities.numel() if subset else 0, name)
+                                self.identities.numel() if subset else 0, name, additive_median,
+                                self.block is not None)
 
     def identifiable_core(self) -> int:
         """Interaction ranks (r2, r3) with r2 r3 below this are offered: per coordinate the rank-(r2,

@@ -203,7 +203,7 @@ class _Registration:
         """One outer iteration, visiting the slots in ``order``; True if a shape moved."""
         t0 = time.perf_counter()
         db, shapes, settings, report = self.db, self.shapes, self.settings, self.report
-        estimator = validator.choose().chosen
+        estimator = validator.choose(guard=False).chosen  # every shape is compared with its prediction
         predictions = {s: predict_slot(validator, estimator, s) for s in self.slots}
         disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces)[0] for s in self.slots}
         if iteration == 0:
