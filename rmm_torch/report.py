@@ -180,18 +180,20 @@ def run_figures(out_dir, metrics: dict, shapes=None, truth=None, unknown=None, f
         written.append(error_faces_figure(shapes[slots[:, 0], slots[:, 1]], err, faces, labels,
                                           out / "error_faces.png"))
     elif estimated:
-        shown = estimated[:ERROR_THUMBNAILS]
-        written.append(error_faces_figure(np.stack([v for _, v, _ in shown]), np.stack([m for _, _, m in shown]), faces,
-                                          [label for label, _, _ in shown], out / "error_faces.png",
-                                          title="completed shapes, largest estimated error first, coloured by the "
-                                                "estimated error (no ground truth)", label="estimated error (mm)"))
+        written.append(_ranked_faces(estimated[:ERROR_THUMBNAILS], faces, out / "error_faces.png",
+                                     "completed shapes, largest estimated error first, coloured by the estimated "
+                                     "error (no ground truth)", "estimated error (mm)"))
     if suspects:
-        shown = suspects[:AUDIT_THUMBNAILS]
-        written.append(error_faces_figure(np.stack([v for _, v, _ in shown]), np.stack([d for _, _, d in shown]), faces,
-                                          [label for label, _, _ in shown], out / "audit.png",
-                                          title="suspect registrations, most suspect first, coloured by their distance "
-                                                "from what the other shapes say", label="distance (mm)"))
+        written.append(_ranked_faces(suspects[:AUDIT_THUMBNAILS], faces, out / "audit.png",
+                                     "suspect registrations, most suspect first, coloured by their distance from "
+                                     "what the other shapes say", "distance (mm)"))
     return written
+
+
+def _ranked_faces(shown, faces, path: Path, title: str, label: str) -> Path:
+    """:func:`error_faces_figure` of (label, vertices [n, 3], per-vertex mm [n]) triples, in order."""
+    return error_faces_figure(np.stack([v for _, v, _ in shown]), np.stack([m for _, _, m in shown]), faces,
+                              [name for name, _, _ in shown], path, title=title, label=label)
 
 
 def _varying_rate(runs: List[dict]) -> str:

@@ -74,57 +74,48 @@ def validation_folds(registered: torch.Tensor, folds: int = FOLDS, fraction: flo
     them, so the validated error is that of completing such a block (``holes="random"``: never).
     """
     registered = registered.to(torch.bool)
-    block = missing_block(registered) if holes == "auto" else None
-    if block is not None:
-        return _block_folds(registered, block, folds, fraction, seed)
-    d2, d3 = registered.shape
-    gen = torch.Generator().manual_seed(seed)
-    size = max(1, int(round(fraction * d2 * d3)))
-    pool = [tuple(x) for x in registered.nonzero().tolist()]
-    pool = [pool[k] for k in torch.randperm(len(pool), generator=gen).tolist()]
-    out = []
-    used = set()
-    for _ in range(folds):
-        hide = torch.zeros_like(registered)
-        keep = registered.clone()
-        for slot in pool:
-            if hide.sum() >= size:
-                break
-            i, e = slot
-            if slot in used or keep[i].sum() <= 1 or keep[:, e].sum() <= 1:
-                continue
-            hide[i, e], keep[i, e] = True, False
-            used.add(slot)
-        if not hide.any():
-            break
-        out.append(hide)
-    return out
+    return _folds(registered, missing_block(registered) if holes == "auto" else None, folds, fraction, seed)
 
 
-def _block_folds(registered: torch.Tensor, block: torch.Tensor, folds: int, fraction: float, seed: int
-                 ) -> List[torch.Tensor]:
-    """Folds that each hide the ``block`` (bool [d3]) expressions of whole identities showing all of
-    them, as many identities as make about ``fraction`` of the slots (at least one); every
-    expression keeps a registered shape, folds are disjoint while identities remain."""
+def _folds(registered: torch.Tensor, block: Optional[torch.Tensor], folds: int, fraction: float, seed: int
+           ) -> List[torch.Tensor]:
+    """:func:`validation_folds` given the block (bool [d3], or None: random slots)."""
     d2, d3 = registered.shape
     gen = torch.Generator().manual_seed(seed)
+    if block is None:
+        pool = [tuple(x) for x in registered.nonzero().tolist()]
+        units = [[pool[k]] for k in torch.randperm(len(pool), generator=gen).tolist()]
+        return _disjoint_folds(registered, units, folds, max(1, int(round(fraction * d2 * d3))))
     width = int(block.sum())
-    per_fold = max(1, int(round(fraction * d2 * d3 / width)))
+    columns = block.nonzero().squeeze(1).tolist()
     # identities that show every block expression and something besides (an identity keeps a shape)
-    pool = [i for i in torch.randperm(d2, generator=gen).tolist()
-            if bool(registered[i, block].all()) and int(registered[i].sum()) > width]
+    units = [[(i, e) for e in columns] for i in torch.randperm(d2, generator=gen).tolist()
+             if bool(registered[i, block].all()) and int(registered[i].sum()) > width]
+    return _disjoint_folds(registered, units, folds, max(1, int(round(fraction * d2 * d3 / width))) * width)
+
+
+def _disjoint_folds(registered: torch.Tensor, units: List[List[Slot]], folds: int, size: int) -> List[torch.Tensor]:
+    """Up to ``folds`` masks, each hiding whole units (lists of registered slots, in the order
+    given) until at least ``size`` slots are hidden; a unit is skipped where hiding it would leave an
+    identity or expression without a registered shape, or where an earlier fold hid it."""
     out, used = [], set()
     for _ in range(folds):
         hide = torch.zeros_like(registered)
-        keep = registered.clone()
-        for i in pool:
-            if int(hide.any(1).sum()) >= per_fold:
+        rows, cols = registered.sum(1).tolist(), registered.sum(0).tolist()  # registered shapes kept
+        hidden = 0
+        for k, unit in enumerate(units):
+            if hidden >= size:
                 break
-            if i in used or bool((keep[:, block].sum(0) <= 1).any()):
+            if k in used or any(rows[i] <= sum(1 for j, _ in unit if j == i) for i, _ in unit) \
+                    or any(cols[e] <= sum(1 for _, f in unit if f == e) for _, e in unit):
                 continue
-            hide[i, block], keep[i, block] = True, False
-            used.add(i)
-        if not hide.any():
+            for i, e in unit:
+                hide[i, e] = True
+                rows[i] -= 1
+                cols[e] -= 1
+            hidden += len(unit)
+            used.add(k)
+        if not hidden:
             break
         out.append(hide)
     return out
@@ -229,7 +220,7 @@ class SelfValidator:
         self.obs_index = torch.full(tuple(self.registered.shape), -1, dtype=torch.long)
         self.obs_index[self.registered] = torch.arange(slots.shape[0])
         self.block = missing_block(self.registered) if holes == "auto" else None
-        self.folds = validation_folds(self.registered, folds, fraction, seed, holes)
+        self.folds = _folds(self.registered, self.block, folds, fraction, seed)
         self._cache: Dict[Tuple[str, Estimator], float] = {}  # (score name, estimator) -> score
         self._errors: Dict[Estimator, torch.Tensor] = {}  # per-hidden-shape errors
 
