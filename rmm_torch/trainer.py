@@ -1,16 +1,18 @@
 """RMMTrainer: complete a face database and learn its multilinear model, as a list of stages
 (:mod:`rmm_torch.pipeline`) built from the settings (:func:`build_stages`), in this order:
 
-1. **correspondence** (with ``vertex_correspondence`` and the default criterion ``prediction``):
-   drifted registered shapes slide over their surfaces towards what the other shapes predict;
-2. **estimate** of every unknown slot (:mod:`rmm_torch.completion.stage`): by default the
+1. **estimate** of every unknown slot (:mod:`rmm_torch.completion.stage`): by default the
    self-validated additive + multilinear-interaction estimator; ``completion="rmm"``: the paper's AVS;
-3. with ``relabel``: **relabel_evidence**, the corrupt slots fitted to their scans in the input
+2. with ``relabel``: **relabel_evidence**, the corrupt slots fitted to their scans in the input
    labelling (their labels' evidence); **relabel**, passes until the labels settle; **estimate_again**,
    the estimator chosen again in the new labels (or by the configured score on the same folds);
-4. **audit** of the registered shapes (unless ``audit.suspects=off``): each judged by the others, ``ok``,
+3. **audit** of the registered shapes (unless ``audit.suspects=off``): each judged by the others, ``ok``,
    ``drifted`` or ``suspect``; with ``audit.suspects`` missing or corrupt the suspects are withdrawn and the
    unknown slots estimated again (after relabelling: a mislabelled shape is not a failed registration);
+4. **correspondence** (with ``vertex_correspondence`` and the default criterion ``prediction``): the
+   shapes the audit calls drifted slide over their surfaces towards what the other shapes predict, and
+   the unknown slots are estimated again from the corrected shapes (after relabelling and the audit: a
+   mislabelled or failed shape would slide towards what it is not; docs/correspondence.md measures the order);
 5. **scans** of the corrupt slots (with ``use_scans``): alignment, ICP and the scan fit;
 6. **shape_wise**, the paper's Algorithm 1 over the slots that take it, ``outer_iterations`` times;
    with ``vertex_correspondence`` and ``correspondence.criterion="paper"`` the registered slots join it;
@@ -120,8 +122,6 @@ class RMMResult:
 def build_stages(cfg: RMMConfig, logger: RunLogger) -> List[Stage]:
     """The stages of a fit with ``cfg``, in order (the module docstring says why this order)."""
     stages: List[Stage] = []
-    if cfg.vertex_correspondence and cfg.correspondence.criterion == "prediction":
-        stages.append(CorrespondenceStage(cfg.correspondence, cfg.estimate, cfg.seed))
     # relabelling starts from the estimator the RMS error chooses: it judges every identity's shapes
     # against the others' (as the correspondence stage does), and a rank chosen for the typical shape
     # left one of the flagship demo's permuted identities unrestored; the final choice is made again
@@ -132,6 +132,8 @@ def build_stages(cfg: RMMConfig, logger: RunLogger) -> List[Stage]:
                    EstimateStage(cfg.completion, cfg.estimate, cfg.seed, again=True)]
     if cfg.audit.suspects != "off":
         stages.append(AuditStage(cfg.audit, cfg.completion, cfg.estimate, cfg.correspondence.threshold, cfg.seed))
+    if cfg.vertex_correspondence and cfg.correspondence.criterion == "prediction":
+        stages.append(CorrespondenceStage(cfg.correspondence, cfg.completion, cfg.estimate, cfg.seed))
     paper_correspondence = cfg.vertex_correspondence and cfg.correspondence.criterion == "paper"
     stages += [ScanStage(cfg.scans, cfg.use_scans, cfg.seed),
                ShapeWiseStage(cfg.shape_wise, cfg.scans, cfg.outer_iterations, cfg.refines_missing, cfg.seed, cfg.delta,

@@ -214,6 +214,9 @@ def run_example(folder: str, drifted: float, drift_mm: float, seed: int, overrid
                         correspondence={"criterion": criterion, "iterations": 1})
         t0 = time.perf_counter()
         res = RMMTrainer(cfg).fit(db)
+        if criterion == "prediction" and not res.correspondence.iterations:  # the stage said why it did not run
+            timing[criterion] = {"fit_seconds": time.perf_counter() - t0, "skipped": res.correspondence.skipped}
+            continue
         timing[criterion] = {"fit_seconds": time.perf_counter() - t0,
                              "outer_iteration_seconds": (res.correspondence.iterations[0]["seconds"]
                                                          if criterion == "prediction" else res.history[0]["seconds"])}
@@ -262,7 +265,7 @@ def main(argv=None):
           f"dense {cost['dense_eval_grad_ms']:.1f} ms ({cost['ratio']:.0f}x); full re-expansion "
           f"{cost['full_expansion_ms']:.0f} ms; factorisation {cost['factorisation_s']:.2f} s")
     jobs = []
-    for item in args.sets.split(","):
+    for item in filter(None, args.sets.split(",")):
         size, share = item.split(":")
         d2, d3 = map(int, size.split("x"))
         for drift in map(float, args.drift_mm.split(",")):
@@ -318,7 +321,8 @@ def main(argv=None):
                   f"{example['error_before_mm']:.3f} -> {example['error_after_mm']:.3f} mm, undrifted moved "
                   f"{example['undrifted_moved_mm']:.3f} mm, {example['shapes_moved']} shapes moved"
                   + (f" ({example['skipped']})" if example["skipped"] else "") + f", {example['seconds']:.0f} s; "
-                  + "; ".join(f"one outer iteration of criterion {c}: {t['outer_iteration_seconds']:.1f} s"
+                  + "; ".join(f"criterion {c}: skipped ({t['skipped']})" if "skipped" in t else
+                              f"one outer iteration of criterion {c}: {t['outer_iteration_seconds']:.1f} s"
                               for c, t in example["timing"].items())]
         print(lines[-1], flush=True)
         (out / "correspondence.json").write_text(json.dumps({"args": vars(args), "cost": cost, "rows": rows,

@@ -201,14 +201,41 @@ def test_registration_to_a_true_prediction_restores_the_correspondence_on_the_su
 def test_default_criterion_moves_the_drifted_shape_and_leaves_the_others():
     """Known answer: in the rank-(1, 1) database the other shapes predict the drifted one exactly;
     it alone is moved, back towards its true correspondence."""
+    from rmm_torch.completion.stage import EstimateSettings
+    from rmm_torch.correspondence.stage import register_to_predictions
+
     db, truth = _low_rank_drifted(4.0)
-    result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=1)).fit(db)
-    rep = result.correspondence
+    out, rep = register_to_predictions(db, CorrespondenceSettings(), EstimateSettings())
     assert set(rep.moved) == {(1, 2)} and rep.skipped == ""
-    corr = correspondence_errors(result.shapes, db.shapes, truth, db.registered, db.faces)
+    corr = correspondence_errors(out.shapes, db.shapes, truth, db.registered, db.faces)
     assert corr["after"][1 * 4 + 2] < 0.3 * corr["before"][1 * 4 + 2]
     assert max(m for k, m in enumerate(corr["moved"]) if k != 1 * 4 + 2) < 1e-9
-    assert not result.history or "correspondence_shapes" not in result.history[0]  # not in the shape-wise pass
+
+
+def test_in_a_fit_only_the_shapes_the_audit_calls_drifted_move_first():
+    """Known drift (built-in face, 10 x 5, 30% drifted): the stage runs after the audit, its first
+    iteration moves only shapes the audit called drifted and never a suspect; the drifted shapes'
+    error falls, the undrifted ones stay within 0.1 mm, and the unknown slots are estimated again."""
+    import dataclasses
+    from rmm_torch.completion.estimate import make_estimate
+    from rmm_torch.completion.stage import EstimateSettings
+
+    syn = make_database(builtin_face_model(), 10, 5, missing_rate=0.1, drifted_rate=0.3, drift_mm=3.0, seed=4)
+    db = syn.database
+    result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=0)).fit(db)
+    names = [name for name, _ in result.stages]
+    assert names.index("audit") < names.index("correspondence") and names.count("estimate") == 1
+    rep, verdicts = result.correspondence, result.audit.verdicts
+    assert rep.iterations[0]["moved"] and all(verdicts[s] == "drifted" for s in rep.iterations[0]["moved"])
+    assert not any(verdicts[s] == "suspect" for s in rep.moved)
+    corr = correspondence_errors(result.shapes, db.shapes, syn.truth, db.registered, db.faces)
+    drifted = syn.drifted[db.registered].numpy()
+    after, before, moved = (np.array(corr[k]) for k in ("after", "before", "moved"))
+    assert after[drifted].mean() < 0.7 * before[drifted].mean() and moved[~drifted].mean() < 0.1
+    # the missing slots are what the estimator makes of the corrected shapes
+    corrected = dataclasses.replace(db, shapes=torch.where(db.registered[:, :, None, None], result.shapes, db.shapes))
+    _, again = make_estimate(corrected, "auto", EstimateSettings(), 0)
+    assert torch.allclose(result.shapes[~db.registered], again[~db.registered])
 
 
 def test_default_criterion_moves_nothing_without_drift_or_when_moves_are_too_long(caplog, monkeypatch):
@@ -237,7 +264,7 @@ def test_default_criterion_on_a_tiny_database_says_so_and_moves_nothing(caplog):
     tiny = FaceDatabase(db.shapes[:2, :2], torch.ones(2, 2, dtype=torch.bool), db.faces, texcoords=db.texcoords)
     with caplog.at_level(logging.WARNING):
         result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=0)).fit(tiny)
-    assert "too few to predict" in caplog.text and "too few" in result.correspondence.skipped
+    assert "too few to judge one by the others" in caplog.text and "too few" in result.correspondence.skipped
     assert torch.equal(result.shapes, tiny.shapes)
 
 
@@ -375,3 +402,40 @@ def test_blend_share_is_the_least_error_combination_of_input_and_prediction():
     errors = [float(((1 - s) * drift + s * pred_err).pow(2).sum(1).mean()) for s in grid]
     assert abs(float(grid[int(np.argmin(errors))]) - share) <= 0.02
     assert blend_share(P, P) == 0.0 and blend_share(0.5 * P, P) == 0.0 and blend_share(100 * P, P) > 0.999
+
+
+def test_the_drift_test_wants_a_disagreement_mostly_along_the_surface():
+    """Known answers: prediction errors 1 mm (tangential) and 0.5 mm (normal), threshold 2, floor
+    0.1 mm. A 3 mm tangential disagreement with a usual normal one is a drift; with a normal one as
+    far above its error (1.5 mm: another shape, not a slide) it is not; below 2 x the error never;
+    on exact data (errors below the floor) the floor is the unit."""
+    from rmm_torch.correspondence.prediction import TANGENTIAL_EXCESS, looks_drifted
+
+    assert looks_drifted(3.0, 0.5, 1.0, 0.5, 2.0, 0.1)
+    assert not looks_drifted(3.0, 1.5, 1.0, 0.5, 2.0, 0.1)
+    assert not looks_drifted(1.9, 0.0, 1.0, 0.5, 2.0, 0.1)
+    assert looks_drifted(3.0, 3.0 / TANGENTIAL_EXCESS * 0.5 - 1e-9, 1.0, 0.5, 2.0, 0.1)
+    assert not looks_drifted(3.0, 3.0 / TANGENTIAL_EXCESS * 0.5 + 1e-9, 1.0, 0.5, 2.0, 0.1)
+    assert looks_drifted(1.0, 0.05, 1e-6, 1e-6, 2.0, 0.1) and not looks_drifted(0.09, 0.0, 1e-6, 1e-6, 2.0, 0.1)
+
+
+def test_without_drift_the_stage_moves_nothing_and_says_why(caplog):
+    """No drift in built-in 10 x 5 databases: where the audit calls no shape drifted (seed 2) the
+    stage moves nothing and its report and the log say why; where it calls a few (seeds 1, 3: the
+    built-in predictions are 0.3 mm off, mostly tangentially) the stage may move one of those, and
+    the registered shapes move less than 0.02 mm on average."""
+    for seed in (1, 2, 3):
+        syn = make_database(builtin_face_model(), 10, 5, missing_rate=0.1, seed=seed)
+        db = syn.database
+        caplog.clear()
+        with caplog.at_level(logging.INFO):
+            result = RMMTrainer(RMMConfig(vertex_correspondence=True, outer_iterations=0)).fit(db)
+        verdicts, rep = result.audit.verdicts, result.correspondence
+        assert (not any(v == "drifted" for v in verdicts.values())) == (seed == 2)
+        if seed == 2:
+            assert rep.moved == {} and "calls no registered shape drifted" in rep.skipped
+            assert "calls no registered shape drifted" in caplog.text
+        else:
+            assert all(verdicts[s] == "drifted" for s in rep.iterations[0]["moved"])
+        movement = (result.shapes - db.shapes).norm(dim=-1).mean(-1)[db.registered]
+        assert float(movement.mean()) < 0.02 and (seed != 2 or float(movement.max()) == 0.0)

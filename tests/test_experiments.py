@@ -32,9 +32,9 @@ def test_experiment_composes_and_runs(name, tmp_path):
     assert saved["data"]["missing_rate"] == cfg.data.missing_rate
     order = [st["stage"] for st in saved["stages"]]  # every stage that ran, in order, with its report
     stages = {st["stage"]: st for st in saved["stages"]}
-    assert order == (["correspondence"] if cfg.trainer.vertex_correspondence else []) + ["estimate"] + (
-        ["relabel_evidence", "relabel", "estimate_again"] if cfg.trainer.relabel else []) + (
-        ["audit"] if cfg.trainer.audit.suspects != "off" else []) + ["scans", "shape_wise", "error_estimates"]
+    assert order == ["estimate"] + (["relabel_evidence", "relabel", "estimate_again"] if cfg.trainer.relabel else []) + (
+        ["audit"] if cfg.trainer.audit.suspects != "off" else []) + (
+        ["correspondence"] if cfg.trainer.vertex_correspondence else []) + ["scans", "shape_wise", "error_estimates"]
     # every completed slot (missing and corrupt, input names) has its estimated error
     completed = {c["name"]: c["estimated_error_mm"] for c in stages["error_estimates"]["completed_slots"]}
     unknown = saved["database"].split(" registered, ")[1]

@@ -498,6 +498,26 @@ def test_misfit_drop_is_measured_on_the_inputs_a_change_moves():
     assert np.isnan(f.drop(right, wrong))  # the moved inputs had no misfit to lose
 
 
+def test_misfit_drop_is_not_hidden_by_one_input_the_others_cannot_predict():
+    """Identity 0: inputs 1, 2, 3 in a cycle, and input 3 also 26 away from its own median (a drifted
+    registration). Restoring the cycle removes all of inputs 1 and 2's misfit and a quarter of input
+    3's: the median drop over the moved inputs is 1, where one pooled ratio read 0.26, below the
+    rule's default 0.3."""
+    from rmm_torch.relabel.misfit import ExpressionMisfit
+
+    offsets = np.zeros((6, 4, 1))
+    offsets[:, :, 0] = [-2.0, 0.0, 2.0, 4.0]
+    offsets[0, 3, 0] = 30.0
+    judged = np.ones((6, 4), bool)
+    labels = np.tile(np.arange(4), (6, 1))
+    f = ExpressionMisfit(offsets, judged, labels, 0, weighted=False)
+    wrong, right = np.array([0, 3, 1, 2]), np.array([0, 1, 2, 3])
+    moved = wrong != right
+    pooled = (f(wrong, moved) - f(right, moved)) / f(wrong, moved)
+    assert pooled == pytest.approx((4 + 4 + 900 - 676) / (4 + 4 + 900)) and pooled < 0.3
+    assert f.drop(wrong, right) == pytest.approx(1.0)
+
+
 def test_shrunk_misfit_covariance_rows_are_bounded_on_large_databases():
     """Above covariance_rows / 0.75 candidate residuals a seeded draw of that many comes first, then
     the trim: at most covariance_rows residuals, the same ones on every call, none of identity i."""

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from rmm_torch.completion import baselines
@@ -169,3 +170,28 @@ def test_float32_shape_wise_pass_matches_float64():
     err64 = completion_errors(res64.shapes, syn.truth, missing)["median"]
     err32 = completion_errors(res32.shapes.double(), syn.truth, missing)["median"]
     assert res32.shapes.dtype == torch.float32 and abs(err32 - err64) < 0.05 * err64
+
+
+@pytest.mark.slow
+def test_everything_on_the_correspondence_stage_makes_no_registered_shape_worse():
+    """Every stage on (built-in 12 x 6: 10% missing, 5% corrupt, 25% permuted, 20% drifted by up to
+    3 mm; relabelling, scans, audit, vertex correspondence): the stage runs after relabelling and the
+    audit, the registered shapes' true correspondence error ends below where it started, and the
+    undrifted ones stay within 0.1 mm. (Relabelling with the drift restores 1 of these 3 permuted
+    identities, 3 of 3 without it: docs/correspondence.md, "Only drifted shapes move".)"""
+    import numpy as np
+
+    from rmm_torch.metrics import correspondence_errors
+    from rmm_torch.synthetic import builtin_face_model, make_database
+
+    syn = make_database(builtin_face_model(), 12, 6, missing_rate=0.1, corrupt_rate=0.05, permuted_rate=0.25,
+                        drifted_rate=0.2, drift_mm=3.0, seed=1)
+    db = syn.database
+    result = RMMTrainer(RMMConfig(relabel=True, vertex_correspondence=True, outer_iterations=2, seed=1)).fit(db)
+    names = [name for name, _ in result.stages]
+    assert names.index("relabel") < names.index("audit") < names.index("correspondence") < names.index("scans")
+    corr = correspondence_errors(result.in_input_order(), db.shapes, syn.truth, db.registered, db.faces)
+    drifted = syn.drifted[db.registered].numpy()
+    assert np.mean(corr["after"]) < 0.8 * np.mean(corr["before"])
+    assert np.mean(np.array(corr["moved"])[~drifted]) < 0.1
+    assert result.correspondence.moved and all(syn.drifted[s] for s in result.correspondence.moved)

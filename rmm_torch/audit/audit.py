@@ -4,9 +4,11 @@ should be (:mod:`.scores`), with one verdict each (docs/audit.md):
 - ``suspect``: off the other shapes' span, or off its prediction, by more than :data:`SUSPECT_Z`
   robust standard deviations of what is usual in this database: a failed registration (a region
   pushed or flattened, a fold, a moved head, another person's face);
-- ``drifted``: not suspect, but its tangential disagreement with its prediction exceeds the
-  correspondence stage's threshold times its expression's prediction error: what sliding over its
-  own surface can mend, the correspondence stage's business;
+- ``drifted``: not suspect, but off its prediction mostly along its surface: the tangential part
+  exceeds the correspondence stage's threshold times its expression's prediction error, and in those
+  units the normal part by far (:func:`rmm_torch.correspondence.prediction.looks_drifted`): what
+  sliding over its own surface can mend, the correspondence stage's business, and the only shapes it
+  may move first;
 - ``ok``.
 
 Up to :data:`ROUNDS` rounds: each round's most suspect shape of every identity is left out of the
@@ -22,7 +24,7 @@ import torch
 
 from ..completion.estimators import Estimator
 from ..completion.validation import SelfValidator, fold_predictions
-from ..correspondence.prediction import expression_errors, prediction_error
+from ..correspondence.prediction import gap_floor, looks_drifted, prediction_errors
 from ..database import FaceDatabase, Scan, Slot, input_names
 from ..geometry import batched_vertex_normals
 from .regions import FaceRegions, face_regions
@@ -52,6 +54,8 @@ class AuditReport:
 
     verdicts: {slot: "ok" | "drifted" | "suspect"} for every registered slot;
     scores: {slot: mm} the 90% quantile of the shape's per-vertex distance from its prediction;
+    tangential, normal: {slot: mm} the mean per-vertex disagreement with its prediction along its
+        surface and along its normals (a drift is the first without the second);
     findings: {suspect slot: {"test": "span" | "prediction", "region", "mm" (the region's mean
         distance), "times" (the shape's score over the database's usual one), "z"}};
     action: what was done with the suspects (``audit.suspects``); skipped: why nothing ran.
@@ -59,6 +63,8 @@ class AuditReport:
 
     verdicts: Dict[Slot, str] = field(default_factory=dict)
     scores: Dict[Slot, float] = field(default_factory=dict)
+    tangential: Dict[Slot, float] = field(default_factory=dict)
+    normal: Dict[Slot, float] = field(default_factory=dict)
     findings: Dict[Slot, dict] = field(default_factory=dict)
     action: str = "report"
     skipped: str = ""
@@ -151,21 +157,23 @@ def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutati
     regions = regions or face_regions(X.mean(0), db.landmark_set)
     along = (residual * normals).sum(2, keepdim=True)
     tangential = {s: float(t) for s, t in zip(slots, (residual - along * normals).norm(dim=2).mean(1))}
+    normal = {s: float(t) for s, t in zip(slots, along.abs().mean((1, 2)))}
     suspect = {s for s, row in zip(slots, z) if float(row.max()) > SUSPECT_Z}
     keep = torch.tensor([s not in suspect for s in slots])
     usual = [max(float(torch.quantile(d[keep], 0.9, dim=1).median()), 1e-9) for d in distances]
-    clean = [t for s, t in tangential.items() if s not in suspect] or list(tangential.values())
-    errors = expression_errors({s: t for s, t in tangential.items() if s not in suspect}, set(),
-                               prediction_error(clean, drift_threshold), drift_threshold, db.num_expressions)
+    errors = [prediction_errors(part, suspect, drift_threshold, db.num_expressions)[1] for part in (tangential, normal)]
+    floor = gap_floor(X[0], db.faces)
     for k, s in enumerate(slots):
         key = (s[0], int(permutation[s[0], s[1]]))
         report.scores[key] = float(torch.quantile(distances[1][k], 0.9))
+        report.tangential[key], report.normal[key] = tangential[s], normal[s]
         if s in suspect:
             test = int(z[k].argmax())
             report.verdicts[key], report.maps[key] = "suspect", distances[test][k].clone()
             report.findings[key] = _finding(distances[test][k], test, float(z[k, test]), regions, usual[test])
         else:
-            report.verdicts[key] = "drifted" if tangential[s] > drift_threshold * errors[s[1]] else "ok"
+            drifted = looks_drifted(tangential[s], normal[s], errors[0][s[1]], errors[1][s[1]], drift_threshold, floor)
+            report.verdicts[key] = "drifted" if drifted else "ok"
     return report
 
 

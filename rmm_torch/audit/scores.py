@@ -20,6 +20,10 @@ SPAN_VARIANCE = 0.99
 MIN_LEAVE_OUT = 0.05
 #: the usual per-vertex distance is at least this (mm): on exactly low-rank data it is ~0
 VERTEX_FLOOR_MM = 0.05
+#: the robust spread of the log scores is at least this: on exactly low-rank data every clean shape's
+#: score sits at the vertex floor, the spread is ~0, and rounding alone made shapes suspect (a rank-(1, 1)
+#: 5 x 4 database: 3 of 19 clean shapes at z > 3 with a spread floor of 1e-9)
+MIN_LOG_SPREAD = 0.05
 #: a shape's score is this quantile of its vertices' ratios: a fault worth finding moves 10% of them
 VERTEX_QUANTILE = 0.9
 
@@ -65,4 +69,4 @@ def robust_z(values: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     logs = torch.log(values.clamp_min(1e-12))
     centre = logs[reference].median()
     spread = 1.4826 * (logs[reference] - centre).abs().median()
-    return (logs - centre) / float(spread.clamp_min(1e-9))
+    return (logs - centre) / float(spread.clamp_min(MIN_LOG_SPREAD))

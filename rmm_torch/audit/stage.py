@@ -8,9 +8,8 @@ import logging
 
 import torch
 
-from ..completion.estimate import make_estimate
 from ..completion.settings import EstimateSettings
-from ..data_tensor import DataTensor
+from ..completion.stage import estimate_unknown
 from ..pipeline import FitState
 from .audit import audit_registered, withdraw
 from .settings import AuditSettings
@@ -62,9 +61,6 @@ class AuditStage:
             return
         state.database = withdraw(db, action)
         state.withdrawn.update({(i, int(state.permutation[i, e])): a for (i, e), a in action.items()})
-        state.data, state.scans, state.evidence = None, None, {}
-        state.estimate, shapes = make_estimate(state.database, self.completion, self.estimate, self.seed)
-        state.data = DataTensor(shapes.to(db.shapes.dtype), state.database.registered, state.database.corrupt,
-                                copy=False)
+        estimate_unknown(state, self.completion, self.estimate, self.seed)
         log.info("audit: %d suspect registrations withdrawn (%s); the unknown slots estimated again by %s",
                  len(action), report.action, state.estimate.name)

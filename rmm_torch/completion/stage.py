@@ -67,14 +67,22 @@ class EstimateStage:
         return state
 
     def _estimate(self, state: FitState, score: Optional[str]) -> None:
-        state.data, state.scans, state.evidence = None, None, {}
-        state.estimate, shapes = make_estimate(state.database, self.completion, self.settings, self.seed, score)
-        self._set_data(state, shapes)
+        estimate_unknown(state, self.completion, self.settings, self.seed, score)
 
     @staticmethod
     def _set_data(state: FitState, shapes) -> None:
         db = state.database
         state.data = DataTensor(shapes.to(db.shapes.dtype), db.registered, db.corrupt, copy=False)
+
+
+def estimate_unknown(state: FitState, completion: str, settings: EstimateSettings, seed: int,
+                     score: Optional[str] = None) -> None:
+    """Estimate every unknown slot of ``state.database`` anew (its registered shapes changed: the
+    labels, the audit's withdrawals, the correspondence stage's moves), the data tensor's new values;
+    what was fitted to the old estimate (scans, relabelling's evidence) goes first."""
+    state.data, state.scans, state.evidence = None, None, {}
+    state.estimate, shapes = make_estimate(state.database, completion, settings, seed, score)
+    EstimateStage._set_data(state, shapes)
 
 
 class ErrorEstimateStage:

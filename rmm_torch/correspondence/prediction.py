@@ -33,6 +33,9 @@ REGISTRATION_EVALS = 30
 #: shapes (else over the database): from fewer, a third of them drifted, the robust median is itself too
 #: uncertain (20 x 7: per-expression errors moved fewer drifted shapes; docs/correspondence.md)
 MIN_COLUMN = 30
+#: a shape moves only if its tangential disagreement also exceeds this share of the template's median
+#: edge (:func:`gap_floor`)
+MIN_GAP_EDGES = 0.05
 
 
 def interior_basis(faces, n: int, modes: int, fixed: torch.Tensor) -> torch.Tensor:
@@ -189,6 +192,47 @@ def prediction_error(values: List[float], threshold: float) -> float:
         kept = inside
     quartile = statistics.quantiles(values, n=4, method="inclusive")[0] if len(values) > 1 else values[0]
     return min(m, LOWER_QUARTILE_TO_MEDIAN * quartile)
+
+
+#: a shape counts as drifted only where its disagreement with its prediction lies mostly along its
+#: surface: its tangential disagreement over its expression's tangential prediction error exceeds this
+#: multiple of its normal disagreement over the normal error. A drift slides vertices over the surface
+#: and adds less to the normal part; a shape the others predict badly for another reason (an
+#: idiosyncratic expression, another person's face) is off both ways. The audit's verdicts on Surrey
+#: 12 x 7 - 50 x 7, plain and harder, 20-50% drifted (scripts/bench_drift_verdicts.py): the tangential
+#: test alone called up to 22 undrifted shapes of a set drifted, 1.0 up to 17, 1.25 up to 7 (one set;
+#: at most 2 in the others), 1.5 up to 2 but a third to a half fewer drifted ones (docs/correspondence.md)
+TANGENTIAL_EXCESS = 1.25
+
+
+def looks_drifted(tangential: float, normal: float, tangential_error: float, normal_error: float,
+                  threshold: float, floor: float) -> bool:
+    """The drift test: a shape's (tangential, normal) disagreement (mm) with its prediction against
+    the predictions' own errors (mm) for its expression. Drifted when the tangential part exceeds
+    ``threshold`` x its error (and ``floor``, mm) and, in units of the errors (each at least ``floor``),
+    :data:`TANGENTIAL_EXCESS` x the normal part."""
+    if tangential <= max(threshold * tangential_error, floor):
+        return False
+    return tangential / max(tangential_error, floor) > TANGENTIAL_EXCESS * normal / max(normal_error, floor)
+
+
+def gap_floor(shape: torch.Tensor, faces) -> float:
+    """The least tangential disagreement (mm) that can count as a drift: :data:`MIN_GAP_EDGES` of
+    ``shape``'s median edge. On exactly low-rank data the predictions' error is ~1e-3 mm, and
+    twice that is no drift."""
+    f = faces if torch.is_tensor(faces) else torch.as_tensor(np.asarray(faces))
+    edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).long()
+    return MIN_GAP_EDGES * float((shape[edges[:, 0]] - shape[edges[:, 1]]).norm(dim=1).median())
+
+
+def prediction_errors(values: Dict[Slot, float], excluded, threshold: float,
+                      num_expressions: int) -> Tuple[float, List[float]]:
+    """The predictions' error (mm) over the database (:func:`prediction_error`) and per expression
+    (:func:`expression_errors`), from one part (tangential or normal) of the registered shapes'
+    disagreements ``values``, without the ``excluded`` slots (all of them where that leaves none)."""
+    kept = [d for s, d in values.items() if s not in excluded] or list(values.values())
+    error = prediction_error(kept, threshold)
+    return error, expression_errors(values, excluded, error, threshold, num_expressions)
 
 
 def expression_errors(disagreement: Dict[Slot, float], moved, error: float, threshold: float,

@@ -1,5 +1,5 @@
-"""Stage 0, vertex correspondence by registration to predictions (``correspondence.criterion =
-"prediction"``, the default when ``vertex_correspondence`` is on).
+"""Vertex correspondence by registration to predictions (``correspondence.criterion =
+"prediction"``, the default when ``vertex_correspondence`` is on), after relabelling and the audit.
 
 A registered shape whose vertices slid over its surface still has the right surface; only its
 correspondence is wrong. What the other shapes predict for its slot (the self-validated completion
@@ -8,20 +8,22 @@ the database agrees on. Each outer iteration:
 
 1. predicts every registered shape from all the others and splits its disagreement with the
    prediction along the shape's normals (:func:`rmm_torch.correspondence.tangential_disagreement`);
-2. estimates the prediction's own tangential error from the shapes not moved yet (a moved shape's
-   disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`),
+2. estimates the predictions' own tangential and normal errors from the shapes not moved yet (a moved
+   shape's disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`),
    per expression where it has enough shapes (:func:`expression_errors`);
-3. visits the registered shapes in a seeded order; a shape whose tangential disagreement with its
-   current prediction exceeds ``threshold`` times its expression's error (and :data:`MIN_GAP_EDGES` of an edge)
-   slides over its own surface (:func:`rmm_torch.correspondence.register_to_prediction`, a
-   thin-plate spline in texture space, so the surface is kept) towards the prediction made without
-   the *suspects*, the unmoved shapes whose disagreement exceeds :data:`SUSPECT` times the error (their
-   drift would pull it), and is written back at once, so later predictions use it.
+3. visits the registered shapes it may move in a seeded order: in the first iteration the shapes the
+   audit calls ``drifted``, later any but the audit's suspects. A shape the drift test calls drifted
+   (:func:`~.prediction.looks_drifted`: its tangential disagreement exceeds ``threshold`` times its
+   expression's error, and the normal part by far) slides over its own surface
+   (:func:`rmm_torch.correspondence.register_to_prediction`, a thin-plate spline in texture space, so
+   the surface is kept) towards the prediction made without the *suspects*, the unmoved shapes whose
+   disagreement exceeds :data:`SUSPECT` times the error (their drift would pull it), and is written
+   back at once, so later predictions use it.
 
-Undrifted shapes disagree with their predictions only by the prediction's error, so they stay; when
-no shape disagrees clearly (a database too small to predict its shapes well, or no drift), nothing
-moves and the report says why. Runs before the initial estimate: every later stage sees the
-corrected shapes.
+Undrifted shapes disagree with their predictions only by the prediction's error, and a shape the
+others predict badly for another reason is off along its normals too, so they stay; when the audit
+calls no shape drifted (no drift, or predictions too weak to tell drift from an idiosyncratic shape),
+nothing moves and the report says why.
 
 Cost per visit at n = 3448 (Surrey model, 2 cores): one leave-one-out prediction (a Gram-space
 estimator solve, milliseconds; two for a shape that moves); for a moved shape also its spline
@@ -34,17 +36,20 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 
 from ..completion.settings import EstimateSettings
 from ..completion.validation import MARGIN, SelfValidator, predict_slot
-from ..database import FaceDatabase, Slot
+from ..audit.audit import audit_registered
+from ..completion.stage import estimate_unknown
+from ..database import FaceDatabase, Slot, input_names
 from ..pipeline import FitState
 from .problem import CorrespondenceProblem, RegisteredShape
-from .prediction import (blend_share, expression_errors, interior_basis, keep_on_the_surface,
-                         prediction_error, register_to_prediction, tangential_disagreement, unfaithful_vertices)
+from .prediction import (blend_share, gap_floor, interior_basis, keep_on_the_surface,
+                         looks_drifted, prediction_errors, register_to_prediction, tangential_disagreement,
+                         unfaithful_vertices)
 from .settings import CorrespondenceSettings
 from .spline import NEIGHBOURS
 
@@ -60,9 +65,6 @@ MODES = 100
 #: about that gap; farther crosses features to meet a poor prediction, or follows its identity's
 #: shapes that slid (an outlier identity's shapes slid 7-17 mm together over three iterations without it)
 MAX_MOVE = 1.5
-#: a shape moves only if its tangential disagreement also exceeds this share of the template's median
-#: edge: on exactly low-rank data the predictions' error is ~1e-3 mm, and twice that is no drift
-MIN_GAP_EDGES = 0.05
 #: a vertex slides at most this share of its texture-space distance to the nearest boundary vertex:
 #: beyond a boundary the spline only extrapolates
 BOUNDARY_SHARE = 0.5
@@ -73,6 +75,12 @@ SPLINE_STRETCH_LIMIT = 1.5
 #: this multiple of the predictions' error (their drift would pull it; 0: off): Surrey 20 x 7, 30%
 #: drifted by 2 mm, -44% instead of -17%
 SUSPECT = 1.5
+#: a shape moves only if at least this share of the other registered shapes of its identity, and of
+#: its expression, are not suspects of drift: its prediction without the suspects rests on them, and
+#: from fewer it is too weak to follow (Surrey plain 12 x 7, every stage on: an identity with 4 of its
+#: 6 registered shapes drifted slid two of them 3.4-4.5 mm, and its missing shape's error rose from
+#: 3.8 to 10.7 mm; docs/correspondence.md)
+MIN_TRUSTED_SHARE = 0.5
 #: slide only the share 1 - P^2 / d^2 of the way to the prediction (:func:`~.prediction.blend_share`);
 #: off: better at 12 x 7 with half the shapes drifted, mixed at 20 x 7, the same at 40 x 10
 BLEND = False
@@ -87,10 +95,13 @@ class CorrespondenceReport:
     ([d3], what decided), ``threshold_mm`` and ``threshold_by_expression_mm`` (the disagreements a shape
     had to exceed), ``moved`` (slots moved in it),
     ``rejected`` (slots whose registration would have moved them farther from their input than
-    :data:`MAX_MOVE` x their first tangential disagreement, undone), ``seconds``. moved: per moved slot, the mean
+    :data:`MAX_MOVE` x their first tangential disagreement, undone), ``weak`` (slots that looked drifted
+    but whose identity or expression has less than :data:`MIN_TRUSTED_SHARE` of its other shapes free of
+    drift suspicion: left as they are), ``movable`` (how many the iteration could move), ``seconds``. moved: per moved slot, the mean
     distance (mm) of its final vertices from its input.
     disagreement: per registered slot, the tangential disagreement (mm) with its prediction when
-    the stage began. skipped: why nothing ran (empty when it ran).
+    the stage began. skipped: why nothing ran (empty when it ran). The stage's report is keyed by
+    input slot (:meth:`relabelled`).
     """
 
     iterations: List[dict] = field(default_factory=list)
@@ -99,11 +110,21 @@ class CorrespondenceReport:
     skipped: str = ""
     names: List[List[str]] = field(default_factory=list, repr=False)  # the slots' names, for as_dict
 
+    def relabelled(self, permutation: torch.Tensor, names: List[List[str]]) -> "CorrespondenceReport":
+        """The report keyed by input slot: slot (i, e) of the labelling ``permutation`` [d2, d3] is
+        input slot (i, permutation[i, e]); ``names`` in the input labelling."""
+        key = lambda s: (s[0], int(permutation[s[0], s[1]]))  # noqa: E731
+        iterations = [{**it, **{part: [key(s) for s in it.get(part, [])] for part in ("moved", "rejected", "weak")}}
+                      for it in self.iterations]
+        return CorrespondenceReport(iterations, {key(s): m for s, m in self.moved.items()},
+                                    {key(s): d for s, d in self.disagreement.items()}, self.skipped, names)
+
     def as_dict(self) -> dict:
         name = lambda s: self.names[s[0]][s[1]]  # noqa: E731
         return {"criterion": "prediction", "skipped": self.skipped,
                 "iterations": [{**it, "moved": [name(s) for s in it["moved"]],
-                                "rejected": [name(s) for s in it["rejected"]]} for it in self.iterations],
+                                "rejected": [name(s) for s in it["rejected"]],
+                                "weak": [name(s) for s in it.get("weak", [])]} for it in self.iterations],
                 "moved_mm": {name(s): m for s, m in self.moved.items()},
                 "tangential_disagreement_mm": {name(s): d for s, d in self.disagreement.items()}}
 
@@ -119,28 +140,49 @@ class CorrespondenceReport:
 
 class CorrespondenceStage:
     """Registration of the drifted registered shapes to what the other shapes predict for them
-    (:func:`register_to_predictions`), before every other stage: they all see the corrected shapes."""
+    (:func:`register_to_predictions`), after relabelling and the audit: a mislabelled shape disagrees
+    with its prediction most of all, and would slide towards the expression it is not. Only shapes the
+    audit calls ``drifted`` may move first (the audit's verdicts, or the stage's own audit where the
+    audit is off); what moved is the unknown slots' evidence, so they are estimated again."""
 
     name = "correspondence"
 
-    def __init__(self, settings: CorrespondenceSettings, estimate: EstimateSettings, seed: int):
-        self.settings, self.estimate, self.seed = settings, estimate, seed
+    def __init__(self, settings: CorrespondenceSettings, completion: str, estimate: EstimateSettings, seed: int):
+        self.settings, self.completion, self.estimate, self.seed = settings, completion, estimate, seed
 
     def run(self, state: FitState) -> FitState:
         db = state.database
         if db.texcoords is None:
             log.warning("%s: vertex_correspondence needs texture coordinates, which the database lacks; "
                         "registered shapes are kept as they are", db.source)
-        state.database, report = register_to_predictions(db, self.settings, self.estimate, self.seed)
-        state.corrected = {s: state.database.shapes[s].clone() for s in report.moved}
+        audit = state.report("audit")
+        if audit is None:
+            audit = audit_registered(db, state.estimate.estimator if state.estimate else None, state.permutation,
+                                     self.settings.threshold)
+        position = torch.argsort(state.permutation, dim=1)  # input expression -> position in db
+        verdicts = {(i, int(position[i, e])): v for (i, e), v in audit.verdicts.items()}
+        if audit.skipped:
+            report = CorrespondenceReport(names=db.names, skipped=f"the audit judged no shape: {audit.skipped}")
+            log.warning("%s: vertex correspondence: %s; correspondence left as it is", db.source, report.skipped)
+        else:
+            state.database, report = register_to_predictions(db, self.settings, self.estimate, self.seed, verdicts)
+        state.corrected = {(i, int(state.permutation[i, e])): state.database.shapes[i, e].clone()
+                           for i, e in report.moved}
+        report = report.relabelled(state.permutation, input_names(state.database, state.permutation))
+        if report.moved and state.estimate is not None:
+            estimate_unknown(state, self.completion, self.estimate, self.seed)
         state.reports.append((self.name, report))
         return state
 
 
 def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, estimate: EstimateSettings,
-                            seed: int = 0) -> Tuple[FaceDatabase, CorrespondenceReport]:
+                            seed: int = 0, verdicts: Optional[Dict[Slot, str]] = None
+                            ) -> Tuple[FaceDatabase, CorrespondenceReport]:
     """The database with its drifted registered shapes re-parametrised (see the module docstring),
-    and the report. ``estimate``: the self-validation's folds and margin; ``seed``: folds and order."""
+    and the report (keyed by ``db``'s slots). ``estimate``: the self-validation's folds and margin;
+    ``seed``: folds and order. ``verdicts``: the audit's verdict per registered slot of ``db``: the
+    first iteration moves only ``drifted`` shapes, no iteration a ``suspect`` (None: any shape the
+    drift test calls drifted)."""
     report = CorrespondenceReport(names=db.names)
     if db.texcoords is None:
         report.skipped = "the database has no texture coordinates"
@@ -152,7 +194,13 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
                           "predict one shape from the others (at least 3 x 2); correspondence left as it is")
         log.warning("%s: vertex correspondence: %s", db.source, report.skipped)
         return db, report
-    registration = _Registration(db, shapes, settings, report)
+    if verdicts is not None and not any(v == "drifted" for v in verdicts.values()):
+        report.skipped = ("the audit calls no registered shape drifted (off its prediction mostly along its "
+                          "surface): no drift, or predictions too weak to tell a drift from an idiosyncratic "
+                          "shape; correspondence left as it is")
+        log.info("vertex correspondence: %s", report.skipped)
+        return db, report
+    registration = _Registration(db, shapes, settings, report, verdicts)
     generator = torch.Generator().manual_seed(seed)
     for iteration in range(settings.iterations):
         if iteration:
@@ -161,8 +209,9 @@ def register_to_predictions(db: FaceDatabase, settings: CorrespondenceSettings, 
                                                                            generator=generator).tolist()):
             break
     if not report.moved:
-        log.info("vertex correspondence: no registered shape disagrees with its prediction by more than %.1f x "
-                 "the prediction's own error; correspondence left as it is", settings.threshold)
+        log.info("vertex correspondence: no registered shape disagrees with its prediction mostly along its "
+                 "surface by more than %.1f x the prediction's own error; correspondence left as it is",
+                 settings.threshold)
     return replace(db, shapes=shapes), report
 
 
@@ -177,8 +226,9 @@ class _Registration:
     """The spline problem of one database and its outer iterations, writing moved shapes into ``shapes``."""
 
     def __init__(self, db: FaceDatabase, shapes: torch.Tensor, settings: CorrespondenceSettings,
-                 report: CorrespondenceReport):
+                 report: CorrespondenceReport, verdicts: Optional[Dict[Slot, str]] = None):
         self.db, self.shapes, self.settings, self.report = db, shapes, settings, report
+        self.verdicts = verdicts
         self.slots = [tuple(s) for s in db.registered.nonzero().tolist()]
         n = db.num_vertices
         t_start = time.perf_counter()
@@ -195,8 +245,7 @@ class _Registration:
         log.info("vertex correspondence: spline basis of %d control points and %d smooth fields in %.1f s; %d "
                  "vertices where the spline is not a faithful surface model do not slide", n, self.basis.shape[1],
                  time.perf_counter() - t_start, int(unfaithful.sum()))
-        edges = torch.cat([db.faces[:, [0, 1]], db.faces[:, [1, 2]], db.faces[:, [2, 0]]]).long()
-        self.floor = MIN_GAP_EDGES * float((template[edges[:, 0]] - template[edges[:, 1]]).norm(dim=1).median())
+        self.floor = gap_floor(template, db.faces)
         self.states: Dict[Slot, RegisteredShape] = {}
 
     def iteration(self, iteration: int, validator: SelfValidator, order: List[int]) -> bool:
@@ -205,46 +254,81 @@ class _Registration:
         db, shapes, settings, report = self.db, self.shapes, self.settings, self.report
         estimator = validator.choose(guard=False).chosen  # every shape is compared with its prediction
         predictions = {s: predict_slot(validator, estimator, s) for s in self.slots}
-        disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces)[0] for s in self.slots}
+        disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces) for s in self.slots}
         if iteration == 0:
-            report.disagreement = dict(disagreement)
-        unmoved = [d for s, d in disagreement.items() if s not in report.moved] or list(disagreement.values())
-        error = prediction_error(unmoved, settings.threshold)
-        by_expression = expression_errors(disagreement, report.moved, error, settings.threshold,
-                                          db.num_expressions)
+            report.disagreement = {s: d[0] for s, d in disagreement.items()}
+        errors = [prediction_errors({s: d[k] for s, d in disagreement.items()}, report.moved, settings.threshold,
+                                    db.num_expressions) for k in (0, 1)]  # tangential, normal
+        by_expression, normal_by_expression = errors[0][1], errors[1][1]
         limits = [max(settings.threshold * p, self.floor) for p in by_expression]
-        moved: List[Slot] = []
-        rejected: List[Slot] = []
+        movable = self.movable(iteration)
+        outcome: Dict[str, List[Slot]] = {"moved": [], "rejected": [], "weak": []}
+        moved = outcome["moved"]
         suspects = {s for s in self.slots if s not in report.moved
-                    and disagreement[s] > max(SUSPECT * by_expression[s[1]], self.floor)}
+                    and disagreement[s][0] > max(SUSPECT * by_expression[s[1]], self.floor)}
         for k in order:
             s = self.slots[k]
-            prediction = predictions[s] if not moved else predict_slot(validator, estimator, s)
-            tangential = disagreement[s] if not moved else tangential_disagreement(shapes[s], prediction, db.faces)[0]
-            if tangential <= limits[s[1]]:
+            if s not in movable:
                 continue
-            if SUSPECT > 0 and suspects - {s}:
-                prediction = predict_slot(validator, estimator, s, tuple(sorted(suspects - {s})))
-            if BLEND:
-                current = shapes[s].to(prediction.dtype)
-                prediction = current + blend_share(tangential, by_expression[s[1]]) * (prediction - current)
-            if not self.visit(s, prediction, validator, tangential, limits[s[1]]):
-                rejected.append(s)
+            prediction = predictions[s] if not moved else predict_slot(validator, estimator, s)
+            tangential, normal = (disagreement[s] if not moved
+                                  else tangential_disagreement(shapes[s], prediction, db.faces))
+            if not looks_drifted(tangential, normal, by_expression[s[1]], normal_by_expression[s[1]],
+                                 settings.threshold, self.floor):
+                continue
+            if not self.trusted(s, suspects):
+                outcome["weak"].append(s)
+                continue
+            target = self.target(s, prediction, validator, estimator, suspects, tangential, by_expression[s[1]])
+            if not self.visit(s, target, validator, tangential, limits[s[1]]):
+                outcome["rejected"].append(s)
                 continue
             suspects.discard(s)
             moved.append(s)
         seconds = time.perf_counter() - t0
         report.iterations.append({"iteration": iteration + 1, "estimator": str(estimator),
-                                  "prediction_error_mm": error, "prediction_error_by_expression_mm": by_expression,
-                                  "threshold_mm": max(settings.threshold * error, self.floor),
-                                  "threshold_by_expression_mm": limits, "moved": moved,
-                                  "rejected": rejected, "seconds": seconds})
+                                  "prediction_error_mm": errors[0][0], "prediction_error_by_expression_mm": by_expression,
+                                  "normal_error_by_expression_mm": normal_by_expression,
+                                  "threshold_mm": max(settings.threshold * errors[0][0], self.floor),
+                                  "threshold_by_expression_mm": limits, "movable": len(movable), **outcome,
+                                  "seconds": seconds})
         log.info("vertex correspondence, iteration %d/%d: predictions by %s, their tangential error %.2f mm "
-                 "(per expression %.2f-%.2f); %d of %d registered shapes disagreed by more than %.1f x their "
-                 "expression's and slid over their surface (%.1f s)", iteration + 1, settings.iterations, estimator,
-                 error, min(by_expression), max(by_expression), len(moved), len(self.slots), settings.threshold,
-                 seconds)
+                 "(per expression %.2f-%.2f); %d of the %d registered shapes the drift test could move disagreed "
+                 "mostly along their surface by more than %.1f x their expression's error and slid (%.1f s)",
+                 iteration + 1, settings.iterations, estimator, errors[0][0], min(by_expression), max(by_expression),
+                 len(moved), len(movable), settings.threshold, seconds)
         return bool(moved)
+
+    def target(self, s: Slot, prediction: torch.Tensor, validator: SelfValidator, estimator, suspects: set,
+               tangential: float, error: float) -> torch.Tensor:
+        """[n, 3] where slot ``s`` slides: its prediction made without the other suspects (their drift
+        would pull it), with :data:`BLEND` only the share :func:`~.prediction.blend_share` of the way."""
+        if SUSPECT > 0 and suspects - {s}:
+            prediction = predict_slot(validator, estimator, s, tuple(sorted(suspects - {s})))
+        if BLEND:
+            current = self.shapes[s].to(prediction.dtype)
+            prediction = current + blend_share(tangential, error) * (prediction - current)
+        return prediction
+
+    def trusted(self, s: Slot, suspects: set) -> bool:
+        """Whether at least :data:`MIN_TRUSTED_SHARE` of the registered shapes beside slot ``s`` in
+        its identity, and in its expression, are not suspects of drift: what its prediction without
+        the suspects rests on."""
+        for axis in (0, 1):
+            others = [t for t in self.slots if t != s and t[axis] == s[axis]]
+            if sum(t not in suspects for t in others) < MIN_TRUSTED_SHARE * len(others):
+                return False
+        return True
+
+    def movable(self, iteration: int) -> set:
+        """The slots this iteration may move: never a suspect of the audit; in the first iteration only
+        the shapes its drift test called drifted (every slot when no verdicts were given)."""
+        verdicts = self.verdicts
+        if verdicts is None:
+            return set(self.slots)
+        if iteration == 0:
+            return {s for s in self.slots if verdicts.get(s) == "drifted"}
+        return {s for s in self.slots if verdicts.get(s) != "suspect"}
 
     def visit(self, s: Slot, prediction: torch.Tensor, validator: SelfValidator, tangential: float,
               limit: float) -> bool:

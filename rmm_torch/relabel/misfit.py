@@ -222,14 +222,34 @@ class ExpressionMisfit:
         return out
 
     def drop(self, before: np.ndarray, after: np.ndarray) -> float:
-        """Relative drop (before - after) / before of the misfit of the inputs the change moves
-        (the positions where ``before`` [d3] and ``after`` differ hold the same inputs in both);
-        nan where nothing can be measured. Measured over every input, an identity with one input
-        in a wrong place could not show the drop of restoring it: 20x6 Surrey, 10% missing, one
-        registered input misplaced by a missing one, 0.25 over all inputs."""
-        moved = before != after
-        m0, m1 = self(before, moved), self(after, moved)
-        return (m0 - m1) / m0 if m0 > 0 else float("nan")
+        """The median over the inputs the change moves (where ``before`` [d3] and ``after`` differ)
+        of each one's relative misfit drop (d_before - d_after) / d_before, its distance to the
+        others' median at its position before and after; nan where nothing can be measured.
+
+        Per input, not pooled: an input the others cannot predict for another reason (a drifted
+        registration, an idiosyncratic shape) is far from every position's median, and pooled into
+        one ratio it hid the drop of the inputs the change restores (Surrey plain 20 x 7, 20% drifted,
+        a permuted identity with one drifted input: pooled 0.08, per input 0.21-0.24; docs/relabelling.md).
+        Measured over every input, an identity with one input in a wrong place could not show the
+        drop of restoring it (20 x 6 Surrey, 10% missing, one registered input misplaced by a
+        missing one, 0.25 over all inputs)."""
+        finite = np.isfinite(self.median).all(1)
+        where_after = np.empty_like(after)
+        where_after[after] = np.arange(len(after))
+        positions = np.flatnonzero(before != after)
+        inputs = before[positions]
+        targets = where_after[inputs]
+        keep = self.judged[inputs] & finite[positions] & finite[targets]
+        if not keep.any():
+            return float("nan")
+        u, e0, e1 = inputs[keep], positions[keep], targets[keep]
+        d0 = self.distance(self.offsets[u] - self.median[e0])
+        d1 = self.distance(self.offsets[u] - self.median[e1])
+        if not (d0 > 0).any():  # the moved inputs had no misfit to lose
+            return float("nan")
+        worse = np.where(d1 > 0, -np.inf, 0.0)
+        drops = np.where(d0 > 0, (d0 - d1) / np.where(d0 > 0, d0, 1.0), worse)
+        return float(np.median(drops))
 
 
 def choose_shrinkage(offsets: np.ndarray, judged: np.ndarray, labels: np.ndarray, candidates,
