@@ -67,6 +67,26 @@ def test_audit_flags_the_failed_registration_and_few_clean_shapes(faulty):
     assert "Id_5_Exp3" in report.describe(slot) and " mm, " in report.describe(slot)
 
 
+@pytest.mark.parametrize("slot", [(4, 2), (7, 3)])
+def test_a_large_drift_is_drifted_not_suspect(slot, monkeypatch):
+    """A shape slid over its surface by up to 8 mm is far off its prediction, so the z-scores flag
+    it; its disagreement lies along its surface (2.4 mm against 0.3 mm off it), so it is drifted,
+    the correspondence stage's business, not a failed registration."""
+    import rmm_torch.audit.audit as audit_module
+    from rmm_torch.synthetic import simulate_drift
+    source = builtin_face_model()
+    db = make_database(source, 12, 6, missing_rate=0.1, seed=3, performance_noise=0.25).database
+    shapes = db.shapes.clone()
+    shapes[slot] = torch.from_numpy(simulate_drift(db.shapes[slot].numpy()[None], source.texcoords, source.faces,
+                                                   np.random.default_rng(5), 8.0)[0])
+    db = dataclasses.replace(db, shapes=shapes)
+    report = audit_registered(db, None, torch.arange(6).repeat(12, 1), 2.0)
+    assert report.verdicts[slot] == "drifted" and report.tangential[slot] > 5 * report.normal[slot]
+    assert not report.suspects
+    monkeypatch.setattr(audit_module, "SUSPECT_DRIFT_EXCESS", float("inf"))
+    assert audit_registered(db, None, torch.arange(6).repeat(12, 1), 2.0).verdicts[slot] == "suspect"
+
+
 def test_too_small_a_database_is_skipped_with_a_reason(faulty):
     db = faulty[0]
     small = dataclasses.replace(db, shapes=db.shapes[:2], registered=db.registered[:2], names=db.names[:2], scans={})

@@ -1,6 +1,7 @@
 """Vertex-correspondence optimisation: thin-plate splines, the local evaluator, constraints, the
 registration to predictions (the default criterion) and the paper's criterion on planted drifts."""
 import logging
+import math
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from rmm_torch import DataError, RMMConfig, RMMTrainer
 from rmm_torch.correspondence import (CorrespondenceProblem, CorrespondenceSettings, LocalSpline, RegisteredShape,
                                       Reparametrisation, SplineBasis, interior_basis, optimise_correspondence,
                                       register_to_prediction, tangential_disagreement)
+from rmm_torch.correspondence.prediction import surface_disagreement
 from rmm_torch.correspondence.spline import NEIGHBOURS
 from rmm_torch.geometry import boundary_loops
 from rmm_torch.energies import GramCache, ShapeCompactness, Smoothness, bilaplacian_operator
@@ -168,6 +170,33 @@ def test_tangential_disagreement_splits_along_the_normals():
                          [[a + 1, a + 7, a + 6] for a in range(36) if a % 6 < 5 and a < 30])
     t, n = tangential_disagreement(v, v + torch.tensor([3.0, 4.0, 2.0], dtype=torch.float64), faces)
     assert t == pytest.approx(5.0) and n == pytest.approx(2.0)
+
+
+def _cylinder(radius=10.0, rows=41, cols=21):
+    """[rows * cols, 3] a grid on the cylinder x^2 + z^2 = radius^2 (angles -1..1 rad, y 0..10), its faces."""
+    a, y = torch.meshgrid(torch.linspace(-1.0, 1.0, rows, dtype=torch.float64),
+                          torch.linspace(0.0, 10.0, cols, dtype=torch.float64), indexing="ij")
+    v = torch.stack([radius * a.sin(), y, radius * a.cos()], -1).reshape(-1, 3)
+    idx = torch.arange(rows * cols).reshape(rows, cols)
+    a0, a1, b0, b1 = idx[:-1, :-1], idx[1:, :-1], idx[:-1, 1:], idx[1:, 1:]
+    faces = torch.cat([torch.stack([a0, a1, b0], -1).reshape(-1, 3), torch.stack([a1, b1, b0], -1).reshape(-1, 3)])
+    return v, faces, a.reshape(-1), y.reshape(-1)
+
+
+def test_a_slide_over_a_curved_surface_counts_as_tangential():
+    """Known answer on a cylinder of radius 10 mm: every vertex slid 0.3 rad round it (3 mm of arc,
+    a chord of 2.99 mm) is off the surface by nothing, though 0.45 mm of each chord lies along the
+    own vertex's normal; a radial offset of 2 mm is all normal."""
+    v, faces, angle, y = _cylinder()
+    turned = angle + torch.where(angle < 0.7, 0.3, -0.3)  # every slide stays on the grid
+    slid = torch.stack([10.0 * turned.sin(), y, 10.0 * turned.cos()], -1)
+    normals = torch.stack([angle.sin(), torch.zeros_like(y), angle.cos()], -1)
+    t, n = (float(x) for x in surface_disagreement(v[None], slid[None], normals[None]))
+    assert n < 0.02 and t == pytest.approx(20.0 * math.sin(0.15), rel=0.02)
+    own_plane = float(((slid - v) * normals).sum(1).abs().mean())
+    assert own_plane == pytest.approx(20.0 * math.sin(0.15) ** 2, rel=0.01)  # what the own vertex's plane says
+    t, n = tangential_disagreement(v, v + 2.0 * normals, faces)
+    assert n == pytest.approx(2.0, rel=1e-3) and t < 0.05
 
 
 def test_registration_to_a_true_prediction_restores_the_correspondence_on_the_surface():

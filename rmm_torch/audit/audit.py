@@ -4,11 +4,11 @@ should be (:mod:`.scores`), with one verdict each (docs/audit.md):
 - ``suspect``: off the other shapes' span, or off its prediction, by more than :data:`SUSPECT_Z`
   robust standard deviations of what is usual in this database: a failed registration (a region
   pushed or flattened, a fold, a moved head, another person's face);
-- ``drifted``: not suspect, but off its prediction mostly along its surface: the tangential part
-  exceeds the correspondence stage's threshold times its expression's prediction error, and in those
-  units the normal part by far (:func:`rmm_torch.correspondence.prediction.looks_drifted`): what
-  sliding over its own surface can mend, the correspondence stage's business, and the only shapes it
-  may move first;
+- ``drifted``: off its prediction mostly along its surface: the tangential part exceeds the
+  correspondence stage's threshold times its expression's prediction error, and in those units the
+  normal part by far (:func:`rmm_torch.correspondence.prediction.looks_drifted`; for a shape the
+  z-scores call suspect, by :data:`SUSPECT_DRIFT_EXCESS`): what sliding over its own surface can
+  mend, the correspondence stage's business, and the only shapes it may move first;
 - ``ok``.
 
 Up to :data:`ROUNDS` rounds: each round's most suspect shape of every identity is left out of the
@@ -24,7 +24,7 @@ import torch
 
 from ..completion.estimators import Estimator
 from ..completion.validation import SelfValidator, fold_predictions
-from ..correspondence.prediction import gap_floor, looks_drifted, prediction_errors
+from ..correspondence.prediction import gap_floor, looks_drifted, prediction_errors, surface_disagreement
 from ..database import FaceDatabase, Scan, Slot, input_names
 from ..geometry import batched_vertex_normals
 from .regions import FaceRegions, face_regions
@@ -46,6 +46,13 @@ MAX_IDENTITY_RANK = 1
 #: the audit needs at least this many registered shapes, 3 identities and 2 expressions
 MIN_SHAPES = 8
 VERDICTS = ("ok", "drifted", "suspect")
+#: a shape whose z-scores make it suspect is ``drifted`` where its tangential disagreement, in units of
+#: its expression's prediction error, exceeds this multiple of its normal one: a large drift is off
+#: its prediction by far more than usual, so the z-scores flag it (Surrey 50 x 7 and 40 x 10, a 14 mm
+#: peak drift: 68 of 70 and 93 of 120 drifted shapes, ratios 1.4-11, median 3.8 plain and 0.9-7,
+#: median 1.6-2.3 harder), while a failed registration's ratio stays below it (another person's
+#: face 1.3-1.9, a moved head 1.35, on the audit benchmark's 20 x 7 and 50 x 7 sets; docs/audit.md)
+SUSPECT_DRIFT_EXCESS = 2.5
 
 
 @dataclass
@@ -55,7 +62,8 @@ class AuditReport:
     verdicts: {slot: "ok" | "drifted" | "suspect"} for every registered slot;
     scores: {slot: mm} the 90% quantile of the shape's per-vertex distance from its prediction;
     tangential, normal: {slot: mm} the mean per-vertex disagreement with its prediction along its
-        surface and along its normals (a drift is the first without the second);
+        surface and off it after the best slide over it (a drift is the first without the second;
+        :func:`~rmm_torch.correspondence.prediction.surface_disagreement`);
     findings: {suspect slot: {"test": "span" | "prediction", "region", "mm" (the region's mean
         distance), "times" (the shape's score over the database's usual one), "z"}};
     action: what was done with the suspects (``audit.suspects``); skipped: why nothing ran.
@@ -155,9 +163,9 @@ def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutati
             break
         left_out |= {s for _, s in worst.values()}
     regions = regions or face_regions(X.mean(0), db.landmark_set)
-    along = (residual * normals).sum(2, keepdim=True)
-    tangential = {s: float(t) for s, t in zip(slots, (residual - along * normals).norm(dim=2).mean(1))}
-    normal = {s: float(t) for s, t in zip(slots, along.abs().mean((1, 2)))}
+    along, off = surface_disagreement(X, X - residual, normals)
+    tangential = {s: float(t) for s, t in zip(slots, along)}
+    normal = {s: float(t) for s, t in zip(slots, off)}
     suspect = {s for s, row in zip(slots, z) if float(row.max()) > SUSPECT_Z}
     keep = torch.tensor([s not in suspect for s in slots])
     usual = [max(float(torch.quantile(d[keep], 0.9, dim=1).median()), 1e-9) for d in distances]
@@ -167,12 +175,13 @@ def audit_registered(db: FaceDatabase, estimator: Optional[Estimator], permutati
         key = (s[0], int(permutation[s[0], s[1]]))
         report.scores[key] = float(torch.quantile(distances[1][k], 0.9))
         report.tangential[key], report.normal[key] = tangential[s], normal[s]
-        if s in suspect:
+        units = (tangential[s] / max(errors[0][s[1]], floor), normal[s] / max(errors[1][s[1]], floor))
+        drifted = looks_drifted(tangential[s], normal[s], errors[0][s[1]], errors[1][s[1]], drift_threshold, floor)
+        if s in suspect and not (drifted and units[0] > SUSPECT_DRIFT_EXCESS * units[1]):
             test = int(z[k].argmax())
             report.verdicts[key], report.maps[key] = "suspect", distances[test][k].clone()
             report.findings[key] = _finding(distances[test][k], test, float(z[k, test]), regions, usual[test])
         else:
-            drifted = looks_drifted(tangential[s], normal[s], errors[0][s[1]], errors[1][s[1]], drift_threshold, floor)
             report.verdicts[key] = "drifted" if drifted else "ok"
     return report
 

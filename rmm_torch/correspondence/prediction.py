@@ -93,17 +93,35 @@ def unfaithful_vertices(basis: SplineBasis, reference: torch.Tensor, faces, limi
     return torch.linalg.svdvals(jacobian)[:, 0] > limit * stretch
 
 
+def surface_disagreement(shapes: torch.Tensor, predictions: torch.Tensor,
+                         normals: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(tangential [N], normal [N]): the mean distances (mm) of ``predictions`` [N, n, 3] from
+    ``shapes`` [N, n, 3] (unit vertex ``normals`` [N, n, 3]) that lie along and off each shape's
+    surface. The normal part of a predicted vertex is its distance to the tangent plane of the
+    shape's vertex nearest to it, i.e. what is left after the best slide over the surface; the
+    tangential part is the rest of its distance to its own vertex. Measured against the own vertex's
+    plane instead, a slide over a curved region (the nose, the mouth corners) of a few mm counts as
+    largely normal: the 40 x 10 Surrey-model sets with a 3.9 mm mean drift (docs/correspondence.md).
+    One KD-tree query per shape, O(N n log n)."""
+    X = shapes.detach().to(torch.float64)
+    Q = predictions.detach().to(torch.float64)
+    x, q = X.numpy(), Q.numpy()
+    workers = torch.get_num_threads()
+    nearest = torch.from_numpy(np.stack([cKDTree(x[k]).query(q[k], workers=workers)[1] for k in range(len(x))]))
+    rows = torch.arange(len(x))[:, None]
+    normal = ((Q - X[rows, nearest]) * normals.to(torch.float64)[rows, nearest]).sum(2).abs()
+    tangential = ((Q - X).square().sum(2) - normal.square()).clamp_min(0.0).sqrt()
+    return tangential.mean(1), normal.mean(1)
+
+
 def tangential_disagreement(vertices: torch.Tensor, prediction: torch.Tensor, faces) -> Tuple[float, float]:
-    """(tangential, normal) mean distance (mm) of ``prediction`` [n, 3] from ``vertices`` [n, 3],
-    split along the shape's vertex normals. Sliding over the surface changes only the tangential
-    part, so that is the part of a disagreement a correspondence error can explain."""
+    """(tangential, normal) mean distance (mm) of ``prediction`` [n, 3] from ``vertices`` [n, 3] along
+    and off the shape's surface (:func:`surface_disagreement`). Sliding over the surface changes only
+    the tangential part, so that is the part of a disagreement a correspondence error can explain."""
     faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
-    normals = torch.from_numpy(vertex_normals(vertices.detach().cpu().numpy(), faces))
-    normals = normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-300)
-    d = (prediction - vertices).to(torch.float64)
-    along = (d * normals).sum(1)
-    tangential = (d - along[:, None] * normals).norm(dim=1)
-    return float(tangential.mean()), float(along.abs().mean())
+    normals = torch.from_numpy(vertex_normals(vertices.detach().to(torch.float64).cpu().numpy(), faces))
+    t, n = surface_disagreement(vertices[None], prediction[None], normals[None])
+    return float(t[0]), float(n[0])
 
 
 def register_to_prediction(state: RegisteredShape, problem: CorrespondenceProblem, prediction: torch.Tensor,
@@ -201,7 +219,9 @@ def prediction_error(values: List[float], threshold: float) -> float:
 #: idiosyncratic expression, another person's face) is off both ways. The audit's verdicts on Surrey
 #: 12 x 7 - 50 x 7, plain and harder, 20-50% drifted (scripts/bench_drift_verdicts.py): the tangential
 #: test alone called up to 22 undrifted shapes of a set drifted, 1.0 up to 17, 1.25 up to 7 (one set;
-#: at most 2 in the others), 1.5 up to 2 but a third to a half fewer drifted ones (docs/correspondence.md)
+#: at most 2 in the others), 1.5 up to 2 but a third to a half fewer drifted ones (docs/correspondence.md;
+#: measured with the normal part along the own vertex's normal, re-measured at 1.25 with the surface split
+#: of :func:`surface_disagreement`)
 TANGENTIAL_EXCESS = 1.25
 
 

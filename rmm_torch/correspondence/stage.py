@@ -7,7 +7,8 @@ estimator, leave-one-out, :class:`rmm_torch.completion.SelfValidator`) carries t
 the database agrees on. Each outer iteration:
 
 1. predicts every registered shape from all the others and splits its disagreement with the
-   prediction along the shape's normals (:func:`rmm_torch.correspondence.tangential_disagreement`);
+   prediction into the part along its surface and the part the best slide over it leaves
+   (:func:`rmm_torch.correspondence.tangential_disagreement`);
 2. estimates the predictions' own tangential and normal errors from the shapes not moved yet (a moved
    shape's disagreement is small by construction), robustly to the drifted ones (:func:`prediction_error`),
    per expression where it has enough shapes (:func:`expression_errors`);
