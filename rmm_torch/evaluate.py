@@ -23,7 +23,8 @@ def evaluate(result: RMMResult, db: FaceDatabase, truth: Optional[torch.Tensor] 
     the registered shapes' correspondence error where the fit moved them, and with
     ``true_permutation`` the relabelling's outcome."""
     metrics = {"database": db.describe(), "estimator": result.estimator, **model_quality(result.shapes, samples, seed),
-               "stages": [{"stage": name, "seconds": result.stage_seconds.get(name), **report.as_dict()}
+               "stages": [{"stage": name, "seconds": result.stage_seconds.get(name),
+                           "peak_memory_mb": result.stage_peak_mb.get(name), **report.as_dict()}
                           for name, report in result.stages]}
     if any(name == "relabel" for name, _ in result.stages):
         metrics["permutation"] = result.permutation.tolist()
@@ -88,7 +89,10 @@ def summary(result: RMMResult, db: FaceDatabase, metrics: Optional[dict] = None)
     if result.error_estimates is not None and result.estimated_errors:
         lines += _estimate_lines(result.error_estimates, metrics)
     if result.stage_seconds:
-        lines.append("  stages: " + ", ".join(f"{name} {s:.1f} s" for name, s in result.stage_seconds.items()))
+        peaks = result.stage_peak_mb
+        lines.append("  stages (seconds, peak resident memory): " + ", ".join(
+            f"{name} {s:.1f} s" + (f" {peaks[name]:.0f} MB" if name in peaks else "")
+            for name, s in result.stage_seconds.items()))
     return lines
 
 

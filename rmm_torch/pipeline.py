@@ -45,7 +45,8 @@ class FitState:
     corrected: {input slot: [n, 3]} the registered shapes the correspondence stage moved;
     withdrawn: {input slot: "missing" | "corrupt"} the registered shapes the audit withdrew;
     reports: (stage name, report) in the order the stages ran;
-    seconds: {stage name: seconds it ran} (a resumed fit: the time since the resume).
+    seconds: {stage name: seconds it ran} (a resumed fit: the time since the resume);
+    peak_mb: {stage name: the process's peak resident memory while it ran, MB} (:mod:`rmm_torch.memory`).
     """
 
     database: FaceDatabase
@@ -59,6 +60,7 @@ class FitState:
     withdrawn: Dict[Slot, str] = field(default_factory=dict)
     reports: List[Tuple[str, Report]] = field(default_factory=list)
     seconds: Dict[str, float] = field(default_factory=dict)
+    peak_mb: Dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def start(cls, db: FaceDatabase) -> "FitState":

@@ -42,6 +42,7 @@ from .correspondence.stage import CorrespondenceReport, CorrespondenceStage
 from .database import FaceDatabase, Slot, to_input_order
 from .geometry import Similarity
 from .logger import RunLogger
+from .memory import StagePeak
 from .model import MultilinearModel
 from .pipeline import FitState, Report, Stage
 from .relabel.passes import PassReport
@@ -76,7 +77,7 @@ class RMMResult:
         truth; :mod:`rmm_torch.completion.error_estimates`); error_estimates: their report, with the
         per-vertex maps (``maps``) and whether they were ``skipped``.
     stages: (name, report) of every stage that ran, in order (each report's ``as_dict()`` is in metrics.json),
-    and stage_seconds {name: seconds}.
+    and stage_seconds {name: seconds}, stage_peak_mb {name: peak resident memory while it ran, MB}.
     """
 
     shapes: torch.Tensor
@@ -96,6 +97,7 @@ class RMMResult:
     error_estimates: Optional[ErrorEstimates] = None
     stages: List[Tuple[str, Report]] = field(default_factory=list)
     stage_seconds: Dict[str, float] = field(default_factory=dict)
+    stage_peak_mb: Dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def of(cls, state: FitState, model: MultilinearModel) -> "RMMResult":
@@ -109,7 +111,7 @@ class RMMResult:
                    correspondence=state.report("correspondence"), audit=state.report("audit"),
                    estimated_errors=dict(estimates.estimates) if estimates else {}, error_estimates=estimates,
                    stages=list(state.reports),
-                   stage_seconds=dict(state.seconds))
+                   stage_seconds=dict(state.seconds), stage_peak_mb=dict(state.peak_mb))
 
     def in_input_order(self) -> torch.Tensor:
         """[d2, d3, n, 3] the shapes back in the input labelling: slot (i, permutation[i, e]) = shapes[i, e].
@@ -200,8 +202,10 @@ class RMMTrainer:
                     stage.resume = saved.get("pass") if saved is not None and k == saved["next_stage"] else None
                     stage.on_iteration = lambda progress_, k=k: self._checkpoint(k, state, fingerprint, progress_)
                 started, reported = time.perf_counter(), len(state.reports)
-                state = stage.run(state)
+                with StagePeak() as memory:
+                    state = stage.run(state)
                 state.seconds[stage.name] = time.perf_counter() - started
+                state.peak_mb[stage.name] = memory.peak_mb
                 for _, report in state.reports[reported:]:  # each report's scalars, once, to the logger
                     self.logger.report(report)
                 # the shape-wise pass checkpoints itself after every outer iteration: its last one

@@ -46,11 +46,12 @@ from ..completion.validation import MARGIN, SelfValidator, predict_slot
 from ..audit.audit import audit_registered
 from ..completion.stage import estimate_unknown
 from ..database import FaceDatabase, Slot, input_names
+from ..geometry import batched_vertex_normals
 from ..pipeline import FitState
 from .problem import CorrespondenceProblem, RegisteredShape
 from .prediction import (blend_share, gap_floor, interior_basis, keep_on_the_surface,
-                         looks_drifted, prediction_errors, register_to_prediction, tangential_disagreement,
-                         unfaithful_vertices)
+                         looks_drifted, prediction_errors, register_to_prediction, surface_disagreement,
+                         tangential_disagreement, unfaithful_vertices)
 from .settings import CorrespondenceSettings
 from .spline import NEIGHBOURS
 
@@ -231,6 +232,11 @@ class _Registration:
         self.db, self.shapes, self.settings, self.report = db, shapes, settings, report
         self.verdicts = verdicts
         self.slots = [tuple(s) for s in db.registered.nonzero().tolist()]
+        # each slot's registered neighbours in its identity (axis 0) and its expression (axis 1)
+        self.beside: Tuple[Dict[int, List[Slot]], Dict[int, List[Slot]]] = ({}, {})
+        for s in self.slots:
+            for axis in (0, 1):
+                self.beside[axis].setdefault(s[axis], []).append(s)
         n = db.num_vertices
         t_start = time.perf_counter()
         template = db.shapes[self.slots[0]]
@@ -255,7 +261,7 @@ class _Registration:
         db, shapes, settings, report = self.db, self.shapes, self.settings, self.report
         estimator = validator.choose(guard=False).chosen  # every shape is compared with its prediction
         predictions = {s: predict_slot(validator, estimator, s) for s in self.slots}
-        disagreement = {s: tangential_disagreement(shapes[s], predictions[s], db.faces) for s in self.slots}
+        disagreement = self.disagreements(predictions)
         if iteration == 0:
             report.disagreement = {s: d[0] for s, d in disagreement.items()}
         errors = [prediction_errors({s: d[k] for s, d in disagreement.items()}, report.moved, settings.threshold,
@@ -311,12 +317,20 @@ class _Registration:
             prediction = current + blend_share(tangential, error) * (prediction - current)
         return prediction
 
+    def disagreements(self, predictions: Dict[Slot, torch.Tensor]) -> Dict[Slot, Tuple[float, float]]:
+        """{slot: (tangential, normal) mm} every registered shape's disagreement with its prediction,
+        all at once (:func:`~.prediction.surface_disagreement`)."""
+        X = torch.stack([self.shapes[s] for s in self.slots]).to(torch.float64)
+        P = torch.stack([predictions[s] for s in self.slots]).to(torch.float64)
+        along, off = surface_disagreement(X, P, batched_vertex_normals(X, self.db.faces))
+        return {s: (float(t), float(n)) for s, t, n in zip(self.slots, along, off)}
+
     def trusted(self, s: Slot, suspects: set) -> bool:
         """Whether at least :data:`MIN_TRUSTED_SHARE` of the registered shapes beside slot ``s`` in
         its identity, and in its expression, are not suspects of drift: what its prediction without
         the suspects rests on."""
         for axis in (0, 1):
-            others = [t for t in self.slots if t != s and t[axis] == s[axis]]
+            others = [t for t in self.beside[axis][s[axis]] if t != s]
             if sum(t not in suspects for t in others) < MIN_TRUSTED_SHARE * len(others):
                 return False
         return True
