@@ -83,6 +83,9 @@ SUSPECT = 1.5
 #: 6 registered shapes drifted slid two of them 3.4-4.5 mm, and its missing shape's error rose from
 #: 3.8 to 10.7 mm; docs/correspondence.md)
 MIN_TRUSTED_SHARE = 0.5
+#: shapes whose disagreements are measured together: batched normals and gathers without copies of the
+#: whole [N, n, 3] tensor (256 shapes of 26k vertices: 160 MB per float64 copy)
+DISAGREEMENT_BLOCK = 256
 #: slide only the share 1 - P^2 / d^2 of the way to the prediction (:func:`~.prediction.blend_share`);
 #: off: better at 12 x 7 with half the shapes drifted, mixed at 20 x 7, the same at 40 x 10
 BLEND = False
@@ -319,11 +322,15 @@ class _Registration:
 
     def disagreements(self, predictions: Dict[Slot, torch.Tensor]) -> Dict[Slot, Tuple[float, float]]:
         """{slot: (tangential, normal) mm} every registered shape's disagreement with its prediction,
-        all at once (:func:`~.prediction.surface_disagreement`)."""
-        X = torch.stack([self.shapes[s] for s in self.slots]).to(torch.float64)
-        P = torch.stack([predictions[s] for s in self.slots]).to(torch.float64)
-        along, off = surface_disagreement(X, P, batched_vertex_normals(X, self.db.faces))
-        return {s: (float(t), float(n)) for s, t, n in zip(self.slots, along, off)}
+        :data:`DISAGREEMENT_BLOCK` shapes at a time (:func:`~.prediction.surface_disagreement`)."""
+        out: Dict[Slot, Tuple[float, float]] = {}
+        for start in range(0, len(self.slots), DISAGREEMENT_BLOCK):
+            block = self.slots[start:start + DISAGREEMENT_BLOCK]
+            X = torch.stack([self.shapes[s] for s in block]).to(torch.float64)
+            P = torch.stack([predictions[s] for s in block]).to(torch.float64)
+            along, off = surface_disagreement(X, P, batched_vertex_normals(X, self.db.faces))
+            out.update({s: (float(t), float(n)) for s, t, n in zip(block, along, off)})
+        return out
 
     def trusted(self, s: Slot, suspects: set) -> bool:
         """Whether at least :data:`MIN_TRUSTED_SHARE` of the registered shapes beside slot ``s`` in
