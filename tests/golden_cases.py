@@ -92,7 +92,7 @@ def _leaves(tree, prefix: str = "") -> Dict[str, object]:
 
 #: metrics.json keys not kept: timings, the data settings (paths), and the error CDF (1001 numbers a
 #: run, a function of the completed shapes, which the sketch keeps)
-_SKIPPED = ("seconds", "completion_error_cdf", "data.")
+_SKIPPED = ("seconds", "peak_memory_mb", "completion_error_cdf", "data.")
 
 
 def legacy_view(metrics: dict) -> dict:
