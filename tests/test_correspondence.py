@@ -227,14 +227,20 @@ def test_registration_to_a_true_prediction_restores_the_correspondence_on_the_su
     assert corr["surface"][1 * 4 + 2] < 1.2 * exact + 0.005 and max(corr["moved"][:6]) < 1e-9
 
 
-def test_default_criterion_moves_the_drifted_shape_and_leaves_the_others():
+def test_default_criterion_moves_the_drifted_shape_and_leaves_the_others(capsys):
     """Known answer: in the rank-(1, 1) database the other shapes predict the drifted one exactly;
-    it alone is moved, back towards its true correspondence."""
+    it alone is moved, back towards its true correspondence. With bars on, the predictions show one."""
+    from rmm_torch import progress
     from rmm_torch.completion.stage import EstimateSettings
     from rmm_torch.correspondence.stage import register_to_predictions
 
     db, truth = _low_rank_drifted(4.0)
-    out, rep = register_to_predictions(db, CorrespondenceSettings(), EstimateSettings())
+    progress.enable(True)
+    try:
+        out, rep = register_to_predictions(db, CorrespondenceSettings(), EstimateSettings())
+    finally:
+        progress.enable(False)
+    assert "correspondence 1: predictions" in capsys.readouterr().err
     assert set(rep.moved) == {(1, 2)} and rep.skipped == ""
     corr = correspondence_errors(out.shapes, db.shapes, truth, db.registered, db.faces)
     assert corr["after"][1 * 4 + 2] < 0.3 * corr["before"][1 * 4 + 2]

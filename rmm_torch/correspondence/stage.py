@@ -41,6 +41,7 @@ from typing import Dict, List, Optional, Tuple
 
 import torch
 
+from .. import progress
 from ..completion.settings import EstimateSettings
 from ..completion.validation import MARGIN, SelfValidator, predict_slot
 from ..audit.audit import audit_registered
@@ -263,7 +264,10 @@ class _Registration:
         t0 = time.perf_counter()
         db, shapes, settings, report = self.db, self.shapes, self.settings, self.report
         estimator = validator.choose(guard=False).chosen  # every shape is compared with its prediction
-        predictions = {s: predict_slot(validator, estimator, s) for s in self.slots}
+        # one leave-one-out solve per registered shape: most of the stage's time on large databases
+        predictions = {s: predict_slot(validator, estimator, s)
+                       for s in progress.bar(self.slots, desc=f"correspondence {iteration + 1}: predictions",
+                                             unit="shape")}
         disagreement = self.disagreements(predictions)
         if iteration == 0:
             report.disagreement = {s: d[0] for s, d in disagreement.items()}
