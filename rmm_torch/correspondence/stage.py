@@ -264,10 +264,7 @@ class _Registration:
         t0 = time.perf_counter()
         db, shapes, settings, report = self.db, self.shapes, self.settings, self.report
         estimator = validator.choose(guard=False).chosen  # every shape is compared with its prediction
-        # one leave-one-out solve per registered shape: most of the stage's time on large databases
-        predictions = {s: predict_slot(validator, estimator, s)
-                       for s in progress.bar(self.slots, desc=f"correspondence {iteration + 1}: predictions",
-                                             unit="shape")}
+        predictions = self.predict_all(validator, estimator, iteration)
         disagreement = self.disagreements(predictions)
         if iteration == 0:
             report.disagreement = {s: d[0] for s, d in disagreement.items()}
@@ -323,6 +320,12 @@ class _Registration:
             current = self.shapes[s].to(prediction.dtype)
             prediction = current + blend_share(tangential, error) * (prediction - current)
         return prediction
+
+    def predict_all(self, validator: SelfValidator, estimator, iteration: int) -> Dict[Slot, torch.Tensor]:
+        """{slot: [n, 3]} every registered shape predicted from all the others: one leave-one-out
+        solve each, most of the stage's time on large databases (hence the progress bar)."""
+        slots = progress.bar(self.slots, desc=f"correspondence {iteration + 1}: predictions", unit="shape")
+        return {s: predict_slot(validator, estimator, s) for s in slots}
 
     def disagreements(self, predictions: Dict[Slot, torch.Tensor]) -> Dict[Slot, Tuple[float, float]]:
         """{slot: (tangential, normal) mm} every registered shape's disagreement with its prediction,
